@@ -1,0 +1,279 @@
+"""A full-order campaign: every full-order result a ROM is built from.
+
+Three kinds of result (seed app. A, steps 3-5):
+
+* step responses: the time history of every output after a +1 (and, for an
+  asymmetric body, a -1) unit step of each mode, at each step-response Mach;
+* ``Q0``: steady values of the undeformed body on a Mach grid;
+* correction-factor samples: settled outputs with all modal amplitudes held
+  at once, at points ``(conditions, modes)`` of the sampled box; one set per
+  source (``"fom"``; ``"simplified"`` for ROM variant B).
+
+All values are full values (``Q``, not ``Q - Q0``). A campaign is what a
+full-order model produces through :mod:`.runner`, and also what a user with
+their own CFD results writes by hand: ``write_campaign``/``read_campaign``
+use a folder of CSV files with a JSON manifest (``docs/campaign-format.md``,
+``schemas/campaign.schema.json``). Floats are written with 17 significant
+digits, so a written and re-read campaign is bit-identical.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Mapping
+
+import numpy as np
+
+__all__ = ["Campaign", "CampaignError", "write_campaign", "read_campaign", "CAMPAIGN_FORMAT", "CAMPAIGN_VERSION"]
+
+CAMPAIGN_FORMAT = "aerorom-campaign"
+CAMPAIGN_VERSION = 1
+
+
+class CampaignError(ValueError):
+    """A campaign that is inconsistent, or campaign files that cannot be read; the message names file, row and column."""
+
+
+@dataclass(eq=False)
+class Campaign:
+    name: str
+    conditions: tuple[str, ...]
+    modes: tuple[str, ...]
+    outputs: tuple[str, ...]
+    dt: float
+    box_lo: np.ndarray  # (d,) over conditions then modes
+    box_hi: np.ndarray
+    step_machs: np.ndarray  # (S,); [0.0] when there is no condition
+    step_plus: np.ndarray  # (S, m, N, p) full values after a +1 step
+    step_minus: np.ndarray | None  # (S, m, N, p) after a -1 step, or None (then H- = -H+)
+    q0_machs: np.ndarray  # (G,)
+    q0_values: np.ndarray  # (G, p)
+    samples: dict[str, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict)  # source -> (x (n, d), y (n, p))
+    provenance: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def inputs(self) -> tuple[str, ...]:
+        return self.conditions + self.modes
+
+    def validate(self) -> "Campaign":
+        m, p, d = len(self.modes), len(self.outputs), len(self.inputs)
+        S = self.step_machs.size
+        if self.step_plus.ndim != 4 or self.step_plus.shape[:2] != (S, m) or self.step_plus.shape[3] != p:
+            raise CampaignError(f"step_plus has shape {self.step_plus.shape}, expected ({S}, {m}, N, {p})")
+        if self.step_minus is not None and self.step_minus.shape != self.step_plus.shape:
+            raise CampaignError(f"step_minus has shape {self.step_minus.shape}, expected {self.step_plus.shape}")
+        if self.q0_values.shape != (self.q0_machs.size, p):
+            raise CampaignError(f"q0 table has shape {self.q0_values.shape}, expected ({self.q0_machs.size}, {p})")
+        if self.box_lo.shape != (d,) or self.box_hi.shape != (d,):
+            raise CampaignError(f"box must have {d} entries ({', '.join(self.inputs)})")
+        for src, (x, y) in self.samples.items():
+            if x.ndim != 2 or x.shape[1] != d or y.shape != (x.shape[0], p):
+                raise CampaignError(f"samples '{src}': x {x.shape}, y {y.shape}; expected (n, {d}) and (n, {p})")
+        arrays = [self.step_plus, self.q0_machs, self.q0_values, self.box_lo, self.box_hi]
+        if self.step_minus is not None:
+            arrays.append(self.step_minus)
+        for a in arrays + [a for xy in self.samples.values() for a in xy]:
+            if not np.all(np.isfinite(a)):
+                raise CampaignError("campaign holds NaN or infinite values (a diverged or failed full-order run?)")
+        return self
+
+
+# -- files ------------------------------------------------------------------
+
+def _fmt(v: float) -> str:
+    return repr(float(v))
+
+
+def write_campaign(c: Campaign, folder: str | Path) -> Path:
+    """Write ``c`` as ``campaign.json`` plus CSV tables in ``folder``."""
+    c.validate()
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    has_mach = bool(c.conditions)
+    manifest = {
+        "format": CAMPAIGN_FORMAT,
+        "format_version": CAMPAIGN_VERSION,
+        "name": c.name,
+        "conditions": list(c.conditions),
+        "modes": list(c.modes),
+        "outputs": list(c.outputs),
+        "dt": c.dt,
+        "box": {n: [float(lo), float(hi)] for n, lo, hi in zip(c.inputs, c.box_lo, c.box_hi)},
+        "step_machs": [float(v) for v in c.step_machs] if has_mach else [],
+        "signs": ["+", "-"] if c.step_minus is not None else ["+"],
+        "samples": {src: f"samples_{src}.csv" for src in sorted(c.samples)},
+        "provenance": c.provenance,
+    }
+    (folder / "campaign.json").write_text(json.dumps(manifest, indent=1, sort_keys=True))
+    blend = c.conditions[0] if has_mach else None
+    with open(folder / "step_responses.csv", "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(([blend] if blend else []) + ["mode", "sign", "step", *c.outputs])
+        for s, ms in enumerate(c.step_machs):
+            for i, mode in enumerate(c.modes):
+                for sign, arr in (("+", c.step_plus), ("-", c.step_minus)):
+                    if arr is None:
+                        continue
+                    for n, row in enumerate(arr[s, i]):
+                        w.writerow(([_fmt(ms)] if blend else []) + [mode, sign, n, *map(_fmt, row)])
+    with open(folder / "q0.csv", "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(([blend] if blend else []) + list(c.outputs))
+        for ms, row in zip(c.q0_machs, c.q0_values):
+            w.writerow(([_fmt(ms)] if blend else []) + list(map(_fmt, row)))
+    for src, (x, y) in sorted(c.samples.items()):
+        with open(folder / f"samples_{src}.csv", "w", newline="") as f:
+            w = csv.writer(f)
+            w.writerow([*c.inputs, *c.outputs])
+            for xr, yr in zip(x, y):
+                w.writerow([*map(_fmt, xr), *map(_fmt, yr)])
+    return folder
+
+
+def _read_table(path: Path, required: list[str]) -> tuple[list[str], list[list[str]]]:
+    if not path.exists():
+        raise CampaignError(f"{path}: file is missing")
+    with open(path, newline="") as f:
+        rows = list(csv.reader(f))
+    if not rows:
+        raise CampaignError(f"{path}: empty file (a header row is required)")
+    header = [h.strip() for h in rows[0]]
+    missing = [r for r in required if r not in header]
+    if missing:
+        raise CampaignError(f"{path}: header lacks column(s) {missing}; it has {header}")
+    body = rows[1:]
+    for k, r in enumerate(body):
+        if len(r) != len(header):
+            raise CampaignError(f"{path}, row {k + 2}: {len(r)} fields, the header has {len(header)}")
+    return header, body
+
+
+def _float(path: Path, row: int, col: str, text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise CampaignError(f"{path}, row {row}, column '{col}': {text!r} is not a number") from None
+    if not np.isfinite(v):
+        raise CampaignError(f"{path}, row {row}, column '{col}': {text!r} is not finite")
+    return v
+
+
+def read_campaign(folder: str | Path) -> Campaign:
+    """Read a campaign folder written by :func:`write_campaign` or by hand (see ``docs/campaign-format.md``)."""
+    folder = Path(folder)
+    mpath = folder / "campaign.json"
+    try:
+        manifest = json.loads(mpath.read_text())
+    except FileNotFoundError:
+        raise CampaignError(f"{mpath}: file is missing; a campaign folder needs campaign.json") from None
+    except ValueError as e:
+        raise CampaignError(f"{mpath}: not valid JSON ({e})") from None
+    if manifest.get("format") != CAMPAIGN_FORMAT:
+        raise CampaignError(f"{mpath}: 'format' must be {CAMPAIGN_FORMAT!r}")
+    if manifest.get("format_version") != CAMPAIGN_VERSION:
+        raise CampaignError(f"{mpath}: format_version {manifest.get('format_version')!r} is not supported (expected {CAMPAIGN_VERSION})")
+    try:
+        conditions = tuple(manifest["conditions"])
+        modes = tuple(manifest["modes"])
+        outputs = tuple(manifest["outputs"])
+        dt = float(manifest["dt"])
+        box = manifest["box"]
+        inputs = conditions + modes
+        box_lo = np.array([float(box[n][0]) for n in inputs])
+        box_hi = np.array([float(box[n][1]) for n in inputs])
+        signs = list(manifest.get("signs", ["+", "-"]))
+    except (KeyError, TypeError, ValueError, IndexError) as e:
+        raise CampaignError(f"{mpath}: missing or malformed field ({e!r}); see docs/campaign-format.md") from None
+    if len(conditions) > 1:
+        raise CampaignError(f"{mpath}: at most one condition (the blend condition, Mach) is supported, got {list(conditions)}")
+    blend = conditions[0] if conditions else None
+    p = len(outputs)
+
+    # step responses
+    spath = folder / "step_responses.csv"
+    header, body = _read_table(spath, ([blend] if blend else []) + ["mode", "sign", "step", *outputs])
+    col = {h: k for k, h in enumerate(header)}
+    series: dict[tuple[float, str, str], dict[int, np.ndarray]] = {}
+    for k, r in enumerate(body):
+        row = k + 2
+        ms = _float(spath, row, blend, r[col[blend]]) if blend else 0.0
+        mode, sign = r[col["mode"]].strip(), r[col["sign"]].strip()
+        if mode not in modes:
+            raise CampaignError(f"{spath}, row {row}, column 'mode': {mode!r} is not one of {list(modes)}")
+        if sign not in ("+", "-"):
+            raise CampaignError(f"{spath}, row {row}, column 'sign': {sign!r} must be '+' or '-'")
+        try:
+            n = int(r[col["step"]])
+        except ValueError:
+            raise CampaignError(f"{spath}, row {row}, column 'step': {r[col['step']]!r} is not an integer") from None
+        vals = np.array([_float(spath, row, o, r[col[o]]) for o in outputs])
+        series.setdefault((ms, mode, sign), {})[n] = vals
+    step_machs = np.array(sorted({key[0] for key in series})) if blend else np.array([0.0])
+    if blend and manifest.get("step_machs") and sorted(map(float, manifest["step_machs"])) != step_machs.tolist():
+        raise CampaignError(f"{spath}: step-response Machs {step_machs.tolist()} differ from campaign.json's {manifest['step_machs']}")
+    lengths = {len(v) for v in series.values()}
+    if not series:
+        raise CampaignError(f"{spath}: no step responses")
+    N = max(lengths)
+    stacks = {}
+    for sign in ("+", "-"):
+        if sign not in signs:
+            continue
+        arr = np.empty((step_machs.size, len(modes), N, p))
+        for s, ms in enumerate(step_machs):
+            for i, mode in enumerate(modes):
+                hist = series.get((float(ms), mode, sign))
+                if hist is None:
+                    raise CampaignError(f"{spath}: no '{sign}' step response of mode {mode}" + (f" at {blend} {ms}" if blend else ""))
+                if sorted(hist) != list(range(len(hist))):
+                    raise CampaignError(f"{spath}: steps of mode {mode} '{sign}' must be 0..{len(hist) - 1} without gaps")
+                h = np.array([hist[j] for j in range(len(hist))])
+                arr[s, i, : len(h)] = h
+                arr[s, i, len(h) :] = h[-1]  # shorter histories have settled: hold the last value
+        stacks[sign] = arr
+
+    qpath = folder / "q0.csv"
+    header, body = _read_table(qpath, ([blend] if blend else []) + list(outputs))
+    col = {h: k for k, h in enumerate(header)}
+    q0_rows = []
+    for k, r in enumerate(body):
+        ms = _float(qpath, k + 2, blend, r[col[blend]]) if blend else 0.0
+        q0_rows.append((ms, [_float(qpath, k + 2, o, r[col[o]]) for o in outputs]))
+    if not q0_rows:
+        raise CampaignError(f"{qpath}: no rows")
+    q0_rows.sort(key=lambda t: t[0])
+    q0_machs = np.array([t[0] for t in q0_rows])
+    if blend and np.any(np.diff(q0_machs) <= 0):
+        raise CampaignError(f"{qpath}: {blend} values must be distinct")
+    if not blend and len(q0_rows) != 1:
+        raise CampaignError(f"{qpath}: without a condition the table has exactly one row")
+
+    samples = {}
+    for src, fname in (manifest.get("samples") or {}).items():
+        path = folder / fname
+        header, body = _read_table(path, [*inputs, *outputs])
+        col = {h: k for k, h in enumerate(header)}
+        x = np.array([[_float(path, k + 2, n, r[col[n]]) for n in inputs] for k, r in enumerate(body)]).reshape(-1, len(inputs))
+        y = np.array([[_float(path, k + 2, o, r[col[o]]) for o in outputs] for k, r in enumerate(body)]).reshape(-1, p)
+        samples[src] = (x, y)
+
+    c = Campaign(
+        name=str(manifest.get("name", folder.name)),
+        conditions=conditions,
+        modes=modes,
+        outputs=outputs,
+        dt=dt,
+        box_lo=box_lo,
+        box_hi=box_hi,
+        step_machs=step_machs,
+        step_plus=stacks["+"],
+        step_minus=stacks.get("-"),
+        q0_machs=q0_machs,
+        q0_values=np.array([t[1] for t in q0_rows]),
+        samples=samples,
+        provenance=dict(manifest.get("provenance") or {}),
+    )
+    return c.validate()

@@ -1,0 +1,201 @@
+"""The ``aerorom`` command line: build, inspect, simulate and compare ROMs."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["main", "build_parser"]
+
+
+def _cmd_build(args) -> int:
+    from .build.builder import build_from_config
+    from .build.config import load_config
+    from .campaign.campaign import write_campaign
+    from .rom.file import save_rom
+
+    cfg = load_config(args.config, args.set or [])
+    if args.workers:
+        cfg["build"]["workers"] = args.workers
+    t0 = time.perf_counter()
+    if args.campaign_in:
+        from .build.builder import build_rom
+        from .campaign.campaign import read_campaign
+
+        campaign = read_campaign(args.campaign_in)
+        rom = build_rom(
+            campaign, delta=cfg["rom"]["delta"], kriging=cfg["kriging"].as_dict(),
+            settle_tol=cfg["step_response"]["settle_tol"], seed=cfg["sampling"]["seed"], name=cfg["rom"]["name"],
+            provenance={"config": cfg.as_dict(), "campaign_source": str(args.campaign_in)},
+        )
+    else:
+        rom, campaign = build_from_config(cfg, progress=None if not args.quiet else False)
+    if args.campaign_out:
+        write_campaign(campaign, args.campaign_out)
+    h = save_rom(rom, args.output)
+    size = Path(args.output).stat().st_size
+    if not args.quiet:
+        print(f"built {rom.name}: {args.output} ({size / 1024:.1f} KiB, {h}) in {time.perf_counter() - t0:.1f} s")
+    return 0
+
+
+def _rom_summary(rom) -> dict:
+    return {
+        "name": rom.name,
+        "content_hash": rom.content_hash,
+        "dt": rom.dt,
+        "conditions": list(rom.conditions),
+        "modes": list(rom.modes),
+        "outputs": list(rom.outputs),
+        "box": {k: list(v) for k, v in rom.box().items()},
+        "step_machs": rom.step_machs.tolist() if rom.conditions else [],
+        "memory_length": rom.memory_length,
+        "q0_machs": [float(rom.q0_machs[0]), float(rom.q0_machs[-1]), int(rom.q0_machs.size)],
+        "delta": dict(zip(rom.outputs, rom.delta.tolist())),
+        "corrections": {
+            k: {"source": c.source, "regions": c.region_edges.tolist(),
+                "points": [[int(s.x_train.shape[0]) for s in row] for row in c.surfaces]}
+            for k, c in rom.corrections.items()
+        },
+        "variants": ["linear"] + [v for v, key in (("corrected", "fom"), ("B", "simplified")) if key in rom.corrections],
+    }
+
+
+def _cmd_info(args) -> int:
+    from .rom.file import load_rom
+
+    rom = load_rom(args.rom)
+    s = _rom_summary(rom)
+    if args.json:
+        print(json.dumps(s, indent=1))
+        return 0
+    print(f"{s['name']}  ({s['content_hash']})")
+    print(f"  dt            {s['dt']:g} s, memory {s['memory_length']} steps")
+    print(f"  conditions    {', '.join(s['conditions']) or '(none)'}")
+    print(f"  modes         {', '.join(s['modes'])}")
+    print(f"  outputs       {', '.join(s['outputs'])}")
+    print("  box           " + ", ".join(f"{k} [{lo:g}, {hi:g}]" for k, (lo, hi) in s["box"].items()))
+    if s["step_machs"]:
+        print(f"  step Machs    {', '.join(f'{m:g}' for m in s['step_machs'])}")
+    print("  delta         " + ", ".join(f"{k} {v:g}" for k, v in s["delta"].items()))
+    for k, c in s["corrections"].items():
+        print(f"  f_c set '{k}'  regions {c['regions']}, points per (Ms, region) {c['points']}")
+    print(f"  variants      {', '.join(s['variants'])}")
+    return 0
+
+
+def _cmd_simulate(args) -> int:
+    from .online.evaluator import Simulation, SimulationOptions
+    from .rom.file import load_rom
+    from .timeseries import read_inputs, write_outputs
+
+    rom = load_rom(args.rom)
+    opts = SimulationOptions(variant=args.variant, blend=args.blend, out_of_box=args.out_of_box)
+    hist = read_inputs(args.inputs, rom.conditions, rom.modes, rom.dt)
+    t0 = time.perf_counter()
+    res = Simulation(rom, opts).run(hist.conditions, hist.q)
+    elapsed = time.perf_counter() - t0
+    write_outputs(args.output, hist.t, rom.outputs, res.outputs,
+                  {"fc": res.fc, "yconv": res.y_conv, "out_of_box": res.out_of_box})
+    n_oob = int(np.count_nonzero(res.out_of_box))
+    if not args.quiet:
+        msg = f"{len(hist.t)} steps in {elapsed * 1e3:.1f} ms ({elapsed / len(hist.t) * 1e6:.1f} us/step) -> {args.output}"
+        if n_oob:
+            msg += f"; {n_oob} step(s) outside the sampled box ({opts.out_of_box})"
+        print(msg)
+    return 0
+
+
+def _cmd_truth(args) -> int:
+    from .build.config import load_config
+    from .fom import create_model
+    from .timeseries import read_inputs, write_outputs
+
+    cfg = load_config(args.config, args.set or [])
+    model = create_model(cfg.fom)
+    info = model.info
+    hist = read_inputs(args.inputs, info.conditions, info.modes, info.dt)
+    t0 = time.perf_counter()
+    y = model.simulate({n: hist.conditions[:, k] for k, n in enumerate(info.conditions)}, hist.q)
+    elapsed = time.perf_counter() - t0
+    write_outputs(args.output, hist.t, info.outputs, y)
+    if not args.quiet:
+        print(f"{len(hist.t)} steps of {info.name} in {elapsed:.3f} s -> {args.output}")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="aerorom", description=__doc__)
+    p.add_argument("--version", action="version", version=f"aerorom {_version()}")
+    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    b = sub.add_parser("build", help="build a ROM from a TOML config (runs the full-order model, cached)")
+    b.add_argument("config", help="build configuration (TOML); see docs/configuration.md")
+    b.add_argument("-o", "--output", required=True, help="ROM file to write (.arom)")
+    b.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a config value, e.g. fom.alpha=0.5")
+    b.add_argument("--workers", type=int, default=0, help="parallel full-order runs (overrides build.workers)")
+    b.add_argument("--campaign-out", metavar="DIR", help="also write the full-order campaign as CSV files")
+    b.add_argument("--campaign-in", metavar="DIR", help="build from a campaign folder (your own CFD) instead of running the model")
+    b.add_argument("-q", "--quiet", action="store_true", help="no progress bar or summary")
+    b.set_defaults(func=_cmd_build)
+
+    i = sub.add_parser("info", help="show a ROM's names, box, step Machs, dt")
+    i.add_argument("rom", help="ROM file (.arom)")
+    i.add_argument("--json", action="store_true", help="machine-readable output")
+    i.set_defaults(func=_cmd_info)
+
+    s = sub.add_parser("simulate", help="run a ROM on an input CSV")
+    s.add_argument("rom", help="ROM file (.arom)")
+    s.add_argument("--inputs", required=True, help="input CSV: t, conditions, modes")
+    s.add_argument("-o", "--output", required=True, help="output CSV: t, outputs, diagnostics")
+    s.add_argument("--variant", default="corrected", choices=["corrected", "linear", "B", "C", "D"],
+                   help="corrected (f_c from full-order samples), linear (y_conv only), B (simplified-model samples)")
+    s.add_argument("--blend", default="1", choices=["1", "2"], help="Mach blending: 1 linear, 2 nearest (seed sec. 5.4)")
+    s.add_argument("--out-of-box", default="clamp", choices=["clamp", "extrapolate", "error"],
+                   help="policy when an input leaves the sampled box")
+    s.add_argument("-q", "--quiet", action="store_true")
+    s.set_defaults(func=_cmd_simulate)
+
+    t = sub.add_parser("truth", help="run the config's full-order model on an input CSV")
+    t.add_argument("config", help="build configuration (TOML)")
+    t.add_argument("--inputs", required=True, help="input CSV: t, conditions, modes")
+    t.add_argument("-o", "--output", required=True, help="output CSV: t, outputs")
+    t.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a config value")
+    t.add_argument("-q", "--quiet", action="store_true")
+    t.set_defaults(func=_cmd_truth)
+    return p
+
+
+def _version() -> str:
+    from . import __version__
+
+    return __version__
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    from .build.config import ConfigError
+    from .campaign.campaign import CampaignError
+    from .online.evaluator import InputError
+    from .options import OptionError
+    from .rom.model import RomError
+    from .timeseries import TimeSeriesError
+
+    try:
+        return int(args.func(args) or 0)
+    except (ConfigError, CampaignError, RomError, TimeSeriesError, InputError, OptionError) as e:
+        print(f"aerorom {args.command}: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"aerorom {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())
