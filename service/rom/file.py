@@ -40,7 +40,7 @@ _TOP_ARRAYS = ("box_lo", "box_hi", "step_machs", "step_plus", "step_minus", "q0_
 
 def _npy_bytes(a: np.ndarray) -> bytes:
     buf = io.BytesIO()
-    np.lib.format.write_array(buf, np.ascontiguousarray(a), allow_pickle=False)
+    np.lib.format.write_array(buf, np.array(a, order="C", copy=True), allow_pickle=False)
     return buf.getvalue()
 
 
@@ -70,7 +70,7 @@ def _manifest_core(rom: ReducedOrderModel, arrays: dict[str, np.ndarray], layout
         entries[name] = {
             "dtype": a.dtype.str,
             "shape": list(a.shape),
-            "sha256": hashlib.sha256(np.ascontiguousarray(a).tobytes()).hexdigest(),
+            "sha256": hashlib.sha256(np.array(a, order="C").tobytes()).hexdigest(),
         }
     return {
         "format": FORMAT,
@@ -191,7 +191,7 @@ def rom_from_bytes(data: bytes, source: str = "<bytes>") -> ReducedOrderModel:
             raise fail(f"array '{name}' has unsupported dtype {a.dtype}")
         if a.dtype.str != meta["dtype"] or list(a.shape) != list(meta["shape"]):
             raise fail(f"array '{name}' is {a.dtype.str}{list(a.shape)}, the manifest says {meta['dtype']}{meta['shape']}")
-        if hashlib.sha256(np.ascontiguousarray(a).tobytes()).hexdigest() != meta["sha256"]:
+        if hashlib.sha256(np.array(a, order="C").tobytes()).hexdigest() != meta["sha256"]:
             raise fail(f"array '{name}' does not match its checksum (corrupt file)")
         arrays[name] = a
 
