@@ -50,7 +50,7 @@ _BLOCK_ELEMENTS = 1 << 18
 class KrigingWorkspace:
     """Preallocated buffers (and views of them) for ``KrigingSurfaces.predict_into``."""
 
-    __slots__ = ("xs", "xs_col", "f", "f_tail", "dx", "dx_rows", "arg", "tmp", "ftmp", "acc")
+    __slots__ = ("xs", "xs_col", "f", "f_tail", "dx", "dx3", "terms", "term_rows", "arg", "ftmp", "acc")
 
     def __init__(self, n: int, d: int, p: int, k: int):
         self.xs = np.zeros(d)
@@ -58,9 +58,10 @@ class KrigingWorkspace:
         self.f = np.ones(k)
         self.f_tail = self.f[1:]
         self.dx = np.zeros((d, n))
-        self.dx_rows = tuple(self.dx[i] for i in range(d))
+        self.dx3 = self.dx.reshape(d, 1, n)
+        self.terms = np.zeros((d, p, n))
+        self.term_rows = tuple(self.terms[i] for i in range(d))
         self.arg = np.zeros((p, n))
-        self.tmp = np.zeros((p, n))
         self.ftmp = np.zeros((p, k))
         self.acc = np.zeros(p)
 
@@ -181,10 +182,13 @@ class KrigingSurfaces:
         set_(self, "_x_norm", x_norm)
         set_(self, "_xn_t", xn_t)
         set_(self, "_xn_t3", xn_t.reshape(1, d, n))
-        set_(self, "_neg_theta_cols", tuple(np.ascontiguousarray(neg_theta[:, i : i + 1]) for i in range(d)))
+        weights = np.ascontiguousarray(np.broadcast_to(neg_theta.T[:, :, None], (d, p, n)))
+        weights.flags.writeable = False
+        set_(self, "_weights", weights)
         set_(self, "_gamma3", self.gamma.reshape(1, p, n))
         set_(self, "_beta0", np.ascontiguousarray(self.beta[:, 0]))
         set_(self, "_shape", (n, d, p, k))
+        set_(self, "_square", power == 2.0)
         set_(self, "_factors", None)
 
     # -- sizes -----------------------------------------------------------------
@@ -217,31 +221,39 @@ class KrigingSurfaces:
     def predict_into(self, x_row: np.ndarray, out: np.ndarray, work: KrigingWorkspace) -> None:
         """Kriging predictor (eq. 2.13) at one point ``x_row`` (d,) into ``out`` (p,).
 
-        ``y = y_mean + y_std * (f(x)^T beta + r(x)^T gamma)`` in smt's scaling.
+        ``y = y_mean + y_std * (f(x)^T beta + r(x)^T gamma)`` in smt's scaling,
+        ``r_i(x) = exp(-sum_k theta_k |x_k - x_ik|^power)`` on standardised inputs.
         No checks and no array allocations: ``x_row`` must be float64 (d,),
         ``out`` float64 (p,), ``work`` from ``self.workspace()``.
         """
-        np.subtract(x_row, self.x_offset, out=work.xs)
-        np.divide(work.xs, self.x_scale, out=work.xs)
-        np.subtract(work.xs_col, self._xn_t, out=work.dx)
-        self._distance_power(work.dx)
-        cols, rows, arg, tmp = self._neg_theta_cols, work.dx_rows, work.arg, work.tmp
-        np.multiply(cols[0], rows[0], out=arg)
-        for i in range(1, len(cols)):
-            np.multiply(cols[i], rows[i], out=tmp)
-            np.add(arg, tmp, out=arg)
-        np.exp(arg, out=arg)
-        np.multiply(arg, self.gamma, out=tmp)
-        np.sum(tmp, axis=-1, out=work.acc)
+        np.subtract(x_row, self.x_offset, work.xs)
+        np.divide(work.xs, self.x_scale, work.xs)
+        dx = work.dx
+        np.subtract(work.xs_col, self._xn_t, dx)
+        if self._square:
+            np.multiply(dx, dx, dx)
+        else:
+            self._distance_power(dx)
+        np.multiply(self._weights, work.dx3, work.terms)
+        rows, arg = work.term_rows, work.arg
+        if len(rows) == 1:
+            np.copyto(arg, rows[0])
+        else:
+            np.add(rows[0], rows[1], arg)
+            for i in range(2, len(rows)):
+                np.add(arg, rows[i], arg)
+        np.exp(arg, arg)
+        np.multiply(arg, self.gamma, arg)
+        np.add.reduce(arg, -1, None, work.acc)
         if self._shape[3] == 1:
-            np.add(self._beta0, work.acc, out=out)
+            np.add(self._beta0, work.acc, out)
         else:
             np.copyto(work.f_tail, work.xs)
-            np.multiply(self.beta, work.f, out=work.ftmp)
-            np.sum(work.ftmp, axis=-1, out=out)
-            np.add(out, work.acc, out=out)
-        np.multiply(self.y_std, out, out=out)
-        np.add(self.y_mean, out, out=out)
+            np.multiply(self.beta, work.f, work.ftmp)
+            np.add.reduce(work.ftmp, -1, None, out)
+            np.add(out, work.acc, out)
+        np.multiply(self.y_std, out, out)
+        np.add(self.y_mean, out, out)
 
     def _check_x(self, x: Any) -> np.ndarray:
         x = np.ascontiguousarray(x, dtype=np.float64)
@@ -252,19 +264,24 @@ class KrigingSurfaces:
 
     def _block_rows(self) -> int:
         n, d, p, _ = self._shape
-        return max(1, _BLOCK_ELEMENTS // (max(p, d) * n))
+        return max(1, _BLOCK_ELEMENTS // (d * p * n))
 
-    def _correlations(self, xs: np.ndarray, arg: np.ndarray, dx: np.ndarray) -> None:
-        """exp(-sum_i theta_i |xs_i - x_norm_i|^power) into ``arg`` (b, p, n), as in ``predict_into``."""
-        np.subtract(xs[:, :, None], self._xn_t3, out=dx)
+    def _correlations(self, xs: np.ndarray) -> np.ndarray:
+        """r (b, p, n) at standardised points ``xs`` (b, d), with the operations of ``predict_into``."""
+        n, d, p, _ = self._shape
+        b = xs.shape[0]
+        dx = np.subtract(xs[:, :, None, None], self._xn_t[None, :, None, :])
         self._distance_power(dx)
-        cols = self._neg_theta_cols
-        np.multiply(cols[0], dx[:, 0:1, :], out=arg)
-        tmp = np.empty_like(arg)
-        for i in range(1, len(cols)):
-            np.multiply(cols[i], dx[:, i : i + 1, :], out=tmp)
-            np.add(arg, tmp, out=arg)
-        np.exp(arg, out=arg)
+        terms = np.multiply(self._weights, dx)
+        arg = np.empty((b, p, n))
+        if d == 1:
+            np.copyto(arg, terms[:, 0])
+        else:
+            np.add(terms[:, 0], terms[:, 1], arg)
+            for i in range(2, d):
+                np.add(arg, terms[:, i], arg)
+        np.exp(arg, arg)
+        return arg
 
     def predict(self, x: Any) -> np.ndarray:
         """Kriging predictor (eq. 2.13) at ``x`` (B, d) -> (B, p); row i has the bits of ``predict_into(x[i])``."""
@@ -277,21 +294,20 @@ class KrigingSurfaces:
             xb = x[b0 : b0 + step]
             b = xb.shape[0]
             xs = np.subtract(xb, self.x_offset)
-            np.divide(xs, self.x_scale, out=xs)
-            arg = np.empty((b, p, n))
-            self._correlations(xs, arg, np.empty((b, d, n)))
-            np.multiply(arg, self._gamma3, out=arg)
-            acc = np.sum(arg, axis=-1)
+            np.divide(xs, self.x_scale, xs)
+            r = self._correlations(xs)
+            np.multiply(r, self._gamma3, r)
+            acc = np.add.reduce(r, -1)
             ob = out[b0 : b0 + b]
             if k == 1:
-                np.add(self._beta0, acc, out=ob)
+                np.add(self._beta0, acc, ob)
             else:
                 f = np.ones((b, 1, k))
                 f[:, 0, 1:] = xs
-                np.sum(np.multiply(self.beta, f), axis=-1, out=ob)
-                np.add(ob, acc, out=ob)
-            np.multiply(self.y_std, ob, out=ob)
-            np.add(self.y_mean, ob, out=ob)
+                np.add.reduce(np.multiply(self.beta, f), -1, None, ob)
+                np.add(ob, acc, ob)
+            np.multiply(self.y_std, ob, ob)
+            np.add(self.y_mean, ob, ob)
         return out
 
     def rounding_scale(self, x: Any) -> np.ndarray:
@@ -302,11 +318,8 @@ class KrigingSurfaces:
         ill-conditioned correlation matrix.
         """
         x = self._check_x(x)
-        n, d, p, _ = self._shape
-        xs = (x - self.x_offset) / self.x_scale
-        arg = np.empty((x.shape[0], p, n))
-        self._correlations(xs, arg, np.empty((x.shape[0], d, n)))
-        return np.finfo(np.float64).eps * self.y_std * np.sum(np.abs(arg * self._gamma3), axis=-1)
+        r = self._correlations((x - self.x_offset) / self.x_scale)
+        return np.finfo(np.float64).eps * self.y_std * np.sum(np.abs(r * self._gamma3), axis=-1)
 
     # -- mean squared error (eq. 2.21) -----------------------------------------
     def _regression(self, x_norm: np.ndarray) -> np.ndarray:
@@ -355,12 +368,11 @@ class KrigingSurfaces:
         B = x.shape[0]
         xs = (x - self.x_offset) / self.x_scale
         f = self._regression(xs)
-        r = np.empty((B, p, n))
-        self._correlations(xs, r, np.empty((B, d, n)))
+        r = self._correlations(xs)
         s2 = np.empty((B, p))
         for j, (C, Ft, G) in enumerate(self._get_factors()):
-            rt = linalg.solve_triangular(C, r[:, j, :].T, lower=True)
-            u = linalg.solve_triangular(G.T, Ft.T @ rt - f.T, lower=True)
+            rt = linalg.solve_triangular(C, r[:, j, :].T, lower=True, check_finite=False)
+            u = linalg.solve_triangular(G.T, Ft.T @ rt - f.T, lower=True, check_finite=False)
             s2[:, j] = self.sigma2[j] * (1.0 - (rt**2.0).sum(axis=0) + (u**2.0).sum(axis=0))
         s2[s2 < 0.0] = 0.0
         return s2

@@ -1,0 +1,63 @@
+"""Shared fixtures: small ROMs built once per test session, in a private cache."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+EXAMPLES = ROOT / "examples"
+HYPERSONIC = EXAMPLES / "hypersonic_halfdiamond.toml"
+RICCATI = EXAMPLES / "riccati.toml"
+
+os.environ.setdefault("AEROROM_PROGRESS", "0")
+os.environ.setdefault("RERUN_ANALYTICS", "0")
+
+
+@pytest.fixture(scope="session")
+def run_cache(tmp_path_factory) -> Path:
+    """A full-order run cache shared by the whole session (never the user's)."""
+    path = tmp_path_factory.mktemp("run-cache")
+    os.environ["AEROROM_CACHE"] = str(path)
+    return path
+
+
+def build(config: Path, overrides: list[str], cache: Path):
+    from aerorom_service.build.builder import build_from_config
+    from aerorom_service.build.config import load_config
+
+    cfg = load_config(config, [*overrides, f"build.cache_dir='{cache}'"])
+    return build_from_config(cfg, progress=False)
+
+
+@pytest.fixture(scope="session")
+def hypersonic(run_cache):
+    """The seed chapter-3 ROM exactly as the example config builds it: (rom, campaign, config path)."""
+    rom, campaign = build(HYPERSONIC, [], run_cache)
+    return rom, campaign
+
+
+@pytest.fixture(scope="session")
+def hypersonic_small(run_cache):
+    """A quick hypersonic ROM with two step-response Machs (for blending) and few samples."""
+    rom, campaign = build(
+        HYPERSONIC,
+        ["sampling.n_lhs=24", "q0.num=9", "step_response.machs=[6.0, 8.0]", "build.workers=1", "kriging.n_start=2"],
+        run_cache,
+    )
+    return rom, campaign
+
+
+@pytest.fixture(scope="session")
+def riccati(run_cache):
+    rom, campaign = build(RICCATI, [], run_cache)
+    return rom, campaign
+
+
+@pytest.fixture(scope="session")
+def riccati_linear(run_cache):
+    """eps = 0: a linear system, so the ROM is exact and f_c = 1."""
+    rom, campaign = build(RICCATI, ["fom.eps=0.0", "rom.delta=100.0"], run_cache)
+    return rom, campaign
