@@ -158,7 +158,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--blend", default="1", choices=["1", "2"], help="Mach blending: 1 linear, 2 nearest (seed sec. 5.4)")
     s.add_argument("--out-of-box", default="clamp", choices=["clamp", "extrapolate", "error"],
                    help="policy when an input leaves the sampled box")
-    s.add_argument("-q", "--quiet", action="store_true")
+    s.add_argument("-q", "--quiet", action="store_true", help="no summary line")
     s.set_defaults(func=_cmd_simulate)
 
     t = sub.add_parser("truth", help="run the config's full-order model on an input CSV")
@@ -166,7 +166,7 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--inputs", required=True, help="input CSV: t, conditions, modes")
     t.add_argument("-o", "--output", required=True, help="output CSV: t, outputs")
     t.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a config value")
-    t.add_argument("-q", "--quiet", action="store_true")
+    t.add_argument("-q", "--quiet", action="store_true", help="no summary line")
     t.set_defaults(func=_cmd_truth)
     return p
 

@@ -44,7 +44,7 @@ def hypersonic_small(run_cache):
     """A quick hypersonic ROM with two step-response Machs (for blending) and few samples."""
     rom, campaign = build(
         HYPERSONIC,
-        ["sampling.n_lhs=24", "q0.num=9", "step_response.machs=[6.0, 8.0]", "build.workers=1", "kriging.n_start=2"],
+        ["sampling.n_lhs=24", "q0.num=9", "step_response.machs=[6.0, 8.0]", "build.workers=1", "kriging.n_start=1"],
         run_cache,
     )
     return rom, campaign

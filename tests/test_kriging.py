@@ -19,6 +19,7 @@ from aerorom_service.online.kriging import KrigingSurfaces
 smt_krg = pytest.importorskip("smt.surrogate_models").KRG
 
 CASES = [(n, d, corr, poly) for n, d in [(20, 1), (80, 2), (150, 3), (300, 4)] for corr in ("squar_exp", "abs_exp") for poly in ("constant", "linear")]
+CASES.append((80, 2, "pow_exp", "constant"))
 
 
 def _inputs(rng, n, d):
@@ -102,7 +103,7 @@ def test_predict_matches_smt(fitted, case):
     noise = s.rounding_scale(np.vstack([xq, sm.X_train]))[:, 0]
     # smt sums r^T gamma with BLAS, we pairwise; both are off the exact sum by O(noise)
     assert np.all(np.abs(y - y_smt) <= 1e-9 * (1.0 + np.abs(y_smt)) + 4.0 * noise)
-    if case[2] == "abs_exp":
+    if case[2] != "squar_exp":
         assert np.all(np.abs(y - y_smt) <= 1e-9 * (1.0 + np.abs(y_smt)))
 
 
@@ -178,6 +179,13 @@ def test_block_boundaries_do_not_change_bits():
     s = _random_surfaces(rng, 1000, 4, 3, "linear", "squar_exp", gamma_scale=1e8)
     x = rng.uniform(-1.0, 3.0, (200, 4))
     assert s._block_rows() < 200
+    assert np.array_equal(s.predict(x), _singles(s, x))
+
+
+def test_long_rows_bit_identical():
+    rng = np.random.default_rng(6)
+    s = _random_surfaces(rng, 9000, 2, 2, "constant", "abs_exp", gamma_scale=1e6)
+    x = rng.uniform(-1.0, 3.0, (5, 2))
     assert np.array_equal(s.predict(x), _singles(s, x))
 
 

@@ -6,11 +6,12 @@ one set of training inputs, as plain arrays, and evaluates the kriging predictor
 
 Determinism: a query point gets the same bits whether it is evaluated alone
 (``predict_into``) or as any row of any batch (``predict``). Every step is an
-elementwise ufunc or a ``np.sum`` over a C-contiguous last axis, done in the
-same order on both paths; nothing goes through BLAS.
+elementwise ufunc or a sum (``np.add.reduce``, pairwise) over a C-contiguous
+last axis, done in the same order on both paths; nothing goes through BLAS.
 
-Agreement with smt: the correlation vector ``r(x)`` is bit-identical to smt's;
-the final reduction ``r(x)^T gamma`` is a pairwise sum where smt calls BLAS.
+Agreement with smt: the correlation vector ``r(x)`` is bit-identical to smt's
+(for d < 8, where numpy's sum over smt's length-d axis is sequential); the
+final reduction ``r(x)^T gamma`` is a pairwise sum where smt calls BLAS.
 For ill-conditioned fits (squared-exponential kernels on smooth data, where
 ``sum |r_i gamma_i|`` reaches 1e9) no two summation orders agree beyond
 ``~eps * y_std * sum |r_i gamma_i|``; smt's own predictions of a point alone
@@ -176,20 +177,21 @@ class KrigingSurfaces:
 
         x_norm = (self.x_train - self.x_offset) / self.x_scale
         xn_t = np.ascontiguousarray(x_norm.T)
-        neg_theta = -self.theta
-        for a in (x_norm, xn_t, neg_theta):
+        weights = np.ascontiguousarray(np.broadcast_to((-self.theta).T[:, :, None], (d, p, n)))
+        for a in (x_norm, xn_t, weights):
             a.flags.writeable = False
         set_(self, "_x_norm", x_norm)
         set_(self, "_xn_t", xn_t)
-        set_(self, "_xn_t3", xn_t.reshape(1, d, n))
-        weights = np.ascontiguousarray(np.broadcast_to(neg_theta.T[:, :, None], (d, p, n)))
-        weights.flags.writeable = False
         set_(self, "_weights", weights)
         set_(self, "_gamma3", self.gamma.reshape(1, p, n))
         set_(self, "_beta0", np.ascontiguousarray(self.beta[:, 0]))
         set_(self, "_shape", (n, d, p, k))
         set_(self, "_square", power == 2.0)
         set_(self, "_factors", None)
+
+    def __repr__(self) -> str:
+        n, d, p, _ = self._shape
+        return f"KrigingSurfaces(n={n}, d={d}, p={p}, corr={self.corr!r}, power={self.power}, poly={self.poly!r})"
 
     # -- sizes -----------------------------------------------------------------
     @property
@@ -269,11 +271,10 @@ class KrigingSurfaces:
     def _correlations(self, xs: np.ndarray) -> np.ndarray:
         """r (b, p, n) at standardised points ``xs`` (b, d), with the operations of ``predict_into``."""
         n, d, p, _ = self._shape
-        b = xs.shape[0]
         dx = np.subtract(xs[:, :, None, None], self._xn_t[None, :, None, :])
         self._distance_power(dx)
         terms = np.multiply(self._weights, dx)
-        arg = np.empty((b, p, n))
+        arg = np.empty((xs.shape[0], p, n))
         if d == 1:
             np.copyto(arg, terms[:, 0])
         else:
@@ -286,7 +287,7 @@ class KrigingSurfaces:
     def predict(self, x: Any) -> np.ndarray:
         """Kriging predictor (eq. 2.13) at ``x`` (B, d) -> (B, p); row i has the bits of ``predict_into(x[i])``."""
         x = self._check_x(x)
-        n, d, p, k = self._shape
+        p, k = self._shape[2:]
         B = x.shape[0]
         out = np.empty((B, p))
         step = self._block_rows()
@@ -364,12 +365,10 @@ class KrigingSurfaces:
         for ``poly="linear"``.
         """
         x = self._check_x(x)
-        n, d, p, _ = self._shape
-        B = x.shape[0]
         xs = (x - self.x_offset) / self.x_scale
         f = self._regression(xs)
         r = self._correlations(xs)
-        s2 = np.empty((B, p))
+        s2 = np.empty((x.shape[0], self._shape[2]))
         for j, (C, Ft, G) in enumerate(self._get_factors()):
             rt = linalg.solve_triangular(C, r[:, j, :].T, lower=True, check_finite=False)
             u = linalg.solve_triangular(G.T, Ft.T @ rt - f.T, lower=True, check_finite=False)
