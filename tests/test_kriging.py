@@ -10,6 +10,7 @@ from scipy import linalg
 
 from aerorom_service.build.kriging import (
     KrigingFitError,
+    KrigingFitWarning,
     fit_surfaces,
     refit_with_theta,
     surfaces_from_smt,
@@ -310,6 +311,21 @@ def test_fit_failure_is_an_error_not_a_printout(capfd):
     y = np.concatenate([_response(x[:12]), _response(x[:3]) + 0.5])
     with pytest.raises(KrigingFitError, match="not positive definite"):
         refit_with_theta(np.array([0.5, 0.5]), x, y, nugget=0.0)
+    assert capfd.readouterr().out == ""
+
+
+def test_fit_warns_when_smt_reports_cholesky_failures(monkeypatch, capfd):
+    original = smt_krg.train
+
+    def noisy_train(self):
+        print("exception : ", "leading minor not positive definite")
+        print(np.arange(50000.0))
+        original(self)
+
+    monkeypatch.setattr(smt_krg, "train", noisy_train)
+    x = _inputs(np.random.default_rng(12), 20, 2)
+    with pytest.warns(KrigingFitWarning, match="not positive definite in 1 likelihood"):
+        fit_surfaces(x, _response(x), hyper_opt="Cobyla", n_start=1)
     assert capfd.readouterr().out == ""
 
 
