@@ -15,6 +15,7 @@ run and a batch run give identical bits.
 
 from __future__ import annotations
 
+import bisect
 from dataclasses import dataclass, field
 from typing import Mapping, Sequence
 
@@ -38,6 +39,8 @@ __all__ = [
 #: variant name -> correction set key (``None``: linear ROM, ``f_c = 1``); seed tables 3.4, 4.5
 VARIANTS = {"corrected": "fom", "C": "fom", "B": "simplified", "linear": None, "D": None}
 OUT_OF_BOX_POLICIES = ("clamp", "extrapolate", "error")
+_FIELDS = ("outputs", "y_conv", "y_lin", "fc", "y_corr", "q0")
+_ZERO_INDEX = np.zeros(1, dtype=np.int64)
 
 
 class InputError(ValueError):
@@ -145,7 +148,6 @@ class Simulation:
         self._one_weight = np.ones(1)
         self._lo, self._hi = rom.box_lo, rom.box_hi
         self._delta = rom.delta
-        self._x = np.zeros(self._nc + self._m)
         self._x_eval = np.zeros(self._nc + self._m)
         self._fc_s = np.zeros(self._p)
         self._work = {}
@@ -154,6 +156,13 @@ class Simulation:
                 for surf in per_region:
                     self._work[id(surf)] = surf.workspace()
         self._ylin_s = np.zeros((S, self._p))
+        self._tmp = np.zeros(self._p)
+        self._var_s = np.zeros(self._p)
+        self._ylin_acc = np.zeros(self._p)
+        self._extrapolate = options.out_of_box == "extrapolate"
+        self._bits = (1 << np.arange(self._nc + self._m, dtype=np.int64))
+        self._q0_grid = rom.q0_machs.tolist()
+        self._edges = self._corr.region_edges.tolist() if self._corr is not None else [-np.inf, np.inf]
         self.n = 0
 
     # -- state --------------------------------------------------------------
@@ -173,50 +182,54 @@ class Simulation:
     # -- stepping -----------------------------------------------------------
     def step(self, conditions: Mapping[str, float] | Sequence[float] | np.ndarray | None, q) -> StepResult:
         """Advance one time step with flight ``conditions`` and modal inputs ``q``."""
-        c = self._conditions_row(conditions)
-        qv = self._modes_row(q)
-        mask = self._check(c, qv, where="")
-        out = {k: np.empty(self._p) for k in ("outputs", "y_conv", "y_lin", "fc", "y_corr", "q0")}
+        x = np.empty(self._nc + self._m)
+        x[: self._nc] = self._conditions_row(conditions)
+        x[self._nc :] = self._modes_row(q)
+        mask = int(self._check(x[None, :], where="")[0])
+        rows = np.empty((len(_FIELDS), self._p))
         weights = np.empty(self._conv.channels[0])
         var = np.empty(self._p) if self.options.fc_variance else None
-        self._advance(c, qv, out, weights, var)
-        return StepResult(n=self.n, weights=weights, out_of_box=mask, fc_variance=var, **out)
+        self._advance(x, rows, weights, var)
+        return StepResult(n=self.n, weights=weights, out_of_box=mask, fc_variance=var,
+                          **{f: rows[k] for k, f in enumerate(_FIELDS)})
 
     def run(self, conditions, q) -> RunResult:
         """Advance ``N`` steps: ``conditions`` ``(N, n_conditions)`` or a mapping of ``(N,)`` arrays, ``q`` ``(N, m)``.
 
         All rows are checked before the state moves, so a bad row leaves the run untouched.
         """
-        qa = np.asarray(q, dtype=np.float64)
+        try:
+            qa = np.asarray(q, dtype=np.float64)
+        except (TypeError, ValueError):
+            raise InputError(f"q must be numbers of shape (N, {self._m})") from None
         if qa.ndim == 1 and self._m == 1:
             qa = qa[:, None]
         if qa.ndim != 2 or qa.shape[1] != self._m:
             raise InputError(f"q must have shape (N, {self._m}) for modes {list(self.rom.modes)}, got {qa.shape}")
         N = qa.shape[0]
-        ca = self._conditions_table(conditions, N)
-        masks = np.zeros(N, dtype=np.int64)
-        for i in range(N):
-            masks[i] = self._check(ca[i], qa[i], where=f"row {i}: ")
+        X = np.empty((N, self._nc + self._m))
+        X[:, : self._nc] = self._conditions_table(conditions, N)
+        X[:, self._nc :] = qa
+        masks = self._check(X, where="row {i}: ")
         S, p = self._conv.channels
-        res = {k: np.empty((N, p)) for k in ("outputs", "y_conv", "y_lin", "fc", "y_corr", "q0")}
+        rows = np.empty((N, len(_FIELDS), p))
         weights = np.empty((N, S))
         var = np.empty((N, p)) if self.options.fc_variance else None
         for i in range(N):
-            self._advance(
-                ca[i], qa[i], {k: v[i] for k, v in res.items()}, weights[i], None if var is None else var[i]
-            )
+            self._advance(X[i], rows[i], weights[i], None if var is None else var[i])
         names = {"outputs": self.rom.outputs, "modes": self.rom.modes, "conditions": self.rom.conditions}
-        return RunResult(weights=weights, out_of_box=masks, fc_variance=var, names=names, **res)
+        fields = {f: np.ascontiguousarray(rows[:, k]) for k, f in enumerate(_FIELDS)}
+        return RunResult(weights=weights, out_of_box=masks, fc_variance=var, names=names, **fields)
 
     # -- internals ----------------------------------------------------------
-    def _advance(self, c: np.ndarray, q: np.ndarray, out: Mapping[str, np.ndarray], weights: np.ndarray, var) -> None:
-        x, xe = self._x, self._x_eval
-        x[: self._nc] = c
-        x[self._nc :] = q
-        if self.options.out_of_box == "extrapolate":
-            xe[:] = x
+    def _advance(self, x: np.ndarray, rows: np.ndarray, weights: np.ndarray, var) -> None:
+        """One step from the checked input row ``x`` (conditions, modes) into ``rows`` (``_FIELDS`` x p)."""
+        xe = self._x_eval
+        if self._extrapolate:
+            np.copyto(xe, x)
         else:
             np.clip(x, self._lo, self._hi, out=xe)
+        q = x[self._nc :]
         y_conv_s = self._conv.push(q)  # (S, p)
         self.n = self._conv.n
         if self._mach_idx is None:
@@ -226,70 +239,91 @@ class Simulation:
             mach = float(xe[self._mach_idx])
             w = self._blend.weights(mach)
         weights[:] = w
-        self._q0(mach, out["q0"])
+        outputs, y_conv, y_lin, fc, y_corr, q0 = rows
+        self._q0(mach, q0)
         ylin_s = self._conv.settled(q, out=self._ylin_s)
-        y_corr, fc, y_conv, y_lin = out["y_corr"], out["fc"], out["y_conv"], out["y_lin"]
-        y_corr.fill(0.0)
-        fc.fill(0.0)
-        y_conv.fill(0.0)
-        y_lin.fill(0.0)
-        if var is not None:
-            var.fill(0.0)
-        delta, fc_s = self._delta, self._fc_s
-        for s in range(w.size):
-            ws = w[s]
-            if ws == 0.0:
-                continue
-            ycs = y_conv_s[s]
-            if self._corr is None:
-                fc_s.fill(1.0)
-                y_corr += ws * ycs
-            else:
-                surf = self._corr.surfaces[s][self._corr.region_of(mach) if mach is not None else 0]
-                surf.predict_into(xe, fc_s, self._work[id(surf)])
-                y_corr += ws * (fc_s * (ycs + delta) - delta)
+        region = self._region(mach)
+        if w.size == 1 or w[0] == 1.0 or w[-1] == 1.0:
+            # one step-response Mach carries the whole weight: evaluate straight into the rows
+            s = 0 if w.size == 1 or w[0] == 1.0 else w.size - 1
+            np.copyto(y_conv, y_conv_s[s])
+            np.copyto(y_lin, ylin_s[s])
+            self._correct(s, region, xe, y_conv, fc, y_corr, var)
+        else:
+            self._ylin_acc.fill(0.0)
+            for buf in (y_corr, fc, y_conv, y_lin):
+                buf.fill(0.0)
+            fc_s, tmp = self._fc_s, self._tmp
+            for s in np.flatnonzero(w):
+                ws = float(w[s])
+                vs = self._var_s if var is not None else None
+                self._correct(s, region, xe, y_conv_s[s], fc_s, tmp, vs)
+                y_corr += ws * tmp
+                fc += ws * fc_s
+                y_conv += ws * y_conv_s[s]
+                y_lin += ws * ylin_s[s]
                 if var is not None:
-                    var += ws * surf.variance(xe[None, :])[0]
-            fc += ws * fc_s
-            y_conv += ws * ycs
-            y_lin += ws * ylin_s[s]
-        np.add(out["q0"], y_corr, out=out["outputs"])
+                    self._ylin_acc += ws * vs
+            if var is not None:
+                np.copyto(var, self._ylin_acc)
+        np.add(q0, y_corr, out=outputs)
+
+    def _correct(self, s: int, region: int, xe: np.ndarray, ycs: np.ndarray, fc: np.ndarray, y_corr: np.ndarray,
+                 var) -> None:
+        """``f_c`` off the surface of step Mach ``s`` and ``y_corr = f_c (y_conv + delta) - delta`` (eq. C.4)."""
+        if self._corr is None:
+            fc.fill(1.0)
+            np.copyto(y_corr, ycs)
+            if var is not None:
+                var.fill(0.0)
+            return
+        surf = self._corr.surfaces[s][region]
+        surf.predict_into(xe, fc, self._work[id(surf)])
+        np.add(ycs, self._delta, out=y_corr)
+        np.multiply(y_corr, fc, out=y_corr)
+        np.subtract(y_corr, self._delta, out=y_corr)
+        if var is not None:
+            np.copyto(var, surf.variance(xe[None, :])[0])
+
+    def _region(self, mach: float | None) -> int:
+        edges = self._edges
+        if mach is None or len(edges) <= 2:
+            return 0
+        r = bisect.bisect_right(edges, mach) - 1
+        return min(max(r, 0), len(edges) - 2)
 
     def _q0(self, mach: float | None, out: np.ndarray) -> None:
-        grid, vals = self.rom.q0_machs, self.rom.q0_values
-        if mach is None or grid.size == 1:
-            out[:] = vals[0]
+        grid, vals = self._q0_grid, self.rom.q0_values
+        if mach is None or len(grid) == 1:
+            np.copyto(out, vals[0])
             return
-        j = int(np.searchsorted(grid, mach, side="right")) - 1
-        j = min(max(j, 0), grid.size - 2)
+        j = min(max(bisect.bisect_right(grid, mach) - 1, 0), len(grid) - 2)
         t = (mach - grid[j]) / (grid[j + 1] - grid[j])
-        if self.options.out_of_box != "extrapolate":
+        if not self._extrapolate:
             t = min(max(t, 0.0), 1.0)
         np.subtract(vals[j + 1], vals[j], out=out)
         out *= t
         out += vals[j]
 
-    def _check(self, c: np.ndarray, q: np.ndarray, where: str) -> int:
-        if not np.all(np.isfinite(c)):
-            bad = [n for n, v in zip(self.rom.conditions, c) if not np.isfinite(v)]
-            raise InputError(f"{where}condition(s) {', '.join(bad)} must be finite numbers")
-        if not np.all(np.isfinite(q)):
-            bad = [n for n, v in zip(self.rom.modes, q) if not np.isfinite(v)]
-            raise InputError(f"{where}mode input(s) {', '.join(bad)} must be finite numbers")
-        nc = self._nc
-        mask = 0
-        for k in range(nc + self._m):
-            v = c[k] if k < nc else q[k - nc]
-            if v < self._lo[k] or v > self._hi[k]:
-                mask |= 1 << k
-        if mask and self.options.out_of_box == "error":
-            names = [self.rom.inputs[k] for k in range(nc + self._m) if mask >> k & 1]
+    def _check(self, X: np.ndarray, where: str) -> np.ndarray:
+        """Out-of-box masks ``(N,)`` of the input rows ``X``; raises :class:`InputError` on a bad row."""
+        finite = np.isfinite(X)
+        if not finite.all():
+            i = int(np.flatnonzero(~finite.all(axis=1))[0])
+            bad = [n for n, ok in zip(self.rom.inputs, finite[i]) if not ok]
+            kind = "condition(s)" if all(n in self.rom.conditions for n in bad) else "input(s)"
+            raise InputError(f"{where.format(i=i)}{kind} {', '.join(bad)} must be finite numbers")
+        outside = (X < self._lo) | (X > self._hi)
+        masks = outside @ self._bits if X.shape[1] else np.zeros(X.shape[0], dtype=np.int64)
+        if self.options.out_of_box == "error" and masks.any():
+            i = int(np.flatnonzero(masks)[0])
+            names = [n for n, o in zip(self.rom.inputs, outside[i]) if o]
             detail = ", ".join(
-                f"{n}={(c[k] if k < nc else q[k - nc]):g} not in [{self._lo[k]:g}, {self._hi[k]:g}]"
-                for k, n in ((self.rom.inputs.index(n), n) for n in names)
+                f"{n}={X[i, k]:g} not in [{self._lo[k]:g}, {self._hi[k]:g}]"
+                for k, n in enumerate(self.rom.inputs) if outside[i, k]
             )
-            raise OutOfBoxError(f"{where}input outside the ROM's sampled box: {detail}", names)
-        return mask
+            raise OutOfBoxError(f"{where.format(i=i)}input outside the ROM's sampled box: {detail}", names)
+        return masks
 
     def _conditions_row(self, conditions) -> np.ndarray:
         names = self.rom.conditions

@@ -157,7 +157,9 @@ class KrigingSurfaces:
         p = self.y_train.shape[0]
         k = 1 if poly == "constant" else d + 1
         if n < 1 or d < 1 or p < 1:
-            raise ValueError(f"kriging needs n, d, p >= 1, got x_train {self.x_train.shape}, y_train {self.y_train.shape}")
+            raise ValueError(
+                f"kriging needs n, d, p >= 1, got x_train {self.x_train.shape}, y_train {self.y_train.shape}"
+            )
         expected = dict(
             y_train=(p, n), x_offset=(d,), x_scale=(d,), y_mean=(p,), y_std=(p,),
             theta=(p, d), beta=(p, k), gamma=(p, n), sigma2=(p,),
