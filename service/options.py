@@ -111,5 +111,6 @@ class Options:
         rows = ["| option | default | allowed | description |", "|---|---|---|---|"]
         for o in self._decl.values():
             allowed = ", ".join(map(repr, o.values)) if o.values else (o._type_names() if o.types else "any")
-            rows.append(f"| `{o.name}` | `{o.default!r}` | {allowed} | {o.desc} |")
+            desc = o.desc.replace("|", "\\|")
+            rows.append(f"| `{o.name}` | `{o.default!r}` | {allowed} | {desc} |")
         return "\n".join(rows)

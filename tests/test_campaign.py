@@ -78,3 +78,16 @@ def test_bad_campaign_files_name_file_row_and_column(hypersonic_small, tmp_path,
 def test_missing_campaign_file(tmp_path):
     with pytest.raises(CampaignError, match="campaign.json"):
         read_campaign(tmp_path)
+
+
+def test_written_manifest_validates_against_the_schema(riccati, tmp_path):
+    import json
+
+    import jsonschema
+
+    from tests.conftest import ROOT
+
+    _, campaign = riccati
+    folder = write_campaign(campaign, tmp_path / "c")
+    schema = json.loads((ROOT / "schemas" / "campaign.schema.json").read_text())
+    jsonschema.validate(json.loads((folder / "campaign.json").read_text()), schema)

@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import contextlib
+import io
+
 import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
@@ -19,8 +22,12 @@ from aerorom_service.online.kriging import KrigingSurfaces
 
 smt_krg = pytest.importorskip("smt.surrogate_models").KRG
 
-CASES = [(n, d, corr, poly) for n, d in [(20, 1), (80, 2), (150, 3), (300, 4)] for corr in ("squar_exp", "abs_exp") for poly in ("constant", "linear")]
-CASES.append((80, 2, "pow_exp", "constant"))
+CASES = [
+    (n, d, corr, poly)
+    for n, d in [(20, 1), (80, 2), (150, 3), (300, 4)]
+    for corr in ("squar_exp", "abs_exp")
+    for poly in ("constant", "linear")
+] + [(80, 2, "pow_exp", "constant")]
 
 
 def _inputs(rng, n, d):
@@ -37,9 +44,6 @@ def _response(x):
 
 
 def _train_smt(x, y, corr, poly):
-    import contextlib
-    import io
-
     sm = smt_krg(corr=corr, poly=poly, hyper_opt="Cobyla", n_start=1, seed=0, print_global=False)
     sm.set_training_values(x, y)
     with contextlib.redirect_stdout(io.StringIO()):

@@ -1,0 +1,287 @@
+"""From a build configuration to a campaign, and from a campaign to a ROM (seed app. A, "ROM Construction").
+
+``run_campaign(cfg)`` plans and runs every full-order run the ROM needs
+(steps 3 and 5: step responses, ``Q0`` grid, correction-factor samples) through
+the cached, parallel runner. ``build_rom(campaign, ...)`` is pure arithmetic
+plus kriging fits (step 6): step-response offsets ``H = Q - Q0(Ms)`` trimmed
+to their settled length, ``f_c = (y_nonlin + delta) / (y_lin + delta)`` at
+each sample (eq. 2.10) and one kriging surface per output, per step-response
+Mach and per Mach region.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import platform
+from typing import Any, Mapping
+
+import numpy as np
+
+from .. import __version__
+from ..campaign.campaign import Campaign
+from ..campaign.runner import RunSpec, default_cache_dir, run_all
+from ..fom import create_model
+from ..rom.file import content_hash
+from ..rom.model import CorrectionSet, ReducedOrderModel
+from .config import BuildConfig
+from .kriging import fit_surfaces
+from .sampling import sample_points
+
+__all__ = ["run_campaign", "build_rom", "build_from_config", "settled_length", "choose_delta", "q0_at"]
+
+
+def q0_at(q0_machs: np.ndarray, q0_values: np.ndarray, mach: np.ndarray | float) -> np.ndarray:
+    """``Q0`` interpolated linearly on the grid (held constant past its ends), shape ``(..., p)``."""
+    mach = np.asarray(mach, dtype=np.float64)
+    if q0_machs.size == 1:
+        return np.broadcast_to(q0_values[0], mach.shape + q0_values.shape[1:]).copy()
+    return np.stack([np.interp(mach, q0_machs, q0_values[:, k]) for k in range(q0_values.shape[1])], axis=-1)
+
+
+def settled_length(h: np.ndarray, tol: float) -> int:
+    """Smallest ``L`` such that every sample from ``L-1`` on is within ``tol`` (relative) of the last one.
+
+    ``h`` has shape ``(N, ...)``; the test runs over all trailing channels at once.
+    """
+    final = h[-1]
+    scale = np.max(np.abs(h), axis=0)
+    scale = np.where(scale > 0, scale, 1.0)
+    off = np.abs(h - final) > tol * scale
+    off = off.reshape(h.shape[0], -1).any(axis=1)
+    idx = np.flatnonzero(off)
+    return int(min(h.shape[0], (idx[-1] + 2) if idx.size else 1))
+
+
+def choose_delta(spec, outputs: tuple[str, ...], y_lin: np.ndarray, y_nonlin: np.ndarray) -> np.ndarray:
+    """``delta`` per output: given, or 'auto' = 10x the largest |y_lin|, |y_nonlin| seen, to a power of ten (app. C)."""
+    p = len(outputs)
+    if isinstance(spec, (int, float)):
+        return np.full(p, float(spec))
+    if isinstance(spec, Mapping):
+        missing = [o for o in outputs if o not in spec]
+        if missing:
+            raise ValueError(f"[rom] delta table lacks output(s) {missing}")
+        return np.array([float(spec[o]) for o in outputs])
+    if spec != "auto":
+        raise ValueError(f"[rom] delta must be a number, a table or 'auto', got {spec!r}")
+    big = np.max(np.abs(np.concatenate([y_lin.reshape(-1, p), y_nonlin.reshape(-1, p)])), axis=0, initial=0.0)
+    return np.array([10.0 ** math.ceil(math.log10(10 * b)) if b > 0 else 1.0 for b in big])
+
+
+def _campaign_specs(cfg: BuildConfig, info) -> dict[str, Any]:
+    box = cfg.box
+    inputs = info.conditions + info.modes
+    has_mach = bool(info.conditions)
+    machs = [float(v) for v in cfg["step_response"]["machs"]] if has_mach else [0.0]
+    model = create_model(cfg.fom)
+    n_steps = cfg["step_response"]["n_steps"]
+    step_specs = []
+    for ms in machs:
+        cond = ((info.conditions[0], ms),) if has_mach else ()
+        n = n_steps or model.settle_steps(dict(cond))
+        for i in range(len(info.modes)):
+            for sign in cfg["step_response"]["signs"]:
+                step_specs.append(RunSpec("step", conditions=cond, mode=i, sign=1.0 if sign == "+" else -1.0, n_steps=n))
+    if has_mach:
+        grid = cfg["q0"]["machs"]
+        if grid:
+            q0_machs = np.array(sorted({float(v) for v in grid}))
+        else:
+            lo, hi = box[info.conditions[0]]
+            q0_machs = np.linspace(lo, hi, cfg["q0"]["num"])
+        q0_machs = np.union1d(q0_machs, machs)  # Q0 exactly at every Ms
+    else:
+        q0_machs = np.array([0.0])
+    zero = tuple(0.0 for _ in info.modes)
+    method = cfg["sampling"]["method"]
+    ramp = cfg["sampling"]["ramp_steps"]
+    q0_specs = [
+        RunSpec("steady", conditions=((info.conditions[0], float(M)),) if has_mach else (), q=zero, method=method, ramp_steps=ramp)
+        for M in q0_machs
+    ]
+    lo = np.array([box[n][0] for n in inputs])
+    hi = np.array([box[n][1] for n in inputs])
+    x = sample_points(
+        lo, hi, n_conditions=len(info.conditions), n_lhs=cfg["sampling"]["n_lhs"],
+        n_zero=cfg["sampling"]["n_zero"], criterion=cfg["sampling"]["criterion"], seed=cfg["sampling"]["seed"],
+    )
+    nc = len(info.conditions)
+    sample_specs = [
+        RunSpec("steady", conditions=tuple(zip(info.conditions, map(float, row[:nc]))), q=tuple(map(float, row[nc:])),
+                method=method, ramp_steps=ramp)
+        for row in x
+    ]
+    return {"machs": np.array(machs), "step": step_specs, "q0_machs": q0_machs, "q0": q0_specs, "x": x,
+            "samples": sample_specs, "lo": lo, "hi": hi}
+
+
+def run_campaign(cfg: BuildConfig, *, progress: bool | None = None, sources: tuple[str, ...] = ("fom",)) -> Campaign:
+    """Every full-order run the ROM needs, from the cache where present."""
+    model = create_model(cfg.fom)
+    info = model.info
+    plan = _campaign_specs(cfg, info)
+    b = cfg["build"]
+    cache = None
+    if b["cache"]:
+        cache = b["cache_dir"] or default_cache_dir()
+    kw = dict(workers=b["workers"], cache_dir=cache, progress=progress)
+    specs = plan["step"] + plan["q0"]
+    res = run_all(cfg.fom, specs + plan["samples"], label="full-order runs", **kw)
+    steps = res[: len(plan["step"])]
+    q0 = np.array(res[len(plan["step"]) : len(specs)])
+    y_fom = np.array(res[len(specs) :])
+    S, m, p = plan["machs"].size, len(info.modes), len(info.outputs)
+    signs = cfg["step_response"]["signs"]
+    N = max(h.shape[0] for h in steps)
+    stacks = {sg: np.empty((S, m, N, p)) for sg in signs}
+    k = 0
+    for s in range(S):
+        for i in range(m):
+            for sg in signs:
+                h = steps[k]
+                stacks[sg][s, i, : h.shape[0]] = h
+                stacks[sg][s, i, h.shape[0] :] = h[-1]
+                k += 1
+    samples = {"fom": (plan["x"], y_fom)}
+    if "simplified" in sources and cfg.simplified is not None:
+        y_simp = np.array(run_all(cfg.simplified, plan["samples"], label="simplified-model runs", **kw))
+        samples["simplified"] = (plan["x"], y_simp)
+    return Campaign(
+        name=cfg["rom"]["name"],
+        conditions=info.conditions,
+        modes=info.modes,
+        outputs=info.outputs,
+        dt=info.dt,
+        box_lo=plan["lo"],
+        box_hi=plan["hi"],
+        step_machs=plan["machs"],
+        step_plus=stacks["+"],
+        step_minus=stacks.get("-"),
+        q0_machs=plan["q0_machs"],
+        q0_values=q0,
+        samples=samples,
+        provenance={"fom": model.provenance(), "fom_description": info.name,
+                    "simplified": create_model(cfg.simplified).provenance() if cfg.simplified else None},
+    ).validate()
+
+
+def build_rom(
+    campaign: Campaign,
+    *,
+    delta: Any = "auto",
+    kriging: Mapping[str, Any] | None = None,
+    settle_tol: float = 1e-10,
+    seed: int = 1,
+    name: str | None = None,
+    provenance: Mapping[str, Any] | None = None,
+) -> ReducedOrderModel:
+    """The ROM of ``campaign``: trimmed step-response offsets, ``Q0`` table, ``delta`` and ``f_c`` surfaces."""
+    campaign.validate()
+    kr = dict(corr="squar_exp", poly="constant", n_start=5, hyper_opt="Cobyla", nugget=1e-10, region_edges=[])
+    kr.update(kriging or {})
+    S, m = campaign.step_machs.size, len(campaign.modes)
+    has_mach = bool(campaign.conditions)
+    q0_ms = q0_at(campaign.q0_machs, campaign.q0_values, campaign.step_machs) if has_mach else campaign.q0_values[[0] * S]
+    plus = campaign.step_plus - q0_ms[:, None, None, :]
+    minus = (campaign.step_minus - q0_ms[:, None, None, :]) if campaign.step_minus is not None else -plus
+    L = max(settled_length(np.moveaxis(plus, 2, 0), settle_tol), settled_length(np.moveaxis(minus, 2, 0), settle_tol))
+    L = max(L, 1)
+    plus = np.ascontiguousarray(plus[:, :, :L])
+    minus = np.ascontiguousarray(minus[:, :, :L])
+
+    nc = len(campaign.conditions)
+    corrections: dict[str, CorrectionSet] = {}
+    delta_arr = None
+    settled_p, settled_m = plus[:, :, -1], minus[:, :, -1]  # (S, m, p)
+    fits = {}
+    for source, (x, y) in sorted(campaign.samples.items()):
+        q = x[:, nc:]
+        y0 = q0_at(campaign.q0_machs, campaign.q0_values, x[:, 0]) if has_mach else campaign.q0_values[[0] * len(x)]
+        y_nonlin = y - y0  # (n, p)
+        qp, qm = np.maximum(q, 0.0), np.maximum(-q, 0.0)
+        y_lin = np.einsum("ni,sip->snp", qp, settled_p) + np.einsum("ni,sip->snp", qm, settled_m)  # (S, n, p)
+        fits[source] = (x, y_nonlin, y_lin)
+    if delta_arr is None:
+        all_lin = np.concatenate([f[2].reshape(-1, len(campaign.outputs)) for f in fits.values()]) if fits else np.zeros((0, len(campaign.outputs)))
+        all_nl = np.concatenate([f[1] for f in fits.values()]) if fits else np.zeros((0, len(campaign.outputs)))
+        delta_arr = choose_delta(delta, campaign.outputs, all_lin, all_nl)
+    if has_mach:
+        lo_m, hi_m = campaign.box_lo[0], campaign.box_hi[0]
+        inner = sorted(float(e) for e in kr["region_edges"] if lo_m < float(e) < hi_m)
+        edges = np.array([lo_m, *inner, hi_m]) if hi_m > lo_m else np.array([lo_m, lo_m + 1.0])
+    else:
+        edges = np.array([-np.inf, np.inf])
+    for source, (x, y_nonlin, y_lin) in fits.items():
+        per_s = []
+        for s in range(S):
+            fc = (y_nonlin + delta_arr) / (y_lin[s] + delta_arr)  # (n, p), eq. 2.10
+            per_region = []
+            for r in range(edges.size - 1):
+                if has_mach and edges.size > 2:
+                    sel = (x[:, 0] >= edges[r]) & (x[:, 0] <= edges[r + 1])
+                else:
+                    sel = np.ones(len(x), dtype=bool)
+                if sel.sum() < 2:
+                    raise ValueError(f"Mach region [{edges[r]}, {edges[r + 1]}] has {int(sel.sum())} samples; need at least 2")
+                per_region.append(
+                    fit_surfaces(
+                        x[sel], np.ascontiguousarray(fc[sel].T), corr=kr["corr"], poly=kr["poly"],
+                        n_start=kr["n_start"], hyper_opt=kr["hyper_opt"], nugget=kr["nugget"], seed=seed,
+                    )
+                )
+            per_s.append(tuple(per_region))
+        corrections[source] = CorrectionSet(region_edges=edges.astype(np.float64), surfaces=tuple(per_s), source=source)
+
+    prov = {
+        "aerorom_version": __version__,
+        "python": platform.python_version(),
+        "numpy": np.__version__,
+        "campaign": campaign.provenance,
+        "sample_counts": {k: int(len(v[0])) for k, v in campaign.samples.items()},
+        "memory_length": int(L),
+        "kriging": {k: v for k, v in kr.items()},
+        "seed": seed,
+    }
+    prov.update(provenance or {})
+    rom = ReducedOrderModel(
+        name=name or campaign.name,
+        conditions=campaign.conditions,
+        modes=campaign.modes,
+        outputs=campaign.outputs,
+        dt=float(campaign.dt),
+        box_lo=campaign.box_lo.astype(np.float64),
+        box_hi=campaign.box_hi.astype(np.float64),
+        step_machs=campaign.step_machs.astype(np.float64),
+        step_plus=plus,
+        step_minus=minus,
+        q0_machs=campaign.q0_machs.astype(np.float64),
+        q0_values=np.ascontiguousarray(campaign.q0_values, dtype=np.float64),
+        delta=delta_arr.astype(np.float64),
+        corrections=corrections,
+        provenance=prov,
+    ).validate()
+    return _with_hash(rom)
+
+
+def _with_hash(rom: ReducedOrderModel) -> ReducedOrderModel:
+    from dataclasses import replace
+
+    return replace(rom, content_hash=content_hash(rom))
+
+
+def build_from_config(cfg: BuildConfig, *, progress: bool | None = None) -> tuple[ReducedOrderModel, Campaign]:
+    """Run (or fetch from the cache) the campaign of ``cfg`` and build its ROM."""
+    campaign = run_campaign(cfg, progress=progress, sources=("fom", "simplified"))
+    cfg_hash = hashlib.sha256(json.dumps(cfg.as_dict(), sort_keys=True, default=str).encode()).hexdigest()
+    rom = build_rom(
+        campaign,
+        delta=cfg["rom"]["delta"],
+        kriging=cfg["kriging"].as_dict(),
+        settle_tol=cfg["step_response"]["settle_tol"],
+        seed=cfg["sampling"]["seed"],
+        name=cfg["rom"]["name"],
+        provenance={"config": cfg.as_dict(), "config_sha256": cfg_hash, "config_source": cfg.source},
+    )
+    return rom, campaign

@@ -1,0 +1,227 @@
+"""The build configuration: one TOML file, every option declared once.
+
+Sections: ``[rom]``, ``[fom]`` (the full-order model plugin and its own
+settings), ``[simplified]`` (optional cheap model), ``[box]``,
+``[step_response]``, ``[q0]``, ``[sampling]``, ``[kriging]``, ``[build]``.
+``--set section.key=value`` overrides any value (the value is parsed as TOML,
+falling back to a plain string). ``aerorom build --help-config`` prints every
+option with its default and description.
+"""
+
+from __future__ import annotations
+
+import copy
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Mapping, Sequence
+
+from ..fom import create_model
+from ..options import OptionError, Options
+
+__all__ = ["BuildConfig", "load_config", "parse_override", "ConfigError", "SECTIONS"]
+
+
+class ConfigError(ValueError):
+    """A build configuration that cannot be used; the message names the file and key."""
+
+
+def _positive(v) -> bool:
+    return v > 0
+
+
+def _declare_sections() -> dict[str, Options]:
+    rom = Options("[rom]")
+    rom.declare("name", "rom", types=str, desc="ROM name (catalog id default).")
+    rom.declare(
+        "delta", "auto", types=(float, str, dict),
+        desc="Correction-factor offset delta (eq. 2.10): a number, a table {output = number}, or 'auto' "
+        "(10x the largest |y_lin|, |y_nonlin| of the samples, rounded up to a power of ten).",
+    )
+
+    step = Options("[step_response]")
+    step.declare("machs", [], types=list, desc="Step-response Mach numbers Ms (empty for models without conditions).")
+    step.declare("signs", ["+", "-"], types=list, desc="Step signs to run: ['+', '-'] or ['+'] (then H- = -H+).")
+    step.declare("n_steps", 0, types=int, desc="Length of each step run; 0 asks the model how long it takes to settle.")
+    step.declare("settle_tol", 1e-10, types=float, check=_positive, check_desc="must be > 0",
+                 desc="Relative tolerance at which a step response counts as settled (sets the memory length L).")
+
+    q0 = Options("[q0]")
+    q0.declare("machs", [], types=list, desc="Mach grid of Q0(M); empty: 'num' points across the box.")
+    q0.declare("num", 41, types=int, check=_positive, check_desc="must be > 0", desc="Grid points when 'machs' is empty.")
+
+    sampling = Options("[sampling]")
+    sampling.declare("n_lhs", 100, types=int, check=lambda v: v >= 0, check_desc="must be >= 0",
+                     desc="Latin-hypercube correction-factor sampling points over the box (sec. 2.3.2).")
+    sampling.declare("criterion", "maximin", values=("maximin", "correlation", "center", "centermaximin", "ese"),
+                     desc="Latin-hypercube criterion (smt LHS).")
+    sampling.declare("n_zero", 5, types=int, check=lambda v: v >= 0, check_desc="must be >= 0",
+                     desc="Zero-amplitude points along the Mach range (f_c = 1 there).")
+    sampling.declare("seed", 1, types=int, desc="Random seed of the sampling (and kriging starts).")
+    sampling.declare("method", "steady", values=("steady", "ramp"),
+                     desc="y_nonlin from the model's steady solve, or by ramp-and-hold (fig. 2.8).")
+    sampling.declare("ramp_steps", 200, types=int, check=_positive, check_desc="must be > 0",
+                     desc="Ramp length for ramp-and-hold runs.")
+
+    kriging = Options("[kriging]")
+    kriging.declare("corr", "squar_exp", values=("squar_exp", "abs_exp"), desc="Kriging correlation model.")
+    kriging.declare("poly", "constant", values=("constant", "linear"), desc="Kriging regression model.")
+    kriging.declare("n_start", 5, types=int, check=_positive, check_desc="must be > 0",
+                    desc="Hyperparameter optimizer starts.")
+    kriging.declare("hyper_opt", "Cobyla", values=("Cobyla", "TNC"), desc="Hyperparameter optimizer.")
+    kriging.declare("nugget", 1e-10, types=float, check=lambda v: v >= 0, check_desc="must be >= 0",
+                    desc="Nugget added to the correlation matrix diagonal.")
+    kriging.declare("region_edges", [], types=list,
+                    desc="Interior Mach values that split the surfaces into regions (e.g. [1.0]: sub/supersonic).")
+
+    build = Options("[build]")
+    build.declare("workers", 1, types=int, check=_positive, check_desc="must be > 0",
+                  desc="Parallel full-order runs (process pool).")
+    build.declare("cache", True, types=bool, desc="Cache full-order runs on disk.")
+    build.declare("cache_dir", "", types=str, desc="Cache folder; empty: $AEROROM_CACHE or ~/.cache/aerorom/runs.")
+    return {"rom": rom, "step_response": step, "q0": q0, "sampling": sampling, "kriging": kriging, "build": build}
+
+
+SECTIONS = tuple(_declare_sections()) + ("fom", "simplified", "box")
+
+
+@dataclass
+class BuildConfig:
+    sections: dict[str, Options]
+    fom: dict[str, Any]
+    simplified: dict[str, Any] | None
+    box: dict[str, tuple[float, float]]
+    source: str = "<config>"
+    raw: dict[str, Any] = field(default_factory=dict)
+
+    def __getitem__(self, section: str) -> Options:
+        return self.sections[section]
+
+    def as_dict(self) -> dict[str, Any]:
+        d = {k: v.as_dict() for k, v in self.sections.items()}
+        d["fom"] = dict(self.fom)
+        if self.simplified is not None:
+            d["simplified"] = dict(self.simplified)
+        d["box"] = {k: list(v) for k, v in self.box.items()}
+        return d
+
+    @staticmethod
+    def describe() -> str:
+        parts = []
+        for name, opts in _declare_sections().items():
+            parts.append(f"### [{name}]\n\n{opts.describe()}\n")
+        parts.append("### [fom], [simplified]\n\n`model` names the plugin; the other keys are the plugin's own options.\n")
+        parts.append("### [box]\n\nOne `name = [lo, hi]` per condition and mode: the sampled box.\n")
+        return "\n".join(parts)
+
+
+def parse_override(text: str) -> tuple[list[str], Any]:
+    """``"a.b=value"`` -> (["a", "b"], parsed value)."""
+    if "=" not in text:
+        raise ConfigError(f"--set expects key=value, got {text!r}")
+    key, value = text.split("=", 1)
+    path = [k.strip() for k in key.strip().split(".") if k.strip()]
+    if len(path) < 2:
+        raise ConfigError(f"--set key must be section.option (e.g. fom.alpha), got {key!r}")
+    try:
+        parsed = tomllib.loads(f"v = {value}")["v"]
+    except tomllib.TOMLDecodeError:
+        parsed = value
+    return path, parsed
+
+
+def load_config(source: str | Path | Mapping[str, Any], overrides: Sequence[str] = ()) -> BuildConfig:
+    """Read, override and validate a build configuration."""
+    if isinstance(source, Mapping):
+        raw = copy.deepcopy(dict(source))
+        where = "<config>"
+    else:
+        where = str(source)
+        try:
+            raw = tomllib.loads(Path(source).read_text())
+        except FileNotFoundError:
+            raise ConfigError(f"config file {where} does not exist") from None
+        except tomllib.TOMLDecodeError as e:
+            raise ConfigError(f"{where}: not valid TOML ({e})") from None
+    for text in overrides:
+        path, value = parse_override(text)
+        node = raw
+        for k in path[:-1]:
+            node = node.setdefault(k, {})
+            if not isinstance(node, dict):
+                raise ConfigError(f"--set {text}: {'.'.join(path[:-1])} is not a table")
+        node[path[-1]] = value
+    unknown = set(raw) - set(SECTIONS)
+    if unknown:
+        raise ConfigError(f"{where}: unknown section(s) {sorted(unknown)}; known: {list(SECTIONS)}")
+    sections = _declare_sections()
+    try:
+        for name, opts in sections.items():
+            table = raw.get(name, {})
+            if not isinstance(table, dict):
+                raise ConfigError(f"{where}: [{name}] must be a table")
+            opts.update(table)
+    except OptionError as e:
+        raise ConfigError(f"{where}: {e}") from None
+    fom = raw.get("fom")
+    if not isinstance(fom, dict) or "model" not in fom:
+        raise ConfigError(f"{where}: [fom] with a 'model' key is required")
+    simplified = raw.get("simplified")
+    try:
+        model = create_model(fom)
+        if simplified is not None:
+            create_model(simplified)
+    except (OptionError, ValueError) as e:
+        raise ConfigError(f"{where}: {e}") from None
+    info = model.info
+    box_raw = raw.get("box", {})
+    inputs = info.conditions + info.modes
+    unknown = set(box_raw) - set(inputs)
+    if unknown:
+        raise ConfigError(f"{where}: [box] names {sorted(unknown)} are not inputs of the model ({list(inputs)})")
+    box = {}
+    for n in inputs:
+        if n not in box_raw:
+            raise ConfigError(f"{where}: [box] needs '{n} = [lo, hi]' (model inputs: {list(inputs)})")
+        v = box_raw[n]
+        if not (isinstance(v, list) and len(v) == 2 and all(isinstance(t, (int, float)) for t in v) and v[0] <= v[1]):
+            raise ConfigError(f"{where}: [box] {n} must be [lo, hi] with lo <= hi, got {v!r}")
+        box[n] = (float(v[0]), float(v[1]))
+    cfg = BuildConfig(sections=sections, fom=dict(fom), simplified=simplified, box=box, source=where, raw=raw)
+    signs = cfg["step_response"]["signs"]
+    if not signs or set(signs) - {"+", "-"} or "+" not in signs:
+        raise ConfigError(f"{where}: [step_response] signs must be ['+'] or ['+', '-'], got {signs!r}")
+    if info.conditions and not cfg["step_response"]["machs"]:
+        raise ConfigError(f"{where}: [step_response] machs must list at least one step-response Mach")
+    return cfg
+
+
+_REFERENCE_HEADER = """# Build configuration
+
+`aerorom build CONFIG.toml -o ROM.arom [--set section.key=value ...]` reads one
+TOML file. Every option is declared once in code (default, type, allowed
+values, description: `service/build/config.py`, and each full-order model's
+own options in `service/fom/`); this page is generated from those
+declarations (`python -m aerorom_service.build.config`) and a test checks it
+lists every option. `--set` takes any key, the value parsed as TOML
+(`--set fom.alpha=0.5`, `--set "step_response.machs=[6.0, 8.0]"`,
+`--set "rom.name='x'"`); unknown sections or keys are errors.
+
+Examples: [`examples/hypersonic_halfdiamond.toml`](../examples/hypersonic_halfdiamond.toml)
+(seed chapter 3), [`examples/riccati.toml`](../examples/riccati.toml) (appendix D).
+
+"""
+
+
+def reference_markdown() -> str:
+    """``docs/configuration.md``: every build option and every model option, from their declarations."""
+    from ..fom import MODELS
+
+    parts = [_REFERENCE_HEADER, BuildConfig.describe()]
+    for kind, cls in MODELS.items():
+        parts.append(f'### [fom] model = "{kind}"\n\n{cls().options.describe()}\n')
+    return "\n".join(parts)
+
+
+if __name__ == "__main__":
+    print(reference_markdown(), end="")
