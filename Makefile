@@ -3,7 +3,6 @@ PY      ?= python3
 VENV    := .venv
 BIN     := $(VENV)/bin
 STAMP   := $(VENV)/.installed
-DEFAULT_ROM := .cache/roms/hypersonic_halfdiamond.arom
 export RERUN_ANALYTICS ?= 0
 
 .PHONY: env demo test bench clean
@@ -16,11 +15,8 @@ $(STAMP): pyproject.toml
 
 env: $(STAMP)
 
-$(DEFAULT_ROM): | $(STAMP)
-	$(BIN)/aerorom build examples/hypersonic_halfdiamond.toml -o $(DEFAULT_ROM)
-
-demo: $(STAMP) $(DEFAULT_ROM)
-	$(BIN)/python examples/demo.py --rom $(DEFAULT_ROM) --out docs/figures
+demo: $(STAMP)
+	$(BIN)/python examples/demo.py --out docs/figures
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q -x --durations=10

@@ -51,12 +51,11 @@ def _plot(cmp, rom, path: str) -> None:
     import matplotlib.pyplot as plt
 
     k_cd, k_cl = rom.outputs.index("cd"), rom.outputs.index("cl")
-    l1 = cmp.l1["corrected"][:, k_cd]
-    worst, median = int(np.argmax(l1)), int(np.argsort(l1)[len(l1) // 2])
     fig, axes = plt.subplots(2, 2, figsize=(12, 7))
-    for col, case in enumerate((worst, median)):
-        t = (np.arange(cmp.cases[case].n_steps) + 1) * rom.dt * 1e3
-        for row, k in enumerate((k_cd, k_cl)):
+    for row, k in enumerate((k_cd, k_cl)):
+        l1 = cmp.l1["corrected"][:, k]  # fig. 3.15 / 3.17: the worst case and one near the median
+        for col, case in enumerate((int(np.argmax(l1)), int(np.argsort(l1)[len(l1) // 2]))):
+            t = (np.arange(cmp.cases[case].n_steps) + 1) * rom.dt * 1e3
             ax = axes[row, col]
             ax.plot(t, cmp.truth[case][:, k], "k-", lw=2, label="full-order model")
             ax.plot(t, cmp.rom["corrected"][case][:, k], "r--", lw=1.5, label="corrected ROM")
@@ -64,7 +63,7 @@ def _plot(cmp, rom, path: str) -> None:
             c = cmp.cases[case]
             ax.set_title(
                 f"{'worst' if col == 0 else 'median'} {rom.outputs[k]} case: M {c.conditions[0]:.2f}, "
-                f"d ({', '.join(f'{a:.0f}' for a in c.amplitudes)})",
+                f"d ({', '.join(f'{a:.0f}' for a in c.amplitudes)}), L1 {l1[case]:.2f}%",
                 fontsize=9,
             )
             ax.set_xlabel("t [ms]")
