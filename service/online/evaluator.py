@@ -37,7 +37,7 @@ __all__ = [
 ]
 
 #: variant name -> correction set key (``None``: linear ROM, ``f_c = 1``); seed tables 3.4, 4.5
-VARIANTS = {"corrected": "fom", "C": "fom", "B": "simplified", "linear": None, "D": None}
+VARIANTS = {"corrected": "fom", "C": "fom", "B": "simplified", "linear": None, "D": None, "A": "direct"}
 OUT_OF_BOX_POLICIES = ("clamp", "extrapolate", "error")
 _FIELDS = ("outputs", "y_conv", "y_lin", "fc", "y_corr", "q0")
 _ZERO_INDEX = np.zeros(1, dtype=np.int64)
@@ -60,8 +60,9 @@ class SimulationOptions:
     """How a run evaluates its ROM.
 
     * ``variant``: ``"corrected"`` (alias ``"C"``: ``f_c`` from full-order samples),
-      ``"B"`` (``f_c`` from simplified-model samples, when the ROM has them) or
-      ``"linear"`` (alias ``"D"``: ``y_conv`` alone);
+      ``"B"`` (``f_c`` from simplified-model samples, when the ROM has them),
+      ``"linear"`` (alias ``"D"``: ``y_conv`` alone) or ``"A"`` (``f_c`` computed
+      at every step by an ``fc_source``, e.g. a simplified model; offline only);
     * ``blend``: Method ``"1"``/``"linear"`` or ``"2"``/``"nearest"`` (sec. 5.4);
     * ``out_of_box``: what to do when ``(c, q)`` leaves the sampled box.
       ``"clamp"`` looks ``f_c`` and ``Q0`` up at the nearest point of the box
@@ -120,7 +121,8 @@ class RunResult:
 class Simulation:
     """A run of ``rom``: its state, and ``step`` / ``run`` to advance it."""
 
-    def __init__(self, rom: ReducedOrderModel, options: SimulationOptions | None = None, **kwargs):
+    def __init__(self, rom: ReducedOrderModel, options: SimulationOptions | None = None, *, fc_source=None, **kwargs):
+        """``fc_source(s, x, out)``, for variant A, writes ``f_c`` (p,) for step Mach ``s`` at inputs ``x``."""
         if options is None:
             options = SimulationOptions(**kwargs)
         elif kwargs:
@@ -128,6 +130,13 @@ class Simulation:
         self.rom = rom
         self.options = options
         key = VARIANTS[options.variant]
+        self._fc_source = fc_source
+        if key == "direct":
+            if fc_source is None:
+                raise ValueError("variant 'A' computes f_c at every step: pass fc_source=...")
+            key = None
+        elif fc_source is not None:
+            raise ValueError(f"fc_source is only used by variant 'A', not {options.variant!r}")
         if key is not None and key not in rom.corrections:
             have = sorted(rom.corrections) or ["none"]
             raise ValueError(
@@ -272,8 +281,14 @@ class Simulation:
                  var) -> None:
         """``f_c`` off the surface of step Mach ``s`` and ``y_corr = f_c (y_conv + delta) - delta`` (eq. C.4)."""
         if self._corr is None:
-            fc.fill(1.0)
-            np.copyto(y_corr, ycs)
+            if self._fc_source is None:
+                fc.fill(1.0)
+                np.copyto(y_corr, ycs)
+            else:
+                self._fc_source(s, xe, fc)
+                np.add(ycs, self._delta, out=y_corr)
+                np.multiply(y_corr, fc, out=y_corr)
+                np.subtract(y_corr, self._delta, out=y_corr)
             if var is not None:
                 var.fill(0.0)
             return
