@@ -33,6 +33,8 @@ __all__ = [
     "InputError",
     "OutOfBoxError",
     "VARIANTS",
+    "BatchResult",
+    "step_many",
     "OUT_OF_BOX_POLICIES",
 ]
 
@@ -389,3 +391,147 @@ class Simulation:
         if ca.shape != (N, len(names)):
             raise InputError(f"conditions must have shape ({N}, {len(names)}) for {list(names)}, got {ca.shape}")
         return ca
+
+
+@dataclass
+class BatchResult:
+    """One step of several runs: row ``b`` belongs to ``sims[b]`` (``rows[b]`` holds ``_FIELDS`` x p)."""
+
+    rows: np.ndarray  # (B, 6, p): outputs, y_conv, y_lin, fc, y_corr, q0
+    weights: np.ndarray  # (B, S)
+    out_of_box: np.ndarray  # (B,) int64 masks
+    errors: list  # (B,) None, or the InputError that refused the row (that run did not move)
+
+    def result(self, b: int, n: int) -> StepResult:
+        return StepResult(n=n, weights=self.weights[b], out_of_box=int(self.out_of_box[b]),
+                          **{f: self.rows[b, k] for k, f in enumerate(_FIELDS)})
+
+
+def step_many(sims: Sequence[Simulation], X: np.ndarray) -> BatchResult:
+    """Advance several runs of one ROM (same options) by one step each, evaluated together.
+
+    Row ``b`` of ``X`` (conditions, then modes) goes to ``sims[b]``; every run
+    appears at most once. The kriging surfaces are evaluated for all rows at
+    once; every other operation is the elementwise arithmetic of
+    :meth:`Simulation.step`, so each row gets exactly the bits it would get
+    stepped alone. A row with bad inputs is refused (``errors[b]``) without
+    affecting the others.
+    """
+    B = len(sims)
+    if B == 0:
+        raise ValueError("step_many needs at least one run")
+    first = sims[0]
+    rom, opts = first.rom, first.options
+    if any(s.rom is not rom or s.options != opts for s in sims) or len({id(s) for s in sims}) != B:
+        raise ValueError("step_many: all runs must share one ROM object and options, each run at most once")
+    S, p = first._conv.channels
+    nc, m = first._nc, first._m
+    X = np.ascontiguousarray(X, dtype=np.float64)
+    if X.shape != (B, nc + m):
+        raise InputError(f"step_many: inputs must have shape ({B}, {nc + m}), got {X.shape}")
+    rows = np.zeros((B, len(_FIELDS), p))
+    weights = np.zeros((B, S))
+    errors: list = [None] * B
+    if first._fc_source is not None or opts.fc_variance:
+        masks = np.zeros(B, dtype=np.int64)
+        for b, sim in enumerate(sims):  # not batched: per-step model calls or O(n^2) variances
+            try:
+                masks[b] = int(sim._check(X[b : b + 1], where="")[0])
+                sim._advance(X[b], rows[b], weights[b], None if not opts.fc_variance else np.empty(p))
+            except InputError as e:
+                errors[b] = e
+        return BatchResult(rows, weights, masks, errors)
+
+    finite = np.isfinite(X).all(axis=1)
+    outside = (X < first._lo) | (X > first._hi)
+    masks = np.where(finite, outside @ first._bits, 0).astype(np.int64)
+    bad = ~finite | ((masks != 0) & (opts.out_of_box == "error"))
+    for b in np.flatnonzero(bad):
+        try:
+            first._check(X[b : b + 1], where="")
+        except InputError as e:
+            errors[b] = e
+    ok = np.flatnonzero(~bad)
+    if ok.size == 0:
+        return BatchResult(rows, weights, masks, errors)
+    Xo = X[ok]
+    xe = Xo.copy() if first._extrapolate else np.clip(Xo, first._lo, first._hi)
+    k = ok.size
+    y_conv_s = np.empty((k, S, p))
+    ylin_s = np.empty((k, S, p))
+    for j, b in enumerate(ok):
+        sim = sims[b]
+        q = Xo[j, nc:]
+        y_conv_s[j] = sim._conv.push(q)
+        sim.n = sim._conv.n
+        sim._conv.settled(q, out=ylin_s[j])
+    W = np.empty((k, S))
+    if first._mach_idx is None:
+        mach = None
+        W[:] = 1.0
+    else:
+        mach = xe[:, first._mach_idx]
+        for j in range(k):
+            W[j] = first._blend.weights(float(mach[j]))
+    out = rows[ok]
+    outputs, y_conv, y_lin, fc, y_corr, q0 = (out[:, f] for f in range(len(_FIELDS)))
+    _q0_many(first, mach, q0)
+    region = _regions_many(first, mach, k)
+    single = (W[:, 0] == 1.0) | (W[:, -1] == 1.0) if S > 1 else np.ones(k, dtype=bool)
+    s_single = np.where(W[:, 0] == 1.0, 0, S - 1) if S > 1 else np.zeros(k, dtype=np.int64)
+    idx = np.flatnonzero(single)
+    for s in np.unique(s_single[idx]):
+        for r in np.unique(region[idx]):
+            sel = idx[(s_single[idx] == s) & (region[idx] == r)]
+            if sel.size == 0:
+                continue
+            y_conv[sel] = y_conv_s[sel, s]
+            y_lin[sel] = ylin_s[sel, s]
+            fc[sel], y_corr[sel] = _correct_many(first, int(s), int(r), xe[sel], y_conv_s[sel, s])
+    multi = np.flatnonzero(~single)
+    for s in range(S):
+        rows_s = multi[W[multi, s] != 0.0]
+        for r in np.unique(region[rows_s]):
+            sel = rows_s[region[rows_s] == r]
+            ws = W[sel, s][:, None]
+            f_s, tmp = _correct_many(first, s, int(r), xe[sel], y_conv_s[sel, s])
+            y_corr[sel] = y_corr[sel] + ws * tmp
+            fc[sel] = fc[sel] + ws * f_s
+            y_conv[sel] = y_conv[sel] + ws * y_conv_s[sel, s]
+            y_lin[sel] = y_lin[sel] + ws * ylin_s[sel, s]
+    np.add(q0, y_corr, out=outputs)
+    rows[ok] = np.stack([outputs, y_conv, y_lin, fc, y_corr, q0], axis=1)
+    weights[ok] = W
+    return BatchResult(rows, weights, masks, errors)
+
+
+def _q0_many(sim: Simulation, mach, out: np.ndarray) -> None:
+    grid, vals = sim.rom.q0_machs, sim.rom.q0_values
+    if mach is None or grid.size == 1:
+        out[:] = vals[0]
+        return
+    j = np.clip(np.searchsorted(grid, mach, side="right") - 1, 0, grid.size - 2)
+    t = (mach - grid[j]) / (grid[j + 1] - grid[j])
+    if not sim._extrapolate:
+        t = np.minimum(np.maximum(t, 0.0), 1.0)
+    out[:] = (vals[j + 1] - vals[j]) * t[:, None]
+    out += vals[j]
+
+
+def _regions_many(sim: Simulation, mach, k: int) -> np.ndarray:
+    edges = sim._edges
+    if mach is None or len(edges) <= 2:
+        return np.zeros(k, dtype=np.int64)
+    r = np.searchsorted(np.asarray(edges), mach, side="right") - 1
+    return np.clip(r, 0, len(edges) - 2)
+
+
+def _correct_many(sim: Simulation, s: int, r: int, xe: np.ndarray, ycs: np.ndarray):
+    """``f_c`` and ``y_corr`` (eq. C.4) for rows ``xe`` on step Mach ``s``, region ``r``."""
+    if sim._corr is None:
+        return np.ones_like(ycs), ycs.copy()
+    fc = sim._corr.surfaces[s][r].predict(xe)
+    y_corr = ycs + sim._delta
+    y_corr *= fc
+    y_corr -= sim._delta
+    return fc, y_corr
