@@ -31,6 +31,7 @@ def _cmd_build(args) -> int:
         rom = build_rom(
             campaign, delta=cfg["rom"]["delta"], kriging=cfg["kriging"].as_dict(),
             settle_tol=cfg["step_response"]["settle_tol"], seed=cfg["sampling"]["seed"], name=cfg["rom"]["name"],
+            workers=cfg["build"]["workers"],
             provenance={"config": cfg.as_dict(), "campaign_source": str(args.campaign_in)},
         )
     else:

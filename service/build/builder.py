@@ -174,6 +174,7 @@ def build_rom(
     kriging: Mapping[str, Any] | None = None,
     settle_tol: float = 1e-10,
     seed: int = 1,
+    workers: int = 1,
     name: str | None = None,
     provenance: Mapping[str, Any] | None = None,
 ) -> ReducedOrderModel:
@@ -213,11 +214,10 @@ def build_rom(
         edges = np.array([lo_m, *inner, hi_m]) if hi_m > lo_m else np.array([lo_m, lo_m + 1.0])
     else:
         edges = np.array([-np.inf, np.inf])
+    jobs = []  # one kriging fit per (source, step Mach, region), independent and seeded
     for source, (x, y_nonlin, y_lin) in fits.items():
-        per_s = []
         for s in range(S):
             fc = (y_nonlin + delta_arr) / (y_lin[s] + delta_arr)  # (n, p), eq. 2.10
-            per_region = []
             for r in range(edges.size - 1):
                 if has_mach and edges.size > 2:
                     sel = (x[:, 0] >= edges[r]) & (x[:, 0] <= edges[r + 1])
@@ -225,14 +225,15 @@ def build_rom(
                     sel = np.ones(len(x), dtype=bool)
                 if sel.sum() < 2:
                     raise ValueError(f"Mach region [{edges[r]}, {edges[r + 1]}] has {int(sel.sum())} samples; need at least 2")
-                per_region.append(
-                    fit_surfaces(
-                        x[sel], np.ascontiguousarray(fc[sel].T), corr=kr["corr"], poly=kr["poly"],
-                        n_start=kr["n_start"], hyper_opt=kr["hyper_opt"], nugget=kr["nugget"], seed=seed,
-                    )
-                )
-            per_s.append(tuple(per_region))
-        corrections[source] = CorrectionSet(region_edges=edges.astype(np.float64), surfaces=tuple(per_s), source=source)
+                jobs.append(((source, s, r), x[sel], np.ascontiguousarray(fc[sel].T)))
+    fit_kw = dict(corr=kr["corr"], poly=kr["poly"], n_start=kr["n_start"], hyper_opt=kr["hyper_opt"],
+                  nugget=kr["nugget"], seed=seed)
+    fitted = _fit_all(jobs, fit_kw, workers)
+    for source in fits:
+        surfaces = tuple(
+            tuple(fitted[(source, s, r)] for r in range(edges.size - 1)) for s in range(S)
+        )
+        corrections[source] = CorrectionSet(region_edges=edges.astype(np.float64), surfaces=surfaces, source=source)
 
     prov = {
         "aerorom_version": __version__,
@@ -265,6 +266,22 @@ def build_rom(
     return _with_hash(rom)
 
 
+def _fit_one(job: tuple) -> tuple:
+    key, x, y, kw = job
+    return key, fit_surfaces(x, y, **kw)
+
+
+def _fit_all(jobs: list, kw: dict, workers: int) -> dict:
+    """Kriging fits of every job, in a process pool when ``workers > 1`` (each fit is seeded: same bits)."""
+    args = [(key, x, y, kw) for key, x, y in jobs]
+    if workers <= 1 or len(args) <= 1:
+        return dict(_fit_one(a) for a in args)
+    from concurrent.futures import ProcessPoolExecutor
+
+    with ProcessPoolExecutor(max_workers=min(workers, len(args))) as pool:
+        return dict(pool.map(_fit_one, args))
+
+
 def _with_hash(rom: ReducedOrderModel) -> ReducedOrderModel:
     from dataclasses import replace
 
@@ -281,6 +298,7 @@ def build_from_config(cfg: BuildConfig, *, progress: bool | None = None) -> tupl
         kriging=cfg["kriging"].as_dict(),
         settle_tol=cfg["step_response"]["settle_tol"],
         seed=cfg["sampling"]["seed"],
+        workers=cfg["build"]["workers"],
         name=cfg["rom"]["name"],
         provenance={"config": cfg.as_dict(), "config_sha256": cfg_hash, "config_source": cfg.source},
     )
