@@ -2,32 +2,81 @@
 
 Test cases are a Latin hypercube over the flight condition, the modal
 amplitudes and the modal frequencies (table 3.3); each case drives every mode
-with ``q_i = d_i sin(omega_i t)`` at constant Mach. For each case and variant
-the L1 and Linf errors (eqs. 2.19-2.20) are computed per output.
+with ``q_i = d_i sin(omega_i t)`` at constant Mach. A mode whose box is
+one-sided (``[0, hi]``, e.g. the Riccati circuit's input, whose negative
+half has no steady state) is driven ``q_i = d_i (1 - cos(omega_i t)) / 2`` as
+in appendix D, so it stays inside its box. For each case and variant the L1
+and Linf errors (eqs. 2.19-2.20) are computed per output.
+
+Variants (method.md sec. 4): ``"A"`` (f_c from the simplified model at every
+step, :class:`..build.direct.DirectCorrection`), ``"B"`` (kriging of
+simplified-model samples), ``"C"``/``"corrected"`` (kriging of full-order
+samples), ``"D"``/``"linear"`` (``y_conv`` alone).
 """
 
 from __future__ import annotations
 
+import hashlib
+import json
+import os
+import time
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
-from typing import Sequence
+from pathlib import Path
+from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 
 from .build.sampling import latin_hypercube
 from .campaign.runner import RunSpec, run_all, sinusoid_inputs
+from .fom import create_model
 from .metrics import l1_error, linf_error
 from .online.evaluator import Simulation, SimulationOptions
+from .progress import Progress
 from .rom.model import ReducedOrderModel
 
-__all__ = ["SinusoidCase", "sinusoid_cases", "Comparison", "compare"]
+__all__ = ["SinusoidCase", "sinusoid_cases", "Comparison", "compare", "truth_runs"]
 
 
 @dataclass(frozen=True)
 class SinusoidCase:
+    """``q_i = offsets_i + amplitudes_i sin(omegas_i t + phases_i)``, ``t = (n + 1) dt``, at constant conditions.
+
+    Empty ``offsets``/``phases`` mean zeros (the plain sinusoid of table 3.3).
+    """
+
     conditions: tuple[float, ...]
     amplitudes: tuple[float, ...]
     omegas: tuple[float, ...]
     n_steps: int
+    offsets: tuple[float, ...] = ()
+    phases: tuple[float, ...] = ()
+
+    @property
+    def plain(self) -> bool:
+        return not any(self.offsets) and not any(self.phases)
+
+    @property
+    def peaks(self) -> tuple[float, ...]:
+        """The modal amplitude that characterises the case (``d_i``: the sine amplitude, or the one-sided peak)."""
+        m = len(self.amplitudes)
+        off, ph = self.offsets or (0.0,) * m, self.phases or (0.0,) * m
+        return tuple(a + o if p else a for a, o, p in zip(self.amplitudes, off, ph))
+
+    def inputs(self, dt: float) -> np.ndarray:
+        """Modal inputs ``(n_steps, m)``; for plain cases exactly the runner's ``sinusoid_inputs``."""
+        if self.plain:
+            return sinusoid_inputs(self.amplitudes, self.omegas, self.n_steps, dt)
+        m = len(self.amplitudes)
+        t = (np.arange(self.n_steps) + 1.0) * dt
+        off = np.asarray(self.offsets or [0.0] * m)
+        ph = np.asarray(self.phases or [0.0] * m)
+        return off[None, :] + np.asarray(self.amplitudes)[None, :] * np.sin(np.outer(t, self.omegas) + ph[None, :])
+
+
+def one_sided(lo: float, hi: float) -> bool:
+    """A box ``[lo, hi]`` that does not straddle zero (and is not the point 0)."""
+    return (lo >= 0.0 or hi <= 0.0) and not lo == hi == 0.0
 
 
 def sinusoid_cases(
@@ -48,10 +97,93 @@ def sinusoid_cases(
     lo = np.array([box[n][0] for n in rom.inputs] + [omega[0]] * m)
     hi = np.array([box[n][1] for n in rom.inputs] + [omega[1]] * m)
     x = latin_hypercube(lo, hi, n_cases, criterion=criterion, seed=seed)
-    return [
-        SinusoidCase(tuple(map(float, r[:nc])), tuple(map(float, r[nc : nc + m])), tuple(map(float, r[nc + m :])), n_steps)
-        for r in x
-    ]
+    sided = [one_sided(*box[n]) for n in rom.modes]
+    cases = []
+    for r in x:
+        d = r[nc : nc + m]
+        case = SinusoidCase(tuple(map(float, r[:nc])), tuple(map(float, d)), tuple(map(float, r[nc + m :])), n_steps)
+        if any(sided):
+            # d (1 - cos wt) / 2 = d/2 + d/2 sin(wt - pi/2): from rest to d and back (app. D)
+            case = SinusoidCase(
+                case.conditions,
+                tuple(float(v / 2 if s else v) for v, s in zip(d, sided)),
+                case.omegas, n_steps,
+                offsets=tuple(float(v / 2 if s else 0.0) for v, s in zip(d, sided)),
+                phases=tuple(-np.pi / 2 if s else 0.0 for s in sided),
+            )
+        cases.append(case)
+    return cases
+
+
+def _signal_key(model_key: Mapping[str, Any], case: SinusoidCase) -> str:
+    blob = json.dumps({"validation": 1, "model": model_key, "case": case.__dict__}, sort_keys=True, default=str)
+    return hashlib.sha256(blob.encode()).hexdigest()
+
+
+def _simulate_cases(settings: Mapping[str, Any], cases: Sequence[SinusoidCase]) -> list[np.ndarray]:
+    model = create_model(dict(settings))
+    info = model.info
+    out = []
+    for c in cases:
+        cond = {n: np.full(c.n_steps, v) for n, v in zip(info.conditions, c.conditions)}
+        out.append(model.simulate(cond, c.inputs(info.dt)))
+    return out
+
+
+def truth_runs(
+    settings: Mapping[str, Any],
+    conditions: Sequence[str],
+    cases: Sequence[SinusoidCase],
+    *,
+    workers: int = 1,
+    cache_dir: str | Path | None = None,
+    label: str = "truth runs",
+    progress: bool | None = None,
+) -> list[np.ndarray]:
+    """The model's histories for every case: plain sinusoids through the runner (cached, parallel);
+    offset/phased ones (one-sided boxes) here, cached the same way under their own keys."""
+    plain = [k for k, c in enumerate(cases) if c.plain]
+    other = [k for k, c in enumerate(cases) if not c.plain]
+    out: list[np.ndarray | None] = [None] * len(cases)
+    if plain:
+        specs = [RunSpec("sinusoid", conditions=tuple(zip(conditions, cases[k].conditions)),
+                         amplitudes=cases[k].amplitudes, omegas=cases[k].omegas, n_steps=cases[k].n_steps)
+                 for k in plain]
+        for k, v in zip(plain, run_all(settings, specs, workers=workers, cache_dir=cache_dir, label=label,
+                                       progress=progress)):
+            out[k] = v
+    if other:
+        model_key = create_model(dict(settings)).provenance()
+        cache = Path(cache_dir) if cache_dir is not None else None
+        todo = []
+        for k in other:
+            path = cache / f"v-{_signal_key(model_key, cases[k])}.npy" if cache is not None else None
+            if path is not None and path.exists():
+                try:
+                    out[k] = np.load(path, allow_pickle=False)
+                    continue
+                except (ValueError, OSError):
+                    path.unlink(missing_ok=True)
+            todo.append(k)
+        with Progress(len(todo), label, enabled=progress) as bar:
+            if workers > 1 and len(todo) > 1:
+                batches = [todo[i :: workers] for i in range(workers)]
+                with ProcessPoolExecutor(max_workers=workers) as pool:
+                    futs = [(b, pool.submit(_simulate_cases, dict(settings), [cases[k] for k in b])) for b in batches]
+                    results = [(k, v) for b, f in futs for k, v in zip(b, f.result())]
+            else:
+                results = [(k, _simulate_cases(settings, [cases[k]])[0]) for k in todo]
+            for k, v in results:
+                out[k] = v
+                if cache is not None:
+                    cache.mkdir(parents=True, exist_ok=True)
+                    path = cache / f"v-{_signal_key(model_key, cases[k])}.npy"
+                    tmp = path.with_name(path.name + f".{os.getpid()}.tmp")
+                    with open(tmp, "wb") as f:
+                        np.save(f, v, allow_pickle=False)
+                    tmp.replace(path)
+                bar.advance()
+    return out  # type: ignore[return-value]
 
 
 @dataclass
@@ -75,26 +207,35 @@ def compare(
     workers: int = 1,
     cache_dir=None,
     progress: bool | None = None,
+    simplified: Mapping[str, Any] | None = None,
+    fc_source: Callable[[int, np.ndarray, np.ndarray], None] | None = None,
 ) -> Comparison:
-    """Run every case through the full-order model (cached) and through each ROM variant."""
-    import time
+    """Run every case through the truth model ``fom_settings`` (cached) and through each ROM variant.
 
-    specs = [
-        RunSpec("sinusoid", conditions=tuple(zip(rom.conditions, c.conditions)), amplitudes=c.amplitudes,
-                omegas=c.omegas, n_steps=c.n_steps)
-        for c in cases
-    ]
-    truth = run_all(fom_settings, specs, workers=workers, cache_dir=cache_dir, label="truth runs", progress=progress)
+    Variant ``"A"`` takes ``fc_source`` or, by default, a
+    :class:`..build.direct.DirectCorrection` of the ``simplified`` model settings.
+    """
+    truth = truth_runs(fom_settings, rom.conditions, cases, workers=workers, cache_dir=cache_dir, progress=progress)
+    if "A" in variants and fc_source is None:
+        if simplified is None:
+            raise ValueError("variant 'A' needs the simplified model: pass simplified=settings or fc_source=...")
+        from .build.direct import DirectCorrection
+
+        fc_source = DirectCorrection(rom, dict(simplified))
     out = Comparison(cases=list(cases), outputs=rom.outputs, truth=truth, rom={})
-    for v in variants:
-        hist = []
-        t0 = time.perf_counter()
-        for c in cases:
-            q = sinusoid_inputs(c.amplitudes, c.omegas, c.n_steps, rom.dt)
-            cond = np.tile(np.array(c.conditions), (c.n_steps, 1))
-            hist.append(Simulation(rom, SimulationOptions(variant=v, blend=blend)).run(cond, q).outputs)
-        out.rom_seconds[v] = time.perf_counter() - t0
-        out.rom[v] = hist
-        out.l1[v] = np.array([l1_error(h, t) for h, t in zip(hist, truth)])
-        out.linf[v] = np.array([linf_error(h, t) for h, t in zip(hist, truth)])
+    with Progress(len(cases) * len(variants), "ROM runs", enabled=progress) as bar:
+        for v in variants:
+            hist = []
+            t0 = time.perf_counter()
+            for c in cases:
+                q = c.inputs(rom.dt)
+                cond = np.tile(np.array(c.conditions), (c.n_steps, 1))
+                sim = Simulation(rom, SimulationOptions(variant=v, blend=blend),
+                                 fc_source=fc_source if v == "A" else None)
+                hist.append(sim.run(cond, q).outputs)
+                bar.advance()
+            out.rom_seconds[v] = time.perf_counter() - t0
+            out.rom[v] = hist
+            out.l1[v] = np.array([l1_error(h, t) for h, t in zip(hist, truth)])
+            out.linf[v] = np.array([linf_error(h, t) for h, t in zip(hist, truth)])
     return out

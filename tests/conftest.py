@@ -61,3 +61,24 @@ def riccati_linear(run_cache):
     """eps = 0: a linear system, so the ROM is exact and f_c = 1."""
     rom, campaign = build(RICCATI, ["fom.eps=0.0", "rom.delta=100.0"], run_cache)
     return rom, campaign
+
+
+# ---- service & client (tests/test_service.py, test_client.py, test_examples.py) -------------
+@pytest.fixture(scope="session")
+def served_rom_file(hypersonic_small, tmp_path_factory) -> Path:
+    """``hypersonic_small`` saved as a .arom file, alone in its folder, for service processes."""
+    from aerorom_service.rom.file import save_rom
+
+    path = tmp_path_factory.mktemp("served-roms") / "hypersonic_small.arom"
+    save_rom(hypersonic_small[0], path)
+    return path
+
+
+@pytest.fixture(scope="session")
+def served(served_rom_file):
+    """One ``aerorom serve`` process shared by the tests that do not stop or overload it."""
+    from .service_helpers import ServiceProcess
+
+    with ServiceProcess([served_rom_file]) as proc:
+        yield proc
+# ---- end service & client -----------------------------------------------------------------

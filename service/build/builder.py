@@ -6,7 +6,10 @@ the cached, parallel runner. ``build_rom(campaign, ...)`` is pure arithmetic
 plus kriging fits (step 6): step-response offsets ``H = Q - Q0(Ms)`` trimmed
 to their settled length, ``f_c = (y_nonlin + delta) / (y_lin + delta)`` at
 each sample (eq. 2.10) and one kriging surface per output, per step-response
-Mach and per Mach region.
+Mach and per Mach region. With ``[sampling] adaptive = true`` the sampling
+points come from :mod:`.adaptive` (sec. 2.6.1): the step responses and ``Q0``
+are run first, the oracle model picks the points, then the full-order model
+runs there.
 """
 
 from __future__ import annotations
@@ -107,14 +110,63 @@ def _campaign_specs(cfg: BuildConfig, info) -> dict[str, Any]:
         lo, hi, n_conditions=len(info.conditions), n_lhs=cfg["sampling"]["n_lhs"],
         n_zero=cfg["sampling"]["n_zero"], criterion=cfg["sampling"]["criterion"], seed=cfg["sampling"]["seed"],
     )
+    return {"machs": np.array(machs), "step": step_specs, "q0_machs": q0_machs, "q0": q0_specs, "x": x,
+            "samples": _sample_specs(cfg, info, x), "lo": lo, "hi": hi}
+
+
+def _sample_specs(cfg: BuildConfig, info, x: np.ndarray) -> list[RunSpec]:
+    """Steady (held-deformation) runs at the sampling points ``x`` (rows: conditions..., modes...)."""
     nc = len(info.conditions)
-    sample_specs = [
+    method, ramp = cfg["sampling"]["method"], cfg["sampling"]["ramp_steps"]
+    return [
         RunSpec("steady", conditions=tuple(zip(info.conditions, map(float, row[:nc]))), q=tuple(map(float, row[nc:])),
                 method=method, ramp_steps=ramp)
         for row in x
     ]
-    return {"machs": np.array(machs), "step": step_specs, "q0_machs": q0_machs, "q0": q0_specs, "x": x,
-            "samples": sample_specs, "lo": lo, "hi": hi}
+
+
+def _adaptive_points(cfg: BuildConfig, info, plan: dict[str, Any], steps: list[np.ndarray], q0: np.ndarray,
+                     kw: dict[str, Any]):
+    """The adaptive sampling loop (sec. 2.6.1) on the oracle model, from the plan's initial points."""
+    from .adaptive import adaptive_sample, fc_targets
+
+    smp = cfg["sampling"]
+    oracle_settings = cfg.simplified if smp["oracle"] == "simplified" else cfg.fom
+    has_mach = bool(info.conditions)
+    S, m = plan["machs"].size, len(info.modes)
+    signs = cfg["step_response"]["signs"]
+    final = np.array([h[-1] for h in steps]).reshape(S, m, len(signs), -1)
+    q0_ms = q0_at(plan["q0_machs"], q0, plan["machs"]) if has_mach else q0[[0] * S]
+    settled_p = final[:, :, 0] - q0_ms[:, None, :]
+    settled_m = final[:, :, 1] - q0_ms[:, None, :] if len(signs) > 1 else -settled_p
+
+    def oracle(x: np.ndarray) -> np.ndarray:
+        return np.array(run_all(oracle_settings, _sample_specs(cfg, info, x), label="oracle runs",
+                                **{**kw, "progress": False}))
+
+    x0 = plan["x"]
+    y0 = np.array(run_all(oracle_settings, plan["samples"], label="oracle runs (initial)", **kw))
+    nc = len(info.conditions)
+    y_nl = y0 - (q0_at(plan["q0_machs"], q0, x0[:, 0]) if has_mach else q0[[0] * len(x0)])
+    qq = x0[:, nc:]
+    y_lin = (np.einsum("ni,sip->snp", np.maximum(qq, 0.0), settled_p)
+             + np.einsum("ni,sip->snp", np.maximum(-qq, 0.0), settled_m))
+    delta = choose_delta(cfg["rom"]["delta"], info.outputs, y_lin, y_nl)
+    names = list(smp["adaptive_outputs"]) or list(info.outputs)
+    cols = [info.outputs.index(o) for o in names]
+    targets = fc_targets(n_conditions=nc, q0_machs=plan["q0_machs"], q0_values=q0, settled_plus=settled_p,
+                         settled_minus=settled_m, delta=delta, outputs=cols)
+    edges = None
+    if has_mach:
+        lo_m, hi_m = plan["lo"][0], plan["hi"][0]
+        inner = sorted(float(e) for e in cfg["kriging"]["region_edges"] if lo_m < float(e) < hi_m)
+        edges = np.array([lo_m, *inner, hi_m])
+    return adaptive_sample(
+        oracle, plan["lo"], plan["hi"], x0, targets=targets, y0=y0, region_edges=edges, tol=smp["tol"],
+        budget=smp["budget"], candidates=smp["candidates"], local_starts=smp["local_starts"],
+        refit_every=smp["refit_every"], kriging=cfg["kriging"].as_dict(), seed=smp["seed"], names=names,
+        progress=kw.get("progress"),
+    )
 
 
 def run_campaign(cfg: BuildConfig, *, progress: bool | None = None, sources: tuple[str, ...] = ("fom",)) -> Campaign:
@@ -128,6 +180,14 @@ def run_campaign(cfg: BuildConfig, *, progress: bool | None = None, sources: tup
         cache = b["cache_dir"] or default_cache_dir()
     kw = dict(workers=b["workers"], cache_dir=cache, progress=progress)
     specs = plan["step"] + plan["q0"]
+    adaptive = None
+    if cfg["sampling"]["adaptive"]:
+        # step responses and Q0 first: the oracle's f_c needs them (fig. 2.9); then the loop picks the points
+        head = run_all(cfg.fom, specs, label="full-order runs (steps, Q0)", **kw)
+        adaptive = _adaptive_points(
+            cfg, info, plan, head[: len(plan["step"])], np.array(head[len(plan["step"]) :]), kw)
+        plan["x"] = adaptive.x
+        plan["samples"] = _sample_specs(cfg, info, adaptive.x)
     res = run_all(cfg.fom, specs + plan["samples"], label="full-order runs", **kw)
     steps = res[: len(plan["step"])]
     q0 = np.array(res[len(plan["step"]) : len(specs)])
@@ -145,7 +205,7 @@ def run_campaign(cfg: BuildConfig, *, progress: bool | None = None, sources: tup
                 stacks[sg][s, i, h.shape[0] :] = h[-1]
                 k += 1
     samples = {"fom": (plan["x"], y_fom)}
-    if "simplified" in sources and cfg.simplified is not None:
+    if "simplified" in sources and cfg.simplified is not None:  # cached already when it was the oracle
         y_simp = np.array(run_all(cfg.simplified, plan["samples"], label="simplified-model runs", **kw))
         samples["simplified"] = (plan["x"], y_simp)
     return Campaign(
@@ -163,7 +223,8 @@ def run_campaign(cfg: BuildConfig, *, progress: bool | None = None, sources: tup
         q0_values=q0,
         samples=samples,
         provenance={"fom": model.provenance(), "fom_description": info.name,
-                    "simplified": create_model(cfg.simplified).provenance() if cfg.simplified else None},
+                    "simplified": create_model(cfg.simplified).provenance() if cfg.simplified else None,
+                    **({"adaptive": adaptive.summary()} if adaptive is not None else {})},
     ).validate()
 
 

@@ -62,6 +62,26 @@ def _declare_sections() -> dict[str, Options]:
                      desc="y_nonlin from the model's steady solve, or by ramp-and-hold (fig. 2.8).")
     sampling.declare("ramp_steps", 200, types=int, check=_positive, check_desc="must be > 0",
                      desc="Ramp length for ramp-and-hold runs.")
+    sampling.declare("adaptive", False, types=bool,
+                     desc="Adaptive sampling (sec. 2.6.1): start from the n_lhs + n_zero points, add the point of "
+                     "largest kriging MSE on the oracle's f_c until max s^2 < tol sigma^2 (eq. 2.22) on every "
+                     "surface, then run the full-order model there (service/build/adaptive.py).")
+    sampling.declare("oracle", "simplified", values=("simplified", "fom"),
+                     desc="Model the adaptive loop samples: the [simplified] model (the seed's choice) or the "
+                     "full-order model itself (when it is cheap).")
+    sampling.declare("tol", 0.01, types=float, check=lambda v: 0 < v < 1, check_desc="must be in (0, 1)",
+                     desc="Adaptive stopping tolerance: max s^2 / sigma^2 over the box and every surface (eq. 2.22).")
+    sampling.declare("budget", 300, types=int, check=_positive, check_desc="must be > 0",
+                     desc="Adaptive sampling: most points in all (initial ones included).")
+    sampling.declare("candidates", 4096, types=int, check=_positive, check_desc="must be > 0",
+                     desc="Adaptive sampling: Sobol candidate points (plus the box corners) for the max-MSE search.")
+    sampling.declare("local_starts", 4, types=int, check=lambda v: v >= 0, check_desc="must be >= 0",
+                     desc="Adaptive sampling: L-BFGS-B refinements of s^2 from the best distinct candidates.")
+    sampling.declare("refit_every", 10, types=int, check=_positive, check_desc="must be > 0",
+                     desc="Adaptive sampling: re-optimize theta after this many added points at most (and after "
+                     "10% growth); in between theta is frozen.")
+    sampling.declare("adaptive_outputs", [], types=list,
+                     desc="Outputs whose f_c surfaces drive the stopping rule; empty: every output.")
 
     kriging = Options("[kriging]")
     kriging.declare("corr", "squar_exp", values=("squar_exp", "abs_exp"), desc="Kriging correlation model.")
@@ -193,6 +213,17 @@ def load_config(source: str | Path | Mapping[str, Any], overrides: Sequence[str]
         raise ConfigError(f"{where}: [step_response] signs must be ['+'] or ['+', '-'], got {signs!r}")
     if info.conditions and not cfg["step_response"]["machs"]:
         raise ConfigError(f"{where}: [step_response] machs must list at least one step-response Mach")
+    smp = cfg["sampling"]
+    if smp["adaptive"]:
+        if smp["oracle"] == "simplified" and simplified is None:
+            raise ConfigError(f"{where}: [sampling] adaptive with oracle 'simplified' needs a [simplified] model "
+                              "(or set sampling.oracle = 'fom')")
+        bad = [o for o in smp["adaptive_outputs"] if o not in info.outputs]
+        if bad:
+            raise ConfigError(f"{where}: [sampling] adaptive_outputs {bad} are not outputs of the model "
+                              f"({list(info.outputs)})")
+        if smp["n_lhs"] + smp["n_zero"] < 2:
+            raise ConfigError(f"{where}: [sampling] adaptive sampling needs n_lhs + n_zero >= 2 initial points")
     return cfg
 
 

@@ -1,0 +1,616 @@
+"""The synchronous client: ``connect()`` -> :class:`Service` -> :class:`Session` -> ``step`` / ``run``.
+
+Per step the session publishes the request on its ``in`` key and blocks in
+``recv()`` on a FIFO-channel subscriber of its ``out`` key (the fastest
+receive path in zenoh-python). Zenoh's ``recv()`` has no timeout, so a
+watchdog thread, one per :class:`Service`, wakes a waiting session with a
+session-local marker when its deadline passes; the session then resends
+the same bytes (same ``seq``: the service answers from its reply cache and
+does not advance) until the step's ``timeout`` is spent.
+"""
+
+from __future__ import annotations
+
+import random
+import threading
+import time
+import uuid
+from typing import Any, Iterable, Mapping, Sequence
+
+import numpy as np
+import zenoh
+
+from . import protocol as P
+from .config import zenoh_config
+from .errors import AeroromError, NoServiceError, SessionLost, StepTimeout, error_from_reply
+
+__all__ = ["connect", "Service", "Session", "StepReply", "RunReply"]
+
+_ENCODING = zenoh.Encoding(P.ENCODING)
+_BLOCK = zenoh.CongestionControl.BLOCK
+_LOCAL = zenoh.Locality.SESSION_LOCAL
+_MAX_REPLY_BYTES = 64 << 20
+#: first byte of a watchdog marker: 0xc1 is never used by msgpack, so no reply starts with it
+_WAKE = b"\xc1"
+_mono = time.monotonic
+
+
+class StepReply:
+    """One step's reply: dicts by output name, plus the step's bookkeeping.
+
+    ``outputs``, ``fc``, ``y_conv`` (and ``fc_variance`` when asked for) map
+    output names to floats, bit-identical to the in-process evaluator;
+    ``weights`` are the blend weights over the step-response Machs;
+    ``out_of_box`` the bitmask over inputs (conditions, then modes) and
+    ``out_of_box_inputs`` their names; ``compute_us`` the service's evaluation time.
+    """
+
+    __slots__ = ("seq", "t", "n", "outputs", "fc", "y_conv", "weights", "out_of_box", "out_of_box_inputs",
+                 "compute_us", "fc_variance", "message")
+
+    def __init__(self, msg: dict, outputs: Sequence[str], inputs: Sequence[str]):
+        self.message = msg
+        self.seq = msg["seq"]
+        self.t = msg["t"]
+        self.n = msg["n"]
+        self.outputs = dict(zip(outputs, msg["outputs"]))
+        self.fc = dict(zip(outputs, msg["fc"]))
+        self.y_conv = dict(zip(outputs, msg["y_conv"]))
+        self.weights = msg["weights"]
+        mask = msg["out_of_box"]
+        self.out_of_box = mask
+        self.out_of_box_inputs = tuple(n for k, n in enumerate(inputs) if mask >> k & 1) if mask else ()
+        self.compute_us = msg["compute_us"]
+        fv = msg.get("fc_variance")
+        self.fc_variance = dict(zip(outputs, fv)) if fv is not None else None
+
+    def __repr__(self) -> str:
+        outs = ", ".join(f"{k}={v:.6g}" for k, v in self.outputs.items())
+        return f"StepReply(seq={self.seq}, t={self.t!r}, {outs})"
+
+
+class RunReply:
+    """A pipelined run's replies stacked: arrays ``(N, p)`` in the ROM's output order."""
+
+    def __init__(self, msgs: list[dict], outputs: Sequence[str]):
+        self.names = tuple(outputs)
+        self.seq = np.array([m["seq"] for m in msgs], dtype=np.int64)
+        self.t = np.array([m["t"] for m in msgs], dtype=np.float64)
+        self.outputs = np.array([m["outputs"] for m in msgs], dtype=np.float64).reshape(len(msgs), -1)
+        self.fc = np.array([m["fc"] for m in msgs], dtype=np.float64).reshape(len(msgs), -1)
+        self.y_conv = np.array([m["y_conv"] for m in msgs], dtype=np.float64).reshape(len(msgs), -1)
+        self.weights = np.array([m["weights"] for m in msgs], dtype=np.float64).reshape(len(msgs), -1)
+        self.out_of_box = np.array([m["out_of_box"] for m in msgs], dtype=np.int64)
+        self.compute_us = np.array([m["compute_us"] for m in msgs], dtype=np.float64)
+
+    def __len__(self) -> int:
+        return self.seq.size
+
+    def output(self, name: str) -> np.ndarray:
+        return self.outputs[:, self.names.index(name)]
+
+
+class _Inbox:
+    """What the watchdog needs to wake a session blocked in ``recv()``."""
+
+    __slots__ = ("key", "alarm", "fired", "arm_id", "lost", "lost_sent")
+
+    def __init__(self, key: str):
+        self.key = key
+        self.alarm: tuple[float, int] | None = None  # (deadline, arm id): one attribute, so set atomically
+        self.fired = 0
+        self.arm_id = 0
+        self.lost: str | None = None
+        self.lost_sent = False
+
+    def arm(self, deadline: float) -> int:
+        self.arm_id += 1
+        self.alarm = (deadline, self.arm_id)
+        return self.arm_id
+
+
+class _Watchdog:
+    """One thread per client: puts a session-local marker on an inbox's key when its alarm is due."""
+
+    def __init__(self, z: zenoh.Session, tick: float = 0.005):
+        self._z = z
+        self._tick = tick
+        self._boxes: set[_Inbox] = set()
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._loop, name="aerorom-client-watchdog", daemon=True)
+        self._thread.start()
+
+    def add(self, box: _Inbox) -> None:
+        self._boxes.add(box)
+
+    def discard(self, box: _Inbox) -> None:
+        self._boxes.discard(box)
+
+    def _loop(self) -> None:
+        while not self._stop.wait(self._tick):
+            now = _mono()
+            for box in list(self._boxes):
+                try:
+                    if box.lost is not None and not box.lost_sent:
+                        box.lost_sent = True
+                        self._z.put(box.key, _WAKE + b"L", allowed_destination=_LOCAL)
+                    a = box.alarm
+                    if a is not None and now >= a[0] and box.fired != a[1]:
+                        box.fired = a[1]
+                        self._z.put(box.key, _WAKE + a[1].to_bytes(8, "little"), allowed_destination=_LOCAL)
+                except zenoh.ZError:
+                    return
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=1.0)
+
+
+def _floats(x, what: str) -> list:
+    if isinstance(x, np.ndarray):
+        return x.astype(np.float64, copy=False).reshape(-1).tolist()
+    try:
+        return [float(v) for v in x]
+    except (TypeError, ValueError):
+        raise TypeError(f"{what} must be a sequence of numbers, got {x!r}") from None
+
+
+class _SessionBase:
+    """What the sync and asyncio sessions share: names, request building, reply checks."""
+
+    def __init__(self, service: "Service", reply: dict, options: dict, timeout: float, retry_interval: float):
+        self.service = service
+        self.id: str = reply["session"]
+        self.instance: str = reply["instance"]
+        self.rom: dict = reply["rom"]
+        self.rom_id: str = self.rom["id"]
+        self.options: dict = dict(reply.get("options", options))
+        self._open_options = dict(options)
+        self.conditions: tuple[str, ...] = tuple(self.rom["conditions"])
+        self.modes: tuple[str, ...] = tuple(self.rom["modes"])
+        self.outputs: tuple[str, ...] = tuple(self.rom["outputs"])
+        self.inputs = self.conditions + self.modes
+        self.dt: float = self.rom["dt"]
+        self.keys: dict = reply["keys"]
+        self.next_seq: int = reply.get("next_seq", 1)
+        self.timeout = timeout
+        self.retry_interval = retry_interval
+        self.closed = False
+
+    def _conditions(self, conditions, named: Mapping[str, Any]) -> list:
+        if conditions is None:
+            conditions = named
+        elif named:
+            raise TypeError("give conditions either as conditions=... or as keywords, not both")
+        if isinstance(conditions, Mapping):
+            unknown = set(conditions) - set(self.conditions)
+            if unknown:
+                raise TypeError(f"unknown condition(s) {sorted(unknown)}; this ROM takes {list(self.conditions)}")
+            missing = [n for n in self.conditions if n not in conditions]
+            if missing:
+                raise TypeError(f"missing condition(s) {missing}; this ROM takes {list(self.conditions)}")
+            return [float(conditions[n]) for n in self.conditions]
+        return _floats(conditions, "conditions")
+
+    def _request(self, seq: int, t: float, q, conditions, named) -> bytes:
+        return P.encode(P.step_request(seq, float(t), self._conditions(conditions, named), _floats(q, "q")))
+
+    def _table(self, inputs) -> list[bytes]:
+        """Encoded requests for ``run``: a mapping of columns or an iterable of per-step mappings."""
+        seq0 = self.next_seq
+        if isinstance(inputs, Mapping):
+            q = np.asarray(inputs["q"], dtype=np.float64)
+            if q.ndim == 1:
+                q = q[:, None]
+            N = q.shape[0]
+            t = np.broadcast_to(np.asarray(inputs.get("t", (np.arange(N) + seq0 - 1) * self.dt), dtype=np.float64), (N,))
+            if "conditions" in inputs:
+                c = np.asarray(inputs["conditions"], dtype=np.float64).reshape(N, -1)
+            else:
+                missing = [n for n in self.conditions if n not in inputs]
+                if missing:
+                    raise TypeError(f"run inputs lack condition(s) {missing}")
+                cols = [np.broadcast_to(np.asarray(inputs[n], dtype=np.float64), (N,)) for n in self.conditions]
+                c = np.stack(cols, axis=1) if cols else np.zeros((N, 0))
+            ql, cl, tl = q.tolist(), c.tolist(), t.tolist()
+            enc, mk = P.encode, P.step_request
+            return [enc(mk(seq0 + i, tl[i], cl[i], ql[i])) for i in range(N)]
+        out = []
+        for i, row in enumerate(inputs):
+            row = dict(row)
+            q = row.pop("q")
+            t = row.pop("t", (seq0 + i - 1) * self.dt)
+            conditions = row.pop("conditions", None)
+            out.append(self._request(seq0 + i, t, q, conditions, row))
+        return out
+
+    def _lost(self, reason: str, message: str) -> SessionLost:
+        self.closed = True
+        return SessionLost(f"session {self.id} on instance {self.instance} is gone: {message}", reason=reason,
+                           session=self.id)
+
+
+class Session(_SessionBase):
+    """A session on one ROM: ``step`` (pub/sub or, with ``rpc=True``, query/reply), ``run``, ``reset``, ``close``."""
+
+    def __init__(self, service: "Service", reply: dict, options: dict, timeout: float, retry_interval: float,
+                 rpc: bool = False, window: int = 32):
+        super().__init__(service, reply, options, timeout, retry_interval)
+        z = service.zenoh
+        self.rpc = rpc
+        self.window = window
+        self._box = _Inbox(self.keys["out"])
+        self._sub = z.declare_subscriber(self.keys["out"], zenoh.handlers.FifoChannel(max(1024, 4 * window)))
+        self._pub = z.declare_publisher(self.keys["in"], encoding=_ENCODING, congestion_control=_BLOCK, express=False)
+        self._querier = z.declare_querier(self.keys["step"], timeout=retry_interval,
+                                          congestion_control=_BLOCK) if rpc else None
+        box = self._box
+
+        def on_alive(sample: zenoh.Sample) -> None:
+            if sample.kind == zenoh.SampleKind.DELETE and box.lost is None:
+                box.lost = "the session's liveliness token vanished (instance stopped or session freed)"
+
+        self._alive = z.liveliness().declare_subscriber(self.keys["alive"], on_alive)
+        service._watchdog.add(box)
+
+    # -- steps ----------------------------------------------------------------
+    def step(self, t: float = 0.0, q=None, conditions=None, *, timeout: float | None = None, **named) -> StepReply:
+        """Apply the next step: modal inputs ``q`` and conditions (``mach=8.0`` or ``conditions=...``) at ``t``.
+
+        Retries the same ``seq`` every ``retry_interval`` until ``timeout``;
+        raises :class:`~aerorom_client.errors.StepTimeout` then, or the typed
+        error of the service's reply. The session advances only on success.
+        """
+        if q is None:
+            raise TypeError("step() needs q, the modal inputs")
+        seq = self.next_seq
+        payload = self._request(seq, t, q, conditions, named)
+        msg = self._exchange_rpc(seq, payload, timeout) if self.rpc else self._exchange(seq, payload, timeout)
+        self.next_seq = seq + 1
+        return StepReply(msg, self.outputs, self.inputs)
+
+    def _check_open(self) -> None:
+        if self.closed:
+            raise SessionLost(f"session {self.id} is closed", reason="closed", session=self.id)
+
+    def _recv(self, resend, deadline: float) -> dict:
+        """The next message on the out key; on each retry interval ``resend()``; StepTimeout at ``deadline``."""
+        box, recv = self._box, self._sub.recv
+        while True:
+            now = _mono()
+            arm = box.arm(min(deadline, now + self.retry_interval))
+            data = recv().payload.to_bytes()
+            if data[:1] == _WAKE:
+                if data == _WAKE + b"L":
+                    box.alarm = None
+                    raise self._lost("gone", box.lost or "lost")
+                if int.from_bytes(data[1:], "little") != arm:
+                    continue  # a stale alarm
+                if _mono() >= deadline:
+                    box.alarm = None
+                    raise StepTimeout(f"session {self.id}: no reply within the timeout (seq {self.next_seq})",
+                                      session=self.id, seq=self.next_seq)
+                resend()
+                continue
+            box.alarm = None
+            msg = P.decode(data, _MAX_REPLY_BYTES)
+            if "event" in msg:
+                raise self._lost(msg.get("reason", "closed"), msg.get("message", "closed by the service"))
+            return msg
+
+    def _exchange(self, seq: int, payload: bytes, timeout: float | None) -> dict:
+        self._check_open()
+        put = self._pub.put
+        put(payload)
+        deadline = _mono() + (self.timeout if timeout is None else timeout)
+        resend = lambda: put(payload)  # noqa: E731
+        while True:
+            msg = self._recv(resend, deadline)
+            rseq = msg.get("seq")
+            if "error" in msg:
+                if rseq is None or rseq == seq:
+                    raise error_from_reply(msg)
+                continue
+            if rseq == seq:
+                return msg
+            # a duplicate reply to an earlier retry: skip
+
+    def _exchange_rpc(self, seq: int, payload: bytes, timeout: float | None) -> dict:
+        self._check_open()
+        deadline = _mono() + (self.timeout if timeout is None else timeout)
+        while True:
+            for reply in self._querier.get(payload=payload, encoding=_ENCODING):
+                ok = reply.ok
+                if ok is None:
+                    continue  # Zenoh's timeout error reply: retry below
+                msg = P.decode(ok.payload.to_bytes(), _MAX_REPLY_BYTES)
+                if "error" in msg:
+                    raise error_from_reply(msg)
+                return msg
+            if self._box.lost is not None:
+                raise self._lost("gone", self._box.lost)
+            if _mono() >= deadline:
+                raise StepTimeout(f"session {self.id}: no reply within the timeout (seq {seq})", session=self.id, seq=seq)
+
+    def run(self, inputs, *, window: int | None = None, timeout: float | None = None) -> RunReply:
+        """Apply many steps, pipelined: up to ``window`` requests in flight (<= the service's reply cache).
+
+        ``inputs``: a mapping of columns (``q`` (N, m), ``t`` (N,), each condition
+        by name (N,) or scalar, or ``conditions`` (N, nc)), or an iterable of
+        per-step mappings like ``step``'s keywords. Results are the same bits
+        as ``step`` would give one at a time. On an error reply the run stops
+        at that step (``details["completed"]`` steps applied) and raises it.
+        """
+        self._check_open()
+        payloads = self._table(inputs)
+        N = len(payloads)
+        if N == 0:
+            return RunReply([], self.outputs)
+        W = max(1, window or self.window)
+        per_step = self.timeout if timeout is None else timeout
+        base, put = self.next_seq, self._pub.put
+        results: list[dict | None] = [None] * N
+        sent = done = 0
+        first_error: dict | None = None
+        deadline = _mono() + per_step
+
+        def resend() -> None:
+            for i in range(done, sent):
+                if results[i] is None:
+                    put(payloads[i])
+
+        while done < N:
+            if first_error is None:
+                while sent < N and sent - done < W:
+                    put(payloads[sent])
+                    sent += 1
+            try:
+                msg = self._recv(resend, deadline)
+            except StepTimeout:
+                if first_error is not None:
+                    break
+                self.next_seq = base + done
+                raise StepTimeout(f"session {self.id}: no reply for seq {base + done} within the timeout",
+                                  session=self.id, seq=base + done, completed=done) from None
+            i = msg.get("seq", 0) - base
+            if "error" in msg:
+                if first_error is None and (msg.get("seq") is None or i == done):
+                    first_error = msg
+                    deadline = _mono() + min(per_step, 1.0)  # drain the replies still in flight
+                elif first_error is not None and 0 <= i < sent:
+                    results[i] = msg  # a follow-on seq_gap: counted, then dropped below
+                if first_error is not None and all(r is not None for r in results[done + 1:sent]):
+                    break
+                continue
+            if 0 <= i < N and results[i] is None:
+                results[i] = msg
+                while done < N and results[done] is not None and "error" not in results[done]:
+                    done += 1
+                deadline = _mono() + per_step
+            if first_error is not None and all(r is not None for r in results[done + 1:sent]):
+                break
+        self.next_seq = base + done
+        if first_error is not None:
+            err = error_from_reply(first_error)
+            err.details["completed"] = done
+            raise err
+        return RunReply(results, self.outputs)  # type: ignore[arg-type]
+
+    # -- control --------------------------------------------------------------
+    def reset(self) -> None:
+        """Back to rest (no history); the next seq is 1 again."""
+        self._check_open()
+        self.service._ctl(self.instance, "reset", P.session_request(self.id))
+        self.next_seq = 1
+
+    def reopen(self) -> "Session":
+        """A new session on the same ROM and options (any instance), from rest; this one is left closed."""
+        self.close()
+        return self.service.open(self.rom_id, timeout=self.timeout, retry_interval=self.retry_interval,
+                                 rpc=self.rpc, window=self.window, **self._open_options)
+
+    def close(self) -> None:
+        """Close the session on the service (if it is still there) and free the local declarations."""
+        if getattr(self, "_released", False):
+            return
+        self._released = True
+        was_closed, self.closed = self.closed, True
+        self.service._watchdog.discard(self._box)
+        if not was_closed:
+            try:
+                self.service._ctl(self.instance, "close", P.session_request(self.id), timeout=min(self.timeout, 5.0))
+            except AeroromError:
+                pass  # already gone on the service side
+        for h in (self._alive, self._querier, self._pub, self._sub):
+            if h is not None:
+                try:
+                    h.undeclare()
+                except zenoh.ZError:
+                    pass
+        self.service._sessions.discard(self)
+
+    def __enter__(self) -> "Session":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def __repr__(self) -> str:
+        return f"Session({self.id!r} on {self.rom_id!r} at instance {self.instance!r}, next seq {self.next_seq})"
+
+
+class Service:
+    """A connection to the aerorom service instances under one key prefix."""
+
+    def __init__(self, z: zenoh.Session, prefix: str = P.DEFAULT_PREFIX, timeout: float = 10.0,
+                 owns_session: bool = True):
+        self.zenoh = z
+        self.prefix = prefix
+        self.keys = P.Keys(prefix)
+        self.timeout = timeout
+        self.client_id = uuid.uuid4().hex[:16]
+        self._owns = owns_session
+        self._token = z.liveliness().declare_token(self.keys.alive_client(self.client_id))
+        self._watchdog = _Watchdog(z)
+        self._sessions: set = set()
+        self._instances: dict[str, dict] = {}
+        self.closed = False
+
+    # -- discovery ------------------------------------------------------------
+    def instances(self, timeout: float | None = None) -> dict[str, dict]:
+        """Every instance that answers the catalog query: id -> its catalog reply."""
+        t = self.timeout if timeout is None else timeout
+        found: dict[str, dict] = {}
+        replies = self.zenoh.get(self.keys.catalog_all(), payload=P.encode(P.catalog_request()), encoding=_ENCODING,
+                                 target=zenoh.QueryTarget.ALL, consolidation=zenoh.ConsolidationMode.NONE,
+                                 timeout=t)
+        for reply in replies:
+            ok = reply.ok
+            if ok is None:
+                continue
+            try:
+                msg = P.decode(ok.payload.to_bytes(), _MAX_REPLY_BYTES)
+            except P.ProtocolError:
+                continue
+            if "instance" in msg and "roms" in msg:
+                found[msg["instance"]] = msg
+        self._instances = found
+        return found
+
+    def wait(self, timeout: float | None = None) -> dict[str, dict]:
+        """Wait until at least one instance is up (its liveliness token seen); :class:`NoServiceError` otherwise."""
+        t = self.timeout if timeout is None else timeout
+        deadline = _mono() + t
+        while True:
+            for reply in self.zenoh.liveliness().get(self.keys.alive_instances(), timeout=min(1.0, t)):
+                if reply.ok is not None:
+                    found = self.instances(timeout=max(0.5, min(t, deadline - _mono())))
+                    if found:
+                        return found
+            if _mono() >= deadline:
+                raise NoServiceError(f"no aerorom service instance under prefix {self.prefix!r} answered within {t:g} s")
+            time.sleep(0.05)
+
+    def catalog(self, timeout: float | None = None) -> list[dict]:
+        """The ROMs served, merged over instances: catalog entries with an ``instances`` list."""
+        found = self.instances(timeout)
+        if not found:
+            raise NoServiceError(f"no aerorom service instance under prefix {self.prefix!r} answered")
+        merged: dict[tuple[str, str], dict] = {}
+        for iid in sorted(found):
+            for entry in found[iid]["roms"]:
+                key = (entry["id"], entry["content_hash"])
+                if key not in merged:
+                    merged[key] = {**entry, "instances": []}
+                merged[key]["instances"].append(iid)
+        return list(merged.values())
+
+    # -- sessions -------------------------------------------------------------
+    def open(self, rom: str, *, variant: str = "corrected", blend: str = "1", out_of_box: str = "clamp",
+             fc_variance: bool = False, instance: str | None = None, timeout: float | None = None,
+             retry_interval: float = 1.0, rpc: bool = False, window: int = 32) -> Session:
+        """Open a session on ROM ``rom`` (id, name or content hash) on the least-loaded instance serving it."""
+        options = {"variant": variant, "blend": str(blend), "out_of_box": out_of_box, "fc_variance": fc_variance}
+        t = self.timeout if timeout is None else timeout
+        reply = self._open(rom, options, instance, t)
+        s = Session(self, reply, options, t, retry_interval, rpc=rpc, window=window)
+        self._sessions.add(s)
+        return s
+
+    def _candidates(self, rom: str, instance: str | None, t: float) -> list[str]:
+        found = self.instances(t) if instance is None or instance not in self._instances else self._instances
+        if not found:
+            raise NoServiceError(f"no aerorom service instance under prefix {self.prefix!r} answered")
+        if instance is not None:
+            return [instance]
+
+        def serves(cat: dict) -> bool:
+            return any(rom in (e["id"], e["name"], e["content_hash"], e["content_hash"].split(":")[-1])
+                       for e in cat["roms"])
+
+        ids = [iid for iid, cat in found.items() if serves(cat)] or list(found)
+        random.shuffle(ids)  # ties go anywhere, so simultaneous opens spread
+        return sorted(ids, key=lambda iid: found[iid]["sessions"] / max(1, found[iid]["max_sessions"]))
+
+    def _open(self, rom: str, options: dict, instance: str | None, t: float) -> dict:
+        last: AeroromError | None = None
+        for iid in self._candidates(rom, instance, t):
+            try:
+                return self._ctl(iid, "open", P.open_request(rom, self.client_id, options), timeout=t)
+            except AeroromError as e:
+                if e.code not in ("too_many_sessions", "shutting_down", "no_service"):
+                    raise
+                last = e
+        assert last is not None
+        raise last
+
+    def _ctl(self, iid: str, op: str, msg: dict, timeout: float | None = None) -> dict:
+        t = self.timeout if timeout is None else timeout
+        replies = self.zenoh.get(self.keys.ctl(iid, op), payload=P.encode(msg), encoding=_ENCODING, timeout=t)
+        for reply in replies:
+            ok = reply.ok
+            if ok is None:
+                continue
+            answer = P.decode(ok.payload.to_bytes(), _MAX_REPLY_BYTES)
+            if "error" in answer:
+                raise error_from_reply(answer)
+            return answer
+        raise NoServiceError(f"instance {iid} did not answer '{op}' within {t:g} s", instance=iid)
+
+    # -- lifecycle ------------------------------------------------------------
+    def close(self) -> None:
+        """Close every open session, undeclare the client token, close Zenoh (if this object opened it)."""
+        if self.closed:
+            return
+        self.closed = True
+        for s in list(self._sessions):
+            s.close()
+        self._watchdog.stop()
+        try:
+            self._token.undeclare()
+        except zenoh.ZError:
+            pass
+        if self._owns:
+            self.zenoh.close()
+
+    def __enter__(self) -> "Service":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def connect(endpoint: str | Iterable[str] | None = P.DEFAULT_ENDPOINT, *, prefix: str = P.DEFAULT_PREFIX,
+            mode: str = "client", config: zenoh.Config | str | None = None, timeout: float = 10.0,
+            wait: bool = True) -> Service:
+    """Connect to the aerorom service reachable at ``endpoint`` (a Zenoh endpoint or several).
+
+    ``mode`` is the Zenoh mode of this client (``client``: connect only;
+    ``peer``: also listen on an ephemeral loopback port). ``config``: a
+    ``zenoh.Config`` used as is, or a JSON5 file path for other Zenoh
+    settings. With ``wait``, keeps trying to reach the endpoint and returns
+    once an instance answers (or raises
+    :class:`~aerorom_client.errors.NoServiceError` after ``timeout`` seconds).
+    Zenoh reconnects the link by itself when the service's side comes back.
+    """
+    if isinstance(config, zenoh.Config):
+        conf = config
+    else:
+        conf = zenoh_config(endpoint, mode=mode, file=config)
+    deadline = _mono() + timeout
+    while True:
+        try:
+            z = zenoh.open(conf)  # in client mode this fails at once when no endpoint answers
+            break
+        except zenoh.ZError as e:
+            if not wait or _mono() >= deadline:
+                raise NoServiceError(f"cannot reach {endpoint}: {e}", endpoint=str(endpoint)) from None
+            time.sleep(0.1)
+    service = Service(z, prefix=prefix, timeout=timeout)
+    if wait:
+        try:
+            service.wait(timeout)
+        except BaseException:
+            service.close()
+            raise
+    return service

@@ -1,0 +1,483 @@
+"""Adaptive correction-factor sampling (seed sec. 2.6.1, fig. 2.9, eqs. 2.21-2.22).
+
+Start from a Latin hypercube (plus zero-amplitude points), evaluate a cheap
+*oracle* there (the config's simplified model; third-order piston theory for
+the hypersonic airfoil), fit kriging surfaces of ``f_c``, add the point of
+largest kriging mean squared error ``s^2`` and repeat until
+
+    max_x s^2(x) < tol * sigma^2                                   (eq. 2.22)
+
+or the budget of points is spent. The full-order model is then run at the
+chosen points by the builder (through the cached, parallel runner).
+
+Which surfaces drive the rule: every (step-response Mach, Mach region,
+output) surface of ``f_c`` that the ROM will have (``[sampling]
+adaptive_outputs`` narrows the outputs). The rule uses the largest ratio
+``s_j^2(x) / sigma_j^2`` over all of them, so every surface meets eq. 2.22
+when the loop stops. The seed's eq. 3.4 prints ``s^2 / sigma < 0.01``; we read
+it as eq. 2.22 (``sigma^2`` is what smt and MATLAB call the process variance).
+
+The maximum search (``max_mse_search``): the ratio on a scrambled Sobol cloud
+of ``candidates`` points plus the box corners, then L-BFGS-B with the analytic
+gradient of eq. 2.21 from the ``local_starts`` best, mutually distant cloud
+points; the best local optimum is the new point. ``tests/test_adaptive.py``
+checks it against a brute-force grid.
+
+Hyperparameters: ``s^2 / sigma^2`` depends only on theta and the point
+locations, not on the sampled values, so between re-optimizations the loop
+keeps theta frozen and only refactors ``R`` (what
+:func:`.kriging.refit_with_theta` does, without the mean). Theta is
+re-optimized by maximum likelihood (:func:`mle_theta`: smt's reduced
+likelihood, maximized here with L-BFGS-B and its analytic gradient, which is
+10-100x faster than smt's own optimizers at these sizes; warm-started at the
+current theta plus one random start) once the points have grown by 10% or by ``refit_every``, whichever comes
+first (so after every point while there are at most 10: with a handful of points
+smt's likelihood often puts theta at its upper bound, a surface with no
+correlation), and always before the loop accepts convergence, so the
+stopping rule holds for fitted, not stale, theta.
+"""
+
+from __future__ import annotations
+
+import warnings
+from dataclasses import dataclass, field
+from typing import Any, Callable, Mapping, Sequence
+
+import numpy as np
+from scipy import linalg, optimize
+from scipy.stats import qmc
+
+from ..online.kriging import KrigingSurfaces
+from ..progress import Progress
+from .kriging import SMT_THETA_BOUNDS, fit_surfaces, refit_with_theta
+
+__all__ = ["MSEField", "mle_theta", "max_mse_search", "adaptive_sample", "AdaptiveResult", "SearchResult", "fc_targets"]
+
+_BLOCK = 512
+
+
+class MSEField:
+    """``s^2(x) / sigma^2`` of one kriging surface (eq. 2.21) and its gradient, in plain numpy.
+
+    ``s^2 / sigma^2 = 1 - r^T R^-1 r + u^T (F^T R^-1 F)^-1 u``, ``u = F^T R^-1 r - f``,
+    with smt's input standardisation, kernel ``exp(-sum theta_k |dx_k|^power)``
+    and ``nugget`` on the diagonal of ``R``: the same quantity as
+    ``KrigingSurfaces.variance(x)[:, j] / sigma2[j]``.
+    """
+
+    def __init__(self, x_train, x_offset, x_scale, theta, *, nugget: float = 1e-10, poly: str = "constant",
+                 power: float = 2.0):
+        self.x_offset = np.asarray(x_offset, dtype=np.float64)
+        self.x_scale = np.asarray(x_scale, dtype=np.float64)
+        self.xn = (np.asarray(x_train, dtype=np.float64) - self.x_offset) / self.x_scale  # (n, d)
+        self.theta = np.asarray(theta, dtype=np.float64).reshape(-1)
+        self.power = float(power)
+        self.poly = poly
+        n, d = self.xn.shape
+        if self.theta.shape != (d,):
+            raise ValueError(f"theta must have shape ({d},), got {self.theta.shape}")
+        dx = self.xn[:, None, :] - self.xn[None, :, :]
+        R = np.exp(-np.sum(self.theta * np.abs(dx) ** self.power, axis=-1))
+        np.fill_diagonal(R, 1.0 + nugget)
+        cho = linalg.cho_factor(R, lower=True)
+        self.Rinv = linalg.cho_solve(cho, np.eye(n))
+        F = self._f(self.xn)
+        self.M = F.T @ self.Rinv  # (k, n) = F^T R^-1
+        self.A = np.linalg.inv(self.M @ F)  # (F^T R^-1 F)^-1
+
+    @classmethod
+    def from_surfaces(cls, surf: KrigingSurfaces, j: int) -> "MSEField":
+        return cls(surf.x_train, surf.x_offset, surf.x_scale, surf.theta[j], nugget=surf.nugget, poly=surf.poly,
+                   power=surf.power)
+
+    def _f(self, xn: np.ndarray) -> np.ndarray:
+        one = np.ones((xn.shape[0], 1))
+        return one if self.poly == "constant" else np.hstack([one, xn])
+
+    def ratio(self, x: np.ndarray) -> np.ndarray:
+        """``s^2 / sigma^2`` at ``x`` (B, d) -> (B,), clipped at 0 like smt."""
+        x = np.atleast_2d(np.asarray(x, dtype=np.float64))
+        out = np.empty(x.shape[0])
+        for b0 in range(0, x.shape[0], _BLOCK):
+            xs = (x[b0 : b0 + _BLOCK] - self.x_offset) / self.x_scale
+            r = np.exp(-np.einsum("bnd,d->bn", np.abs(xs[:, None, :] - self.xn[None]) ** self.power, self.theta))
+            a = r @ self.Rinv
+            u = r @ self.M.T - self._f(xs)
+            out[b0 : b0 + _BLOCK] = 1.0 - np.sum(r * a, axis=1) + np.einsum("bk,kl,bl->b", u, self.A, u)
+        return np.maximum(out, 0.0)
+
+    def ratio_and_grad(self, x: np.ndarray) -> tuple[float, np.ndarray]:
+        """``s^2 / sigma^2`` at one point ``x`` (d,) and its gradient with respect to ``x`` (raw units)."""
+        xs = (np.asarray(x, dtype=np.float64) - self.x_offset) / self.x_scale
+        dx = xs[None, :] - self.xn  # (n, d)
+        r = np.exp(-(np.abs(dx) ** self.power) @ self.theta)
+        if self.power == 2.0:
+            dkern = 2.0 * dx
+        else:
+            dkern = self.power * np.abs(dx) ** (self.power - 1.0) * np.sign(dx)
+        J = -(r[:, None] * dkern * self.theta)  # dr/dxs (n, d)
+        a = self.Rinv @ r
+        f = self._f(xs[None, :])[0]
+        u = self.M @ r - f
+        Au = self.A @ u
+        value = 1.0 - r @ a + u @ Au
+        Jf = np.zeros((f.size, xs.size))
+        if self.poly != "constant":
+            Jf[1:] = np.eye(xs.size)
+        grad = -2.0 * (a @ J) + 2.0 * Au @ (self.M @ J - Jf)
+        return float(value), grad / self.x_scale
+
+
+def standardise(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """smt's input standardisation: offset = mean, scale = std (ddof 1), 1 where a column is constant."""
+    off = x.mean(axis=0)
+    sc = x.std(axis=0, ddof=1) if x.shape[0] > 1 else np.ones(x.shape[1])
+    sc = np.where(sc > 0.0, sc, 1.0)
+    return off, sc
+
+
+def _neg_likelihood(log_theta: np.ndarray, D: np.ndarray, y: np.ndarray, F: np.ndarray, nugget: float):
+    """``log sigma^2 + log|R| / n`` (smt's reduced likelihood, negated and divided by n) and its gradient in log10 theta."""
+    n = y.size
+    theta = 10.0**log_theta
+    R = np.exp(-np.tensordot(theta, D, axes=1))
+    R[np.diag_indices(n)] = 1.0 + nugget
+    try:
+        C = linalg.cholesky(R, lower=True)
+    except linalg.LinAlgError:
+        return 1e10, np.zeros_like(log_theta)
+    Ft = linalg.solve_triangular(C, F, lower=True)
+    yt = linalg.solve_triangular(C, y, lower=True)
+    beta = np.linalg.lstsq(Ft, yt, rcond=None)[0]
+    rho = yt - Ft @ beta
+    sigma2 = float(rho @ rho) / n
+    if not sigma2 > 0.0:
+        return 1e10, np.zeros_like(log_theta)
+    value = np.log(sigma2) + 2.0 * np.sum(np.log(np.diag(C))) / n
+    alpha = linalg.solve_triangular(C.T, rho, lower=False)  # R^-1 (y - F beta)
+    Rinv = linalg.cho_solve((C, True), np.eye(n))
+    grad = np.empty_like(log_theta)
+    for k in range(theta.size):
+        A = D[k] * R  # -dR/dtheta_k
+        grad[k] = (alpha @ A @ alpha / sigma2 - np.sum(Rinv * A)) / n
+    return value, grad * theta * np.log(10.0)
+
+
+def mle_theta(
+    x: np.ndarray,
+    y: np.ndarray,
+    *,
+    starts: np.ndarray,
+    poly: str = "constant",
+    power: float = 2.0,
+    nugget: float = 1e-10,
+    bounds: tuple[float, float] = SMT_THETA_BOUNDS,
+) -> tuple[np.ndarray, float]:
+    """Maximum-likelihood theta (d,) of one surface over ``x`` (n, d), ``y`` (n,), in smt's standardised units.
+
+    The likelihood is smt ``KRG``'s reduced likelihood (concentrated over
+    beta and sigma^2; what ``fit_surfaces`` maximizes); here L-BFGS-B with its
+    analytic gradient in log10 theta from each row of ``starts`` (k, d),
+    within smt's bounds. Returns theta and ``-(log sigma^2 + log|R| / n)``.
+    """
+    off, sc = standardise(x)
+    xn = (x - off) / sc
+    ys = (y - y.mean()) / (y.std(ddof=1) if y.size > 1 and y.std() > 0 else 1.0)
+    D = np.abs(xn[None, :, :] - xn[:, None, :]).transpose(2, 0, 1) ** power  # (d, n, n)
+    one = np.ones((x.shape[0], 1))
+    F = one if poly == "constant" else np.hstack([one, xn])
+    lb = np.log10(bounds)
+    best_v, best_t = np.inf, None
+    for z0 in np.atleast_2d(starts):
+        z0 = np.clip(np.log10(np.clip(z0, *bounds)), *lb)
+        res = optimize.minimize(_neg_likelihood, z0, args=(D, ys, F, nugget), jac=True, method="L-BFGS-B",
+                                bounds=[tuple(lb)] * z0.size, options={"maxiter": 200})
+        if res.fun < best_v:
+            best_v, best_t = float(res.fun), 10.0**res.x
+    return best_t, -best_v
+
+
+@dataclass
+class SearchResult:
+    x: np.ndarray  # (d,) location of the largest ratio found
+    ratio: float  # max over fields of s^2 / sigma^2 there
+    field: int  # index of the field that attains it
+    cloud_best: float  # the best ratio on the candidate cloud alone
+
+
+def _cloud(lo: np.ndarray, hi: np.ndarray, n: int, seed: int) -> np.ndarray:
+    """A scrambled Sobol cloud of ``n`` points in the live dimensions, plus every corner (up to 2^10)."""
+    live = np.flatnonzero(hi > lo)
+    x = np.repeat(lo[None, :], max(n, 1), axis=0)
+    if live.size == 0:
+        return x[:1]
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)  # Sobol balance warning when n is not a power of two
+        u = qmc.Sobol(d=live.size, scramble=True, seed=seed).random(max(n, 1))
+    x[:, live] = lo[live] + u * (hi[live] - lo[live])
+    if live.size <= 10:
+        corners = np.repeat(lo[None, :], 2**live.size, axis=0)
+        bits = (np.arange(2**live.size)[:, None] >> np.arange(live.size)) & 1
+        corners[:, live] = np.where(bits == 1, hi[live], lo[live])
+        x = np.vstack([x, corners])
+    return x
+
+
+def max_mse_search(
+    fields: Sequence[MSEField],
+    lo: np.ndarray,
+    hi: np.ndarray,
+    *,
+    candidates: int = 4096,
+    local_starts: int = 4,
+    seed: int = 1,
+    cloud: np.ndarray | None = None,
+) -> SearchResult:
+    """The largest ``max_j s_j^2(x) / sigma_j^2`` over the box ``[lo, hi]`` (dimensions with lo == hi are held).
+
+    A Sobol cloud of ``candidates`` points plus the corners (or ``cloud``),
+    then bounded L-BFGS-B with the analytic gradient from the
+    ``local_starts`` best cloud points that are at least 0.1 apart (in units
+    of the box side), each on the field that dominates at its start.
+    """
+    lo = np.asarray(lo, dtype=np.float64)
+    hi = np.asarray(hi, dtype=np.float64)
+    if not fields:
+        raise ValueError("max_mse_search needs at least one field")
+    pts = _cloud(lo, hi, candidates, seed) if cloud is None else np.asarray(cloud, dtype=np.float64)
+    vals = np.stack([f.ratio(pts) for f in fields])  # (F, B)
+    best_field = np.argmax(vals, axis=0)
+    combined = vals[best_field, np.arange(pts.shape[0])]
+    order = np.argsort(-combined, kind="stable")
+    live = np.flatnonzero(hi > lo)
+    span = np.where(hi > lo, hi - lo, 1.0)
+    starts: list[int] = []
+    for i in order:
+        if len(starts) >= local_starts:
+            break
+        if all(np.max(np.abs(pts[i] - pts[k]) / span) >= 0.1 for k in starts):
+            starts.append(int(i))
+    i0 = int(order[0])
+    best = SearchResult(x=pts[i0].copy(), ratio=float(combined[i0]), field=int(best_field[i0]),
+                        cloud_best=float(combined[i0]))
+    if live.size == 0:
+        return best
+    bounds = list(zip(lo[live], hi[live]))
+    for i in starts:
+        fld = fields[int(best_field[i])]
+        base = pts[i].copy()
+
+        def neg(z, fld=fld, base=base):
+            base[live] = z
+            v, g = fld.ratio_and_grad(base)
+            return -v, -g[live]
+
+        res = optimize.minimize(neg, pts[i][live], jac=True, method="L-BFGS-B", bounds=bounds,
+                                options={"maxiter": 200, "gtol": 1e-12, "ftol": 1e-14})
+        x = pts[i].copy()
+        x[live] = np.clip(res.x, lo[live], hi[live])
+        per = np.array([f.ratio(x[None, :])[0] for f in fields])
+        k = int(np.argmax(per))
+        if per[k] > best.ratio:
+            best = SearchResult(x=x, ratio=float(per[k]), field=k, cloud_best=best.cloud_best)
+    return best
+
+
+@dataclass
+class AdaptiveResult:
+    x: np.ndarray  # (n, d) every point, the initial ones first, then in the order added
+    y: np.ndarray  # (n, q) oracle values
+    n_initial: int
+    converged: bool  # max s^2 / sigma^2 < tol at the end (with freshly optimized theta)
+    ratio: float  # the final max s^2 / sigma^2
+    tol: float
+    history: list[dict[str, Any]] = field(default_factory=list)  # per search: points, ratio, surface, theta_reoptimized
+    surfaces: dict[tuple[int, int], KrigingSurfaces] = field(default_factory=dict)  # (group, region) -> fit
+
+    @property
+    def n_added(self) -> int:
+        return int(self.x.shape[0] - self.n_initial)
+
+    def summary(self) -> dict[str, Any]:
+        """JSON-friendly record for provenance."""
+        return {
+            "n_initial": int(self.n_initial), "n_added": self.n_added, "n_points": int(self.x.shape[0]),
+            "converged": bool(self.converged), "final_ratio": float(self.ratio), "tol": float(self.tol),
+            "ratio_history": [float(h["ratio"]) for h in self.history],
+            "output_history": [str(h["output"]) for h in self.history],
+            "reoptimized_at": [int(h["points"]) for h in self.history if h["theta_reoptimized"]],
+        }
+
+
+def _region_masks(x: np.ndarray, edges: np.ndarray | None) -> list[np.ndarray]:
+    if edges is None or edges.size <= 2:
+        return [np.ones(x.shape[0], dtype=bool)]
+    return [(x[:, 0] >= edges[r]) & (x[:, 0] <= edges[r + 1]) for r in range(edges.size - 1)]
+
+
+def adaptive_sample(
+    oracle: Callable[[np.ndarray], np.ndarray],
+    lo: Sequence[float],
+    hi: Sequence[float],
+    x0: np.ndarray,
+    *,
+    targets: Callable[[np.ndarray, np.ndarray], np.ndarray] | None = None,
+    y0: np.ndarray | None = None,
+    region_edges: Sequence[float] | None = None,
+    tol: float = 0.01,
+    budget: int = 300,
+    candidates: int = 4096,
+    local_starts: int = 4,
+    refit_every: int = 10,
+    kriging: Mapping[str, Any] | None = None,
+    seed: int = 1,
+    names: Sequence[str] | None = None,
+    progress: bool | None = None,
+) -> AdaptiveResult:
+    """Add points of largest kriging MSE to ``x0`` until eq. 2.22 holds on every surface or ``budget`` points.
+
+    ``oracle(x)`` (b, d) -> (b, q) evaluates the cheap model; ``targets(x, y)``
+    -> (G, p, n) turns all oracle values so far into the kriged quantities
+    (default: ``y`` itself, one group), fitted separately per group and per
+    Mach region (``region_edges`` on input 0, inclusive as in the builder).
+    ``budget`` counts every point, the initial ones included. ``kriging``
+    may set ``corr``, ``poly``, ``nugget`` (as in :func:`.kriging.fit_surfaces`)
+    and ``n_start`` (Latin-hypercube starts of the first likelihood
+    maximization; re-optimizations start from the current theta plus one
+    random start); other keys are ignored. Deterministic for a given ``seed``.
+    """
+    lo_a, hi_a = np.asarray(lo, dtype=np.float64), np.asarray(hi, dtype=np.float64)
+    x = np.array(x0, dtype=np.float64, ndmin=2)
+    if x.shape[1] != lo_a.size:
+        raise ValueError(f"x0 has {x.shape[1]} columns, the box {lo_a.size}")
+    if not 0 < tol < 1:
+        raise ValueError(f"tol must be in (0, 1), got {tol}")
+    y = np.asarray(oracle(x) if y0 is None else y0, dtype=np.float64)
+    if y.ndim == 1:
+        y = y[:, None]
+    targets = targets or (lambda xx, yy: yy.T[None])
+    kr = dict(corr="squar_exp", poly="constant", n_start=5, nugget=1e-10)
+    kr.update({k: v for k, v in (kriging or {}).items() if k in kr})
+    edges = None if region_edges is None else np.asarray(region_edges, dtype=np.float64)
+    R = 1 if edges is None or edges.size <= 2 else edges.size - 1
+    boxes = []
+    for r in range(R):
+        blo, bhi = lo_a.copy(), hi_a.copy()
+        if R > 1:
+            blo[0], bhi[0] = edges[r], edges[r + 1]
+        boxes.append((blo, bhi))
+    clouds = [_cloud(b[0], b[1], candidates, seed + 7919 * r) for r, b in enumerate(boxes)]
+
+    theta: dict[tuple[int, int], np.ndarray] = {}
+    power = 2.0 if kr["corr"] == "squar_exp" else 1.0
+
+    rng = np.random.default_rng(seed)
+    lb = np.log10(SMT_THETA_BOUNDS)
+
+    def fit(warm: bool) -> None:
+        t = targets(x, y)
+        for r, sel in enumerate(_region_masks(x, edges)):
+            if sel.sum() < 2:
+                raise ValueError(f"adaptive sampling: Mach region {r} has {int(sel.sum())} points; need at least 2")
+            d = x.shape[1]
+            for g in range(t.shape[0]):
+                rows = []
+                for j in range(t.shape[1]):
+                    if warm:  # the current theta and one random start
+                        starts = np.vstack([theta[(g, r)][j], 10.0 ** rng.uniform(*lb, size=(1, d))])
+                    else:  # smt's default 0.01 and n_start Latin-hypercube starts in log10 theta
+                        lhs = qmc.LatinHypercube(d=d, seed=rng).random(kr["n_start"])
+                        starts = np.vstack([np.full(d, 0.01), 10.0 ** (lb[0] + lhs * (lb[1] - lb[0]))])
+                    rows.append(mle_theta(x[sel], t[g][j, sel], starts=starts, poly=kr["poly"], power=power,
+                                          nugget=kr["nugget"])[0])
+                theta[(g, r)] = np.array(rows)
+
+    def search() -> tuple[SearchResult, tuple[int, int, int]]:
+        best, where = None, None
+        for r, sel in enumerate(_region_masks(x, edges)):
+            xr = x[sel]
+            x_off, x_sc = standardise(xr)
+            keys = sorted(k for k in theta if k[1] == r)
+            fields, labels = [], []
+            for key in keys:
+                for j, th in enumerate(theta[key]):
+                    fields.append(MSEField(xr, x_off, x_sc, th, nugget=kr["nugget"], poly=kr["poly"], power=power))
+                    labels.append((key[0], r, j))
+            res = max_mse_search(fields, *boxes[r], local_starts=local_starts, seed=seed, cloud=clouds[r])
+            if best is None or res.ratio > best.ratio:
+                best, where = res, labels[res.field]
+        return best, where
+
+    n_initial = x.shape[0]
+    history: list[dict[str, Any]] = []
+    fit(warm=False)
+    since, n_at_fit = 0, x.shape[0]
+    fresh = True
+    converged = False
+    with Progress(max(budget - n_initial, 0), "adaptive sampling", enabled=progress) as bar:
+        while True:
+            res, (g, r, j) = search()
+            history.append({"points": int(x.shape[0]), "ratio": res.ratio, "group": g, "region": r,
+                            "output": names[j] if names else j, "theta_reoptimized": fresh})
+            if res.ratio < tol:
+                if fresh:
+                    converged = True
+                    break
+                fit(warm=True)
+                since, fresh, n_at_fit = 0, True, x.shape[0]
+                continue
+            if x.shape[0] >= budget:
+                break
+            y_new = np.asarray(oracle(res.x[None, :]), dtype=np.float64).reshape(1, -1)
+            x = np.vstack([x, res.x[None, :]])
+            y = np.vstack([y, y_new])
+            bar.advance()
+            since += 1
+            fresh = False
+            if since >= min(refit_every, max(1, int(np.ceil(0.1 * n_at_fit)))):
+                fit(warm=True)
+                since, fresh, n_at_fit = 0, True, x.shape[0]
+    surfaces = {}
+    t = targets(x, y)
+    for r, sel in enumerate(_region_masks(x, edges)):
+        for g in range(t.shape[0]):
+            surfaces[(g, r)] = refit_with_theta(theta[(g, r)], x[sel], t[g][:, sel], corr=kr["corr"], poly=kr["poly"],
+                                                nugget=kr["nugget"], seed=seed)
+    return AdaptiveResult(x=x, y=y, n_initial=n_initial, converged=converged, ratio=float(history[-1]["ratio"]),
+                          tol=float(tol), history=history, surfaces=surfaces)
+
+
+def fc_targets(
+    *,
+    n_conditions: int,
+    q0_machs: np.ndarray,
+    q0_values: np.ndarray,
+    settled_plus: np.ndarray,
+    settled_minus: np.ndarray,
+    delta: np.ndarray,
+    outputs: Sequence[int] | None = None,
+) -> Callable[[np.ndarray, np.ndarray], np.ndarray]:
+    """``targets(x, y) -> (S, p, n)``: ``f_c = (y_nonlin + delta) / (y_lin + delta)`` (eq. 2.10) per step Mach.
+
+    As in the builder: ``y_nonlin = y - Q0(M)`` on the linear ``Q0`` table
+    (``builder.q0_at``) and ``y_lin = sum_i (d_i+ H+_i + d_i- H-_i)[inf]``
+    from the settled step responses ``settled_plus/minus`` (S, m, p).
+    ``outputs`` picks the output columns that drive the stopping rule.
+    """
+    from .builder import q0_at
+
+    cols = None if outputs is None else np.asarray(outputs, dtype=np.int64)
+
+    def targets(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        if n_conditions:
+            y0 = q0_at(q0_machs, q0_values, x[:, 0])
+        else:
+            y0 = np.broadcast_to(q0_values[0], y.shape)
+        q = x[:, n_conditions:]
+        qp, qm = np.maximum(q, 0.0), np.maximum(-q, 0.0)
+        y_lin = np.einsum("ni,sip->snp", qp, settled_plus) + np.einsum("ni,sip->snp", qm, settled_minus)
+        fc = (y - y0 + delta) / (y_lin + delta)  # (S, n, p)
+        fc = np.swapaxes(fc, 1, 2)
+        return fc if cols is None else fc[:, cols]
+
+    return targets

@@ -1,0 +1,100 @@
+"""``aerorom serve``: its flags are generated from the declared :class:`ServeConfig` options, one each.
+
+``--config FILE``: a ``.toml`` file holds serve options (top-level keys named
+as the options, e.g. ``listen = ["tcp/127.0.0.1:7447"]``); a ``.json5`` or
+``.json`` file is a Zenoh configuration (same as ``--zenoh-config``).
+Flags given on the command line win over the file.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+from pathlib import Path
+
+from ..options import Options
+from .config import ServeConfig, declare_serve_options
+
+__all__ = ["add_serve_parser", "cmd_serve", "config_from_args", "flag_of"]
+
+
+def flag_of(name: str) -> str:
+    return "--" + name.replace("_", "-")
+
+
+def add_serve_parser(subparsers) -> argparse.ArgumentParser:
+    """Add the ``serve`` subcommand to an ``argparse`` subparsers object."""
+    s = subparsers.add_parser(
+        "serve", help="serve ROMs over Zenoh until SIGINT/SIGTERM",
+        description="Serve ROMs one time step at a time over Zenoh (docs/protocol.md). "
+                    "Defaults: peer mode, listen tcp/127.0.0.1:7447, no scouting, prefix 'aerorom'.",
+    )
+    s.add_argument("--config", metavar="FILE",
+                   help="serve options (.toml, keys named as the options) or a Zenoh configuration (.json5/.json)")
+    for o in declare_serve_options(Options("serve")).declarations():
+        kw: dict = {"dest": o.name, "default": None, "help": f"{o.desc} (default: {o.default!r})"}
+        if o.types == (list,):
+            kw.update(nargs="+", metavar="PATH" if o.name == "roms" else "ENDPOINT")
+        elif o.types is not None:
+            kw["type"] = o.types[0]
+        if o.values is not None:
+            kw["choices"] = list(o.values)
+        s.add_argument(flag_of(o.name), **kw)
+    s.set_defaults(func=cmd_serve)
+    return s
+
+
+def config_from_args(args: argparse.Namespace) -> ServeConfig:
+    names = [o.name for o in declare_serve_options(Options("serve")).declarations()]
+    given = {n: getattr(args, n) for n in names if getattr(args, n, None) is not None}
+    path = getattr(args, "config", None)
+    if path is None:
+        return ServeConfig(**given)
+    if Path(path).suffix.lower() in (".json5", ".json"):
+        given.setdefault("zenoh_config", path)
+        return ServeConfig(**given)
+    return ServeConfig.from_file(path, **given)
+
+
+def cmd_serve(args: argparse.Namespace) -> int:
+    """Load the ROMs, serve until SIGINT/SIGTERM, shut down cleanly."""
+    from .service import Service
+
+    cfg = config_from_args(args)
+    logging.basicConfig(level=getattr(logging, cfg.log_level.upper()), stream=sys.stderr,
+                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    service = Service(cfg)
+    try:
+        service.start()
+    except Exception as e:  # zenoh.ZError: an endpoint in use or unreachable, a bad Zenoh config
+        if type(e).__name__ != "ZError":
+            raise
+        print(f"aerorom serve: error: Zenoh refused to start ({e}); check --listen/--connect/--zenoh-config",
+              file=sys.stderr)
+        return 2
+    ids = ", ".join(e.id for e in service.registry.entries())
+    where = " ".join(cfg.listen) or "(no listener)"
+    if cfg.connect:
+        where += " connected to " + " ".join(cfg.connect)
+    print(f"aerorom serve: ready: instance {service.iid}, prefix {cfg.prefix}, {cfg.mode} on {where}, ROMs: {ids}",
+          flush=True)
+    service.serve_forever()
+    print(f"aerorom serve: instance {service.iid} stopped", flush=True)
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m aerorom_service.serve``: the same as ``aerorom serve``."""
+    p = argparse.ArgumentParser(prog="aerorom")
+    sub = p.add_subparsers(dest="command", required=True)
+    add_serve_parser(sub)
+    args = p.parse_args(["serve", *(sys.argv[1:] if argv is None else argv)])
+    from ..options import OptionError
+    from ..rom.model import RomError
+
+    try:
+        return cmd_serve(args)
+    except (OptionError, RomError) as e:
+        print(f"aerorom serve: error: {e}", file=sys.stderr)
+        return 2

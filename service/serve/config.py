@@ -1,0 +1,149 @@
+"""The service's configuration: every setting declared once, mirrored 1:1 by ``aerorom serve`` flags.
+
+Precedence: declared default < ``--config FILE.toml`` < command-line flag.
+``zenoh_config`` names a JSON5 Zenoh configuration supplying every other
+Zenoh setting (timeouts, TLS, ...); ``mode``, ``listen``, ``connect`` and
+scouting (always off) are applied on top of it.
+"""
+
+from __future__ import annotations
+
+import json
+import secrets
+import tomllib
+from pathlib import Path
+from typing import Any
+
+from aerorom_client.protocol import DEFAULT_ENDPOINT, DEFAULT_PREFIX, MAX_MESSAGE_BYTES, check_id, check_prefix
+
+from ..options import OptionError, Options
+
+__all__ = ["ServeConfig", "declare_serve_options", "ConfigFileError"]
+
+
+class ConfigFileError(OptionError):
+    """A serve configuration file that cannot be read."""
+
+
+def _positive(x) -> bool:
+    return x > 0
+
+
+def _non_negative(x) -> bool:
+    return x >= 0
+
+
+def _prefix_ok(x) -> bool:
+    try:
+        check_prefix(x)
+        return True
+    except ValueError:
+        return False
+
+
+def _id_ok(x) -> bool:
+    try:
+        check_id("instance", x)
+        return True
+    except ValueError:
+        return False
+
+
+def _endpoints_ok(x) -> bool:
+    return all(isinstance(e, str) and "/" in e for e in x)
+
+
+def declare_serve_options(opts: Options) -> Options:
+    d = opts.declare
+    d("roms", [], types=list, desc="ROM files (.arom) and/or folders of them; none: the embedded default ROM (built on first use)")
+    d("listen", [DEFAULT_ENDPOINT], types=list, check=_endpoints_ok, check_desc="must be Zenoh endpoints like tcp/127.0.0.1:7447",
+      desc="Zenoh endpoints to listen on")
+    d("connect", [], types=list, check=_endpoints_ok, check_desc="must be Zenoh endpoints like tcp/127.0.0.1:7447",
+      desc="Zenoh endpoints to connect to (a router, or other peers)")
+    d("mode", "peer", types=str, values=("peer", "client", "router"), desc="Zenoh session mode of this instance")
+    d("prefix", DEFAULT_PREFIX, types=str, check=_prefix_ok, check_desc="must be key chunks without wildcards",
+      desc="key-expression prefix of every key (several services can share one Zenoh network)")
+    d("instance_id", None, types=str, check=_id_ok, check_desc="must be 1-64 letters, digits, '_' or '-'",
+      desc="this instance's id in keys (default: random)")
+    d("max_sessions", 1000, types=int, check=_positive, check_desc="must be > 0", desc="sessions this instance holds at most")
+    d("idle_timeout", 600.0, types=float, check=_non_negative, check_desc="must be >= 0",
+      desc="seconds without a step or control request before a session is freed (0: never)")
+    d("client_grace", 1.0, types=float, check=_non_negative, check_desc="must be >= 0",
+      desc="seconds a client's liveliness token may be gone before its sessions are freed")
+    d("max_message_bytes", MAX_MESSAGE_BYTES, types=int, check=_positive, check_desc="must be > 0",
+      desc="largest payload accepted; larger ones get a too_large error")
+    d("reply_cache", 64, types=int, check=_positive, check_desc="must be > 0",
+      desc="step replies kept per session for retries of the same seq (>= the clients' pipelining window)")
+    d("queue_depth", 4096, types=int, check=_positive, check_desc="must be > 0",
+      desc="incoming step messages buffered before Zenoh applies back-pressure (never dropped)")
+    d("max_batch", 256, types=int, check=_positive, check_desc="must be > 0",
+      desc="queued step requests evaluated together at most (sessions of one ROM and options; 1: no batching)")
+    d("zenoh_config", None, types=str, desc="JSON5 Zenoh configuration file for all other Zenoh settings")
+    d("log_level", "info", types=str, values=("debug", "info", "warning", "error"), desc="log level (stderr)")
+    return opts
+
+
+class ServeConfig:
+    """Typed, validated settings of one service instance (attributes named as the options)."""
+
+    def __init__(self, **values: Any):
+        self.options = declare_serve_options(Options("serve config"))
+        self.options.update(values)
+
+    @classmethod
+    def from_file(cls, path: str | Path, **overrides: Any) -> "ServeConfig":
+        """A TOML file whose top-level keys are option names, then ``overrides`` on top."""
+        path = Path(path)
+        try:
+            data = tomllib.loads(path.read_text())
+        except OSError as e:
+            raise ConfigFileError(f"cannot read serve config {path}: {e.strerror or e}") from None
+        except tomllib.TOMLDecodeError as e:
+            raise ConfigFileError(f"serve config {path} is not valid TOML: {e}") from None
+        base = path.parent
+        for key in ("roms",):
+            if key in data and isinstance(data[key], list):
+                data[key] = [str((base / p) if not Path(p).is_absolute() else p) for p in data[key]]
+        if isinstance(data.get("zenoh_config"), str) and not Path(data["zenoh_config"]).is_absolute():
+            data["zenoh_config"] = str(base / data["zenoh_config"])
+        cfg = cls()
+        cfg.options.where = f"serve config {path}"
+        cfg.options.update(data)
+        cfg.options.where = "serve config"
+        cfg.options.update(overrides)
+        return cfg
+
+    def __getattr__(self, name: str) -> Any:
+        if name == "options":
+            raise AttributeError(name)
+        try:
+            return self.options[name]
+        except OptionError:
+            raise AttributeError(f"ServeConfig has no option {name!r}") from None
+
+    def as_dict(self) -> dict[str, Any]:
+        return self.options.as_dict()
+
+    def resolved_instance_id(self) -> str:
+        return self.instance_id or secrets.token_hex(6)
+
+    def zenoh(self):
+        """The ``zenoh.Config`` of this instance (scouting off, endpoints as configured)."""
+        import zenoh
+
+        if self.zenoh_config:
+            try:
+                conf = zenoh.Config.from_file(self.zenoh_config)
+            except Exception as e:
+                raise ConfigFileError(f"cannot use Zenoh config {self.zenoh_config}: {e}") from None
+        else:
+            conf = zenoh.Config()
+        conf.insert_json5("mode", json.dumps(self.mode))
+        conf.insert_json5("scouting/multicast/enabled", "false")
+        conf.insert_json5("scouting/gossip/enabled", "false")
+        listen = list(self.listen)
+        if not listen and self.mode != "client":
+            listen = ["tcp/127.0.0.1:0"]
+        conf.insert_json5("listen/endpoints", json.dumps(listen))
+        conf.insert_json5("connect/endpoints", json.dumps(list(self.connect)))
+        return conf

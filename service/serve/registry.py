@@ -1,0 +1,148 @@
+"""The ROMs an instance serves: loaded from files and folders, described in its catalog.
+
+A catalog entry carries what a simulator needs to drive a ROM without the
+file: ``id`` (the ROM's name; ``name@hash12`` when two loaded ROMs share a
+name), names of conditions/modes/outputs, ``dt``, the sampled box, the
+step-response Machs, the content hash and the variants it supports.
+A ROM is found by id, name (when unambiguous) or content hash.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Iterable
+
+from aerorom_client.protocol import finite_or_none
+
+from ..rom.file import load_rom
+from ..rom.model import ReducedOrderModel, RomError
+
+__all__ = ["RomEntry", "Registry", "default_rom_path", "ensure_default_rom", "ROM_SUFFIX"]
+
+log = logging.getLogger("aerorom.serve")
+
+ROM_SUFFIX = ".arom"
+_ROOT = Path(__file__).resolve().parents[2]
+DEFAULT_CONFIG = _ROOT / "examples" / "hypersonic_halfdiamond.toml"
+
+
+def default_rom_path() -> Path:
+    """Where the embedded default ROM lives: ``$AEROROM_DEFAULT_ROM``, else ``.cache/roms/`` of the project."""
+    env = os.environ.get("AEROROM_DEFAULT_ROM")
+    if env:
+        return Path(env)
+    return _ROOT / ".cache" / "roms" / "hypersonic_halfdiamond.arom"
+
+
+def ensure_default_rom() -> Path:
+    """The default ROM's file, built from ``examples/hypersonic_halfdiamond.toml`` first if absent."""
+    path = default_rom_path()
+    if path.is_file():
+        return path
+    if not DEFAULT_CONFIG.is_file():
+        raise RomError(f"no ROM given, the default ROM {path} is absent and its config {DEFAULT_CONFIG} is missing")
+    log.info("building the default ROM %s from %s (first use; takes a while)", path, DEFAULT_CONFIG)
+    from ..build.builder import build_from_config
+    from ..build.config import load_config
+    from ..rom.file import save_rom
+
+    rom, _ = build_from_config(load_config(DEFAULT_CONFIG, []), progress=False)
+    save_rom(rom, path)
+    return path
+
+
+def variants_of(rom: ReducedOrderModel) -> list[str]:
+    out = ["corrected"] if "fom" in rom.corrections else []
+    if "simplified" in rom.corrections:
+        out.append("B")
+    out.append("linear")
+    return out
+
+
+@dataclass(frozen=True)
+class RomEntry:
+    id: str
+    rom: ReducedOrderModel
+    source: str
+
+    def describe(self) -> dict:
+        """The catalog entry (msgpack/JSON-friendly)."""
+        rom = self.rom
+        return {
+            "id": self.id,
+            "name": rom.name,
+            "content_hash": rom.content_hash,
+            "conditions": list(rom.conditions),
+            "modes": list(rom.modes),
+            "outputs": list(rom.outputs),
+            "dt": float(rom.dt),
+            "box": {k: [float(lo), float(hi)] for k, (lo, hi) in rom.box().items()},
+            "step_machs": [finite_or_none(float(m)) for m in rom.step_machs] if rom.conditions else [],
+            "memory_length": int(rom.memory_length),
+            "variants": variants_of(rom),
+        }
+
+
+class Registry:
+    """The loaded ROMs, by id; lookups by id, name or content hash."""
+
+    def __init__(self, roms: Iterable[tuple[ReducedOrderModel, str]]):
+        roms = list(roms)
+        names = [r.name for r, _ in roms]
+        self._entries: dict[str, RomEntry] = {}
+        seen_hashes: set[str] = set()
+        for rom, source in roms:
+            if rom.content_hash in seen_hashes:
+                log.info("skipping %s: same content hash as a ROM already loaded (%s)", source, rom.content_hash)
+                continue
+            seen_hashes.add(rom.content_hash)
+            rid = rom.name if names.count(rom.name) == 1 else f"{rom.name}@{rom.content_hash.split(':')[-1][:12]}"
+            self._entries[rid] = RomEntry(rid, rom, source)
+        self._descriptions = [e.describe() for e in self._entries.values()]
+
+    @classmethod
+    def load(cls, paths: Iterable[str | Path]) -> "Registry":
+        """Every ``.arom`` in the given files and folders (sorted); the default ROM if none given."""
+        files: list[Path] = []
+        for p in paths:
+            p = Path(p)
+            if p.is_dir():
+                found = sorted(q for q in p.iterdir() if q.suffix == ROM_SUFFIX and q.is_file())
+                if not found:
+                    raise RomError(f"no {ROM_SUFFIX} files in folder {p}")
+                files.extend(found)
+            elif p.is_file():
+                files.append(p)
+            else:
+                raise RomError(f"ROM path {p} is neither a file nor a folder")
+        if not files:
+            files = [ensure_default_rom()]
+        roms = []
+        for f in files:
+            rom = load_rom(f)
+            log.info("loaded ROM %s from %s (%s)", rom.name, f, rom.content_hash)
+            roms.append((rom, str(f)))
+        return cls(roms)
+
+    def __len__(self) -> int:
+        return len(self._entries)
+
+    def entries(self) -> list[RomEntry]:
+        return list(self._entries.values())
+
+    def catalog(self) -> list[dict]:
+        return [dict(d) for d in self._descriptions]
+
+    def find(self, key: str) -> RomEntry | None:
+        """The entry whose id, content hash, or (unambiguous) name is ``key``."""
+        e = self._entries.get(key)
+        if e is not None:
+            return e
+        for e in self._entries.values():
+            if e.rom.content_hash == key or e.rom.content_hash.split(":")[-1] == key:
+                return e
+        named = [e for e in self._entries.values() if e.rom.name == key]
+        return named[0] if len(named) == 1 else None

@@ -1,0 +1,355 @@
+"""The Zenoh plumbing of one service instance: queryables, subscribers, publishers, liveliness.
+
+Threads, each blocked in ``recv()`` on a FIFO channel (never a callback on
+Zenoh's own threads, never a dropped message):
+
+* ``steps``: the wildcard subscriber on ``{prefix}/i/{iid}/s/*/in``; the step
+  requests queued up meanwhile are taken together (``step_batch``: sessions
+  of one ROM and options evaluated by ``step_many``, the same bits as one by
+  one), and each reply published on the session's pre-declared ``out``
+  publisher (congestion control BLOCK; express off, so Zenoh may pack
+  several replies into one write);
+* ``step-queries``: the queryable ``{prefix}/i/{iid}/s/*/step`` (the same
+  step as query/reply);
+* ``control``: the queryable ``{prefix}/i/{iid}/ctl/*`` (catalog, open, close, reset);
+* ``clients``: liveliness of ``{prefix}/alive/c/*``; a client whose token is
+  gone for ``client_grace`` seconds has its sessions freed;
+* the caller's thread (``serve_forever``) waits for SIGINT/SIGTERM and frees
+  idle sessions.
+
+Shutdown, in this order: stop opening sessions; tell every session
+(``closed`` event, reason ``shutdown``) and undeclare its publisher and
+token; undeclare the instance token; close the Zenoh session (which ends
+every ``recv()``); join the threads.
+"""
+
+from __future__ import annotations
+
+import logging
+import secrets
+import signal
+import threading
+import time
+
+import zenoh
+
+from aerorom_client import protocol as P
+
+from .config import ServeConfig
+from .registry import Registry
+from .session import ServedSession, step_batch
+
+__all__ = ["Service"]
+
+log = logging.getLogger("aerorom.serve")
+
+_ENCODING = zenoh.Encoding(P.ENCODING)
+
+
+class Service:
+    """One service instance; ``start()`` then ``serve_forever()`` or ``stop()``."""
+
+    def __init__(self, config: ServeConfig | None = None, registry: Registry | None = None):
+        self.config = config or ServeConfig()
+        self.registry = registry if registry is not None else Registry.load(self.config.roms)
+        self.iid = self.config.resolved_instance_id()
+        self.keys = P.Keys(self.config.prefix)
+        self._sessions: dict[str, ServedSession] = {}
+        self._by_in: dict[str, ServedSession] = {}
+        self._by_step: dict[str, ServedSession] = {}
+        self._lock = threading.Lock()
+        self._stopping = threading.Event()
+        self._stop_requested = threading.Event()
+        self._stopped = False
+        self._client_gone: dict[str, float] = {}
+        self._threads: list[threading.Thread] = []
+        self._z: zenoh.Session | None = None
+
+    # -- lifecycle ----------------------------------------------------------------
+    def start(self) -> "Service":
+        cfg, keys, iid = self.config, self.keys, self.iid
+        self._z = z = zenoh.open(cfg.zenoh())
+        depth = cfg.queue_depth
+        self._step_sub = z.declare_subscriber(keys.all_in(iid), zenoh.handlers.FifoChannel(depth))
+        self._step_qable = z.declare_queryable(keys.all_step(iid), zenoh.handlers.FifoChannel(depth))
+        self._ctl_qable = z.declare_queryable(keys.ctl_all(iid), zenoh.handlers.FifoChannel(256))
+        self._clients_sub = z.liveliness().declare_subscriber(
+            keys.alive_clients(), zenoh.handlers.FifoChannel(1024), history=True
+        )
+        for name, target in (("steps", self._step_loop), ("step-queries", self._step_query_loop),
+                             ("control", self._ctl_loop), ("clients", self._clients_loop)):
+            th = threading.Thread(target=self._guard, args=(name, target), name=f"aerorom-{name}", daemon=True)
+            th.start()
+            self._threads.append(th)
+        self._token = z.liveliness().declare_token(keys.alive_instance(iid))
+        log.info("instance %s up: prefix %r, %d ROM(s): %s", iid, cfg.prefix, len(self.registry),
+                 ", ".join(e.id for e in self.registry.entries()))
+        return self
+
+    def request_stop(self, *_args) -> None:
+        """Ask ``serve_forever`` to shut down (safe from a signal handler)."""
+        self._stop_requested.set()
+
+    def serve_forever(self, install_signals: bool = True) -> None:
+        """Serve until SIGINT/SIGTERM (or ``request_stop``), then shut down cleanly."""
+        if install_signals:
+            old = {s: signal.signal(s, self.request_stop) for s in (signal.SIGINT, signal.SIGTERM)}
+        try:
+            while not self._stop_requested.wait(0.1):
+                self._sweep()
+        finally:
+            if install_signals:
+                for s, h in old.items():
+                    signal.signal(s, h)
+            self.stop()
+
+    def stop(self) -> None:
+        """Tell every session, undeclare the tokens, close Zenoh, join the threads. Idempotent."""
+        if self._stopped:
+            return
+        self._stopped = True
+        self._stopping.set()
+        with self._lock:
+            sessions = list(self._sessions.values())
+        log.info("instance %s shutting down: closing %d session(s)", self.iid, len(sessions))
+        for s in sessions:
+            self._close(s, "shutdown", "the service instance is shutting down")
+        try:
+            self._token.undeclare()
+        except Exception:  # already gone with a closing session
+            pass
+        self._z.close()
+        for th in self._threads:
+            th.join(timeout=5.0)
+        log.info("instance %s stopped", self.iid)
+
+    def __enter__(self) -> "Service":
+        return self.start()
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
+
+    @property
+    def session_count(self) -> int:
+        return len(self._sessions)
+
+    # -- threads ----------------------------------------------------------------
+    def _guard(self, name: str, loop) -> None:
+        while not self._stopping.is_set():
+            try:
+                loop()
+                return
+            except zenoh.ZError:
+                if self._stopping.is_set():
+                    return
+                log.exception("%s: Zenoh error; going on", name)
+            except Exception:
+                if self._stopping.is_set():
+                    return
+                log.exception("%s: unexpected error; going on", name)
+
+    def _step_loop(self) -> None:
+        """Apply step requests; whatever has queued up meanwhile is taken as one batch (step_many)."""
+        recv, try_recv, by_in = self._step_sub.recv, self._step_sub.try_recv, self._by_in
+        max_batch = self.config.max_batch
+        while True:
+            sample = recv()
+            batch = [sample]
+            while len(batch) < max_batch:
+                more = try_recv()
+                if more is None:
+                    break
+                batch.append(more)
+            if len(batch) == 1:
+                key = str(sample.key_expr)
+                sess = by_in.get(key)
+                if sess is not None:
+                    with sess.lock:
+                        if not sess.closed:
+                            sess.publisher.put(sess.handle_step(sample.payload.to_bytes()))
+                            continue
+                self._answer_unknown(key)
+                continue
+            items = []
+            for s in batch:
+                key = str(s.key_expr)
+                sess = by_in.get(key)
+                if sess is None:
+                    self._answer_unknown(key)
+                else:
+                    items.append((sess, s.payload.to_bytes()))
+            sessions = sorted({id(sess): sess for sess, _ in items}.values(), key=lambda x: x.sid)
+            for sess in sessions:
+                sess.lock.acquire()
+            try:
+                live = [(sess, p) for sess, p in items if not sess.closed]
+                for sess, _ in items:
+                    if sess.closed:
+                        self._answer_unknown(self.keys.session_in(self.iid, sess.sid))
+                for (sess, _), reply in zip(live, step_batch(live)):
+                    sess.publisher.put(reply)
+            finally:
+                for sess in sessions:
+                    sess.lock.release()
+
+    def _answer_unknown(self, in_key: str) -> None:
+        """An unknown or closed session's step: answered on the out key next to the in key."""
+        self._z.put(in_key[: -len("in")] + "out", self._unknown_session(in_key), encoding=_ENCODING,
+                    congestion_control=zenoh.CongestionControl.BLOCK)
+
+    def _step_query_loop(self) -> None:
+        recv, by_step = self._step_qable.recv, self._by_step
+        while True:
+            query = recv()
+            with query:
+                key = str(query.key_expr)
+                sess = by_step.get(key)
+                reply = None
+                if sess is not None:
+                    payload = query.payload
+                    data = payload.to_bytes() if payload is not None else b""
+                    with sess.lock:
+                        if not sess.closed:
+                            reply = sess.handle_step(data)
+                if reply is None:
+                    reply = self._unknown_session(key)
+                query.reply(query.key_expr, reply, encoding=_ENCODING)
+
+    def _unknown_session(self, key: str) -> bytes:
+        sid = self.keys.session_of(key)
+        return P.encode(P.error_reply(
+            P.ErrorCode.UNKNOWN_SESSION.value,
+            f"no open session {sid!r} on instance {self.iid} (closed, freed, or never opened); open a new one",
+            session=sid))
+
+    def _ctl_loop(self) -> None:
+        recv = self._ctl_qable.recv
+        handlers = {"catalog": self._op_catalog, "open": self._op_open, "close": self._op_close, "reset": self._op_reset}
+        while True:
+            query = recv()
+            with query:
+                op = str(query.key_expr).rsplit("/", 1)[-1]
+                reply_key = self.keys.ctl(self.iid, op if "*" not in op else "unknown")
+                handler = handlers.get(op)
+                if handler is None:
+                    reply = P.error_reply(P.ErrorCode.UNKNOWN_OP.value,
+                                          f"no control operation {op!r}; known: {sorted(handlers)}")
+                    query.reply(reply_key, P.encode(reply), encoding=_ENCODING)
+                    continue
+                payload = query.payload
+                data = payload.to_bytes() if payload is not None else b""
+                try:
+                    if op == "catalog" and not data:
+                        msg = {"v": P.PROTOCOL_VERSION}
+                    else:
+                        msg = P.decode(data, self.config.max_message_bytes)
+                    reply = handler(msg)
+                except P.ProtocolError as e:
+                    reply = e.reply()
+                except Exception as e:  # a bug: say so, keep serving
+                    log.exception("control %s failed", op)
+                    reply = P.error_reply(P.ErrorCode.INTERNAL.value, f"{op} failed: {type(e).__name__}: {e}")
+                query.reply(reply_key, P.encode(reply), encoding=_ENCODING)
+
+    def _clients_loop(self) -> None:
+        recv = self._clients_sub.recv
+        while True:
+            sample = recv()
+            cid = str(sample.key_expr).rsplit("/", 1)[-1]
+            with self._lock:
+                if sample.kind == zenoh.SampleKind.DELETE:
+                    self._client_gone[cid] = time.monotonic()
+                else:
+                    self._client_gone.pop(cid, None)
+
+    def _sweep(self) -> None:
+        """Free the sessions of clients gone longer than the grace, and idle sessions."""
+        now = time.monotonic()
+        grace, idle = self.config.client_grace, self.config.idle_timeout
+        doomed: list[tuple[ServedSession, str, str]] = []
+        with self._lock:
+            gone = {c for c, t in self._client_gone.items() if now - t >= grace}
+            for c in gone:
+                del self._client_gone[c]
+            for s in self._sessions.values():
+                if s.client in gone:
+                    doomed.append((s, "client_gone", f"client {s.client}'s liveliness token is gone"))
+                elif idle > 0 and now - s.last_active > idle:
+                    doomed.append((s, "idle", f"no request for {idle:g} s"))
+        for s, reason, message in doomed:
+            self._close(s, reason, message)
+
+    # -- control operations --------------------------------------------------------
+    def _op_catalog(self, msg: dict) -> dict:
+        return {
+            "v": P.PROTOCOL_VERSION,
+            "instance": self.iid,
+            "sessions": len(self._sessions),
+            "max_sessions": self.config.max_sessions,
+            "roms": self.registry.catalog(),
+        }
+
+    def _op_open(self, msg: dict) -> dict:
+        rom_key, client, options = P.parse_open_request(msg)
+        if self._stopping.is_set():
+            raise P.ProtocolError(P.ErrorCode.SHUTTING_DOWN.value, f"instance {self.iid} is shutting down")
+        entry = self.registry.find(rom_key)
+        if entry is None:
+            known = [e.id for e in self.registry.entries()]
+            raise P.ProtocolError(P.ErrorCode.UNKNOWN_ROM.value,
+                                  f"no ROM {rom_key!r} on instance {self.iid}; it serves: {known}")
+        if len(self._sessions) >= self.config.max_sessions:
+            raise P.ProtocolError(P.ErrorCode.TOO_MANY_SESSIONS.value,
+                                  f"instance {self.iid} holds its maximum of {self.config.max_sessions} sessions")
+        sid = secrets.token_hex(6)
+        sess = ServedSession(sid, client, entry, options, self.config.reply_cache, self.config.max_message_bytes)
+        iid, keys = self.iid, self.keys
+        sess.publisher = self._z.declare_publisher(
+            keys.session_out(iid, sid), encoding=_ENCODING,
+            congestion_control=zenoh.CongestionControl.BLOCK, express=False,
+        )
+        sess.token = self._z.liveliness().declare_token(keys.alive_session(iid, sid))
+        with self._lock:
+            self._sessions[sid] = sess
+            self._by_in[keys.session_in(iid, sid)] = sess
+            self._by_step[keys.session_step(iid, sid)] = sess
+        log.info("opened session %s on %s for client %s (%s)", sid, entry.id, client,
+                 ", ".join(f"{k}={v}" for k, v in options.items()))
+        return sess.describe(iid, keys)
+
+    def _find_session(self, msg: dict) -> ServedSession:
+        sid = P.parse_session_request(msg)
+        sess = self._sessions.get(sid)
+        if sess is None:
+            raise P.ProtocolError(P.ErrorCode.UNKNOWN_SESSION.value,
+                                  f"no open session {sid!r} on instance {self.iid}", session=sid)
+        return sess
+
+    def _op_close(self, msg: dict) -> dict:
+        sess = self._find_session(msg)
+        self._close(sess, "closed", "closed by the client")
+        return {"v": P.PROTOCOL_VERSION, "session": sess.sid, "closed": True, "steps": sess.steps_applied}
+
+    def _op_reset(self, msg: dict) -> dict:
+        sess = self._find_session(msg)
+        with sess.lock:
+            sess.reset()
+        return {"v": P.PROTOCOL_VERSION, "session": sess.sid, "next_seq": sess.next_seq}
+
+    def _close(self, sess: ServedSession, reason: str, message: str) -> None:
+        iid, keys = self.iid, self.keys
+        with self._lock:
+            if self._sessions.pop(sess.sid, None) is None:
+                return
+            self._by_in.pop(keys.session_in(iid, sess.sid), None)
+            self._by_step.pop(keys.session_step(iid, sess.sid), None)
+        with sess.lock:
+            sess.closed = True
+            try:
+                if reason != "closed":
+                    sess.publisher.put(P.encode(P.event_closed(sess.sid, reason, message)))
+                sess.publisher.undeclare()
+                sess.token.undeclare()
+            except zenoh.ZError:
+                log.warning("session %s: Zenoh refused the undeclaration (closing?)", sess.sid)
+        log.info("closed session %s (%s) after %d step(s)", sess.sid, reason, sess.steps_applied)
