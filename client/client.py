@@ -17,6 +17,7 @@ import time
 import uuid
 from typing import Any, Iterable, Mapping, Sequence
 
+import msgpack
 import numpy as np
 import zenoh
 
@@ -45,24 +46,68 @@ class StepReply:
     ``out_of_box_inputs`` their names; ``compute_us`` the service's evaluation time.
     """
 
-    __slots__ = ("seq", "t", "n", "outputs", "fc", "y_conv", "weights", "out_of_box", "out_of_box_inputs",
-                 "compute_us", "fc_variance", "message")
+    __slots__ = ("message", "_names", "_inputs", "_outputs", "_fc", "_y_conv", "_fc_variance")
 
     def __init__(self, msg: dict, outputs: Sequence[str], inputs: Sequence[str]):
         self.message = msg
-        self.seq = msg["seq"]
-        self.t = msg["t"]
-        self.n = msg["n"]
-        self.outputs = dict(zip(outputs, msg["outputs"]))
-        self.fc = dict(zip(outputs, msg["fc"]))
-        self.y_conv = dict(zip(outputs, msg["y_conv"]))
-        self.weights = msg["weights"]
-        mask = msg["out_of_box"]
-        self.out_of_box = mask
-        self.out_of_box_inputs = tuple(n for k, n in enumerate(inputs) if mask >> k & 1) if mask else ()
-        self.compute_us = msg["compute_us"]
-        fv = msg.get("fc_variance")
-        self.fc_variance = dict(zip(outputs, fv)) if fv is not None else None
+        self._names = outputs
+        self._inputs = inputs
+        self._outputs = self._fc = self._y_conv = self._fc_variance = None
+
+    # the dicts are built on first use, off the step's critical path
+    @property
+    def outputs(self) -> dict[str, float]:
+        if self._outputs is None:
+            self._outputs = dict(zip(self._names, self.message["outputs"]))
+        return self._outputs
+
+    @property
+    def fc(self) -> dict[str, float]:
+        if self._fc is None:
+            self._fc = dict(zip(self._names, self.message["fc"]))
+        return self._fc
+
+    @property
+    def y_conv(self) -> dict[str, float]:
+        if self._y_conv is None:
+            self._y_conv = dict(zip(self._names, self.message["y_conv"]))
+        return self._y_conv
+
+    @property
+    def fc_variance(self) -> dict[str, float] | None:
+        fv = self.message.get("fc_variance")
+        if fv is not None and self._fc_variance is None:
+            self._fc_variance = dict(zip(self._names, fv))
+        return self._fc_variance
+
+    @property
+    def seq(self) -> int:
+        return self.message["seq"]
+
+    @property
+    def t(self) -> float:
+        return self.message["t"]
+
+    @property
+    def n(self) -> int:
+        return self.message["n"]
+
+    @property
+    def weights(self) -> list[float]:
+        return self.message["weights"]
+
+    @property
+    def out_of_box(self) -> int:
+        return self.message["out_of_box"]
+
+    @property
+    def out_of_box_inputs(self) -> tuple[str, ...]:
+        mask = self.message["out_of_box"]
+        return tuple(n for k, n in enumerate(self._inputs) if mask >> k & 1) if mask else ()
+
+    @property
+    def compute_us(self) -> float:
+        return self.message["compute_us"]
 
     def __repr__(self) -> str:
         outs = ", ".join(f"{k}={v:.6g}" for k, v in self.outputs.items())
@@ -147,6 +192,11 @@ class _Watchdog:
 
 
 def _floats(x, what: str) -> list:
+    if type(x) is list:
+        try:
+            return [float(v) for v in x]
+        except (TypeError, ValueError):
+            raise TypeError(f"{what} must be a sequence of numbers, got {x!r}") from None
     if isinstance(x, np.ndarray):
         return x.astype(np.float64, copy=False).reshape(-1).tolist()
     try:
@@ -176,9 +226,16 @@ class _SessionBase:
         self.timeout = timeout
         self.retry_interval = retry_interval
         self.closed = False
+        # one packer per session: a session is stepped from one thread at a time
+        self._pack = msgpack.Packer(use_bin_type=True, use_single_float=False, autoreset=True).pack
 
     def _conditions(self, conditions, named: Mapping[str, Any]) -> list:
         if conditions is None:
+            if len(named) == len(self.conditions):
+                try:  # the common case: every condition as a keyword (mach=8.0)
+                    return [float(named[n]) for n in self.conditions]
+                except (KeyError, TypeError, ValueError):
+                    pass
             conditions = named
         elif named:
             raise TypeError("give conditions either as conditions=... or as keywords, not both")
@@ -193,7 +250,8 @@ class _SessionBase:
         return _floats(conditions, "conditions")
 
     def _request(self, seq: int, t: float, q, conditions, named) -> bytes:
-        return P.encode(P.step_request(seq, float(t), self._conditions(conditions, named), _floats(q, "q")))
+        return self._pack({"v": P.PROTOCOL_VERSION, "seq": seq, "t": float(t),
+                           "conditions": self._conditions(conditions, named), "q": _floats(q, "q")})
 
     def _table(self, inputs) -> list[bytes]:
         """Encoded requests for ``run``: a mapping of columns or an iterable of per-step mappings."""
@@ -280,7 +338,7 @@ class Session(_SessionBase):
             now = _mono()
             arm = box.arm(min(deadline, now + self.retry_interval))
             data = recv().payload.to_bytes()
-            if data[:1] == _WAKE:
+            if data and data[0] == 0xC1:  # _WAKE
                 if data == _WAKE + b"L":
                     box.alarm = None
                     raise self._lost("gone", box.lost or "lost")

@@ -113,7 +113,7 @@ ERROR_CODES: dict[str, tuple[str, str]] = {
 }
 
 #: why the service closed a session (the ``closed`` event)
-CLOSE_REASONS = ("closed", "reset", "shutdown", "client_gone", "idle")
+CLOSE_REASONS = ("closed", "shutdown", "client_gone", "idle")
 
 #: session options accepted by ``open`` and their defaults
 OPEN_OPTIONS = {"variant": "corrected", "blend": "1", "out_of_box": "clamp", "fc_variance": False}

@@ -35,7 +35,8 @@ from .online.evaluator import Simulation, SimulationOptions
 from .progress import Progress
 from .rom.model import ReducedOrderModel
 
-__all__ = ["SinusoidCase", "sinusoid_cases", "Comparison", "compare", "truth_runs"]
+__all__ = ["SinusoidCase", "sinusoid_cases", "make_case", "one_sided", "Comparison", "compare", "truth_runs",
+           "simulate_cases", "errors"]
 
 
 @dataclass(frozen=True)
@@ -97,22 +98,37 @@ def sinusoid_cases(
     lo = np.array([box[n][0] for n in rom.inputs] + [omega[0]] * m)
     hi = np.array([box[n][1] for n in rom.inputs] + [omega[1]] * m)
     x = latin_hypercube(lo, hi, n_cases, criterion=criterion, seed=seed)
+    return [
+        make_case(rom, tuple(map(float, r[:nc])), tuple(map(float, r[nc : nc + m])), tuple(map(float, r[nc + m :])),
+                  n_steps, box=box)
+        for r in x
+    ]
+
+
+def make_case(
+    rom: ReducedOrderModel,
+    conditions: Sequence[float],
+    peaks: Sequence[float],
+    omegas: Sequence[float],
+    n_steps: int,
+    *,
+    box: Mapping[str, tuple[float, float]] | None = None,
+) -> SinusoidCase:
+    """The case with modal amplitudes ``peaks``: ``d sin(omega t)``, or ``d (1 - cos(omega t)) / 2`` on
+    modes whose box (default: the ROM's) is one-sided."""
+    box = dict(rom.box()) if box is None else box
     sided = [one_sided(*box[n]) for n in rom.modes]
-    cases = []
-    for r in x:
-        d = r[nc : nc + m]
-        case = SinusoidCase(tuple(map(float, r[:nc])), tuple(map(float, d)), tuple(map(float, r[nc + m :])), n_steps)
-        if any(sided):
-            # d (1 - cos wt) / 2 = d/2 + d/2 sin(wt - pi/2): from rest to d and back (app. D)
-            case = SinusoidCase(
-                case.conditions,
-                tuple(float(v / 2 if s else v) for v, s in zip(d, sided)),
-                case.omegas, n_steps,
-                offsets=tuple(float(v / 2 if s else 0.0) for v, s in zip(d, sided)),
-                phases=tuple(-np.pi / 2 if s else 0.0 for s in sided),
-            )
-        cases.append(case)
-    return cases
+    case = SinusoidCase(tuple(map(float, conditions)), tuple(map(float, peaks)), tuple(map(float, omegas)), int(n_steps))
+    if not any(sided):
+        return case
+    # d (1 - cos wt) / 2 = d/2 + d/2 sin(wt - pi/2): from rest to d and back (app. D)
+    return SinusoidCase(
+        case.conditions,
+        tuple(float(v / 2 if sd else v) for v, sd in zip(case.amplitudes, sided)),
+        case.omegas, case.n_steps,
+        offsets=tuple(float(v / 2 if sd else 0.0) for v, sd in zip(case.amplitudes, sided)),
+        phases=tuple(-np.pi / 2 if sd else 0.0 for sd in sided),
+    )
 
 
 def _signal_key(model_key: Mapping[str, Any], case: SinusoidCase) -> str:
@@ -225,17 +241,29 @@ def compare(
     out = Comparison(cases=list(cases), outputs=rom.outputs, truth=truth, rom={})
     with Progress(len(cases) * len(variants), "ROM runs", enabled=progress) as bar:
         for v in variants:
-            hist = []
             t0 = time.perf_counter()
-            for c in cases:
-                q = c.inputs(rom.dt)
-                cond = np.tile(np.array(c.conditions), (c.n_steps, 1))
-                sim = Simulation(rom, SimulationOptions(variant=v, blend=blend),
-                                 fc_source=fc_source if v == "A" else None)
-                hist.append(sim.run(cond, q).outputs)
-                bar.advance()
+            hist = simulate_cases(rom, cases, variant=v, blend=blend, fc_source=fc_source if v == "A" else None,
+                                  bar=bar)
             out.rom_seconds[v] = time.perf_counter() - t0
             out.rom[v] = hist
-            out.l1[v] = np.array([l1_error(h, t) for h, t in zip(hist, truth)])
-            out.linf[v] = np.array([linf_error(h, t) for h, t in zip(hist, truth)])
+            out.l1[v], out.linf[v] = errors(hist, truth)
     return out
+
+
+def simulate_cases(rom: ReducedOrderModel, cases: Sequence[SinusoidCase], *, variant: str, blend: str = "1",
+                   fc_source=None, bar: Progress | None = None) -> list[np.ndarray]:
+    """Output histories of ``rom``'s ``variant`` for every case, each from rest."""
+    hist = []
+    for c in cases:
+        q = c.inputs(rom.dt)
+        cond = np.tile(np.array(c.conditions), (c.n_steps, 1))
+        hist.append(Simulation(rom, SimulationOptions(variant=variant, blend=blend), fc_source=fc_source).run(cond, q).outputs)
+        if bar is not None:
+            bar.advance()
+    return hist
+
+
+def errors(hist: Sequence[np.ndarray], truth: Sequence[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """L1 and Linf (eqs. 2.19-2.20) of each history against its truth: two ``(n_cases, p)`` arrays."""
+    return (np.array([l1_error(h, t) for h, t in zip(hist, truth)]),
+            np.array([linf_error(h, t) for h, t in zip(hist, truth)]))

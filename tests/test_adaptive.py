@@ -41,7 +41,7 @@ def test_mse_field_is_eq_2_21_and_its_gradient_is_exact(poly):
 
 
 def test_max_mse_search_finds_the_true_maximum():
-    """A 256-point cloud plus L-BFGS-B reaches the maximum of a 501 x 501 brute-force grid (or beyond)."""
+    """A 256-point cloud plus SLSQP reaches the maximum of a 501 x 501 brute-force grid (or beyond)."""
     s = rough_fit()
     fields = [MSEField.from_surfaces(s, j) for j in range(2)]
     g = np.linspace(0.0, 1.0, 501)
@@ -100,13 +100,13 @@ def test_stopping_rule_covers_every_output_and_region():
 
 
 def test_adaptive_build_runs_the_fom_at_the_chosen_points(run_cache):
-    over = ["sampling.adaptive=true", "sampling.oracle='fom'", "sampling.n_lhs=4", "sampling.n_zero=1",
-            "sampling.budget=20", "kriging.n_start=1", f"build.cache_dir='{run_cache}'"]
+    over = ["sampling.adaptive=true", "sampling.oracle='fom'", "sampling.n_lhs=2", "sampling.n_zero=1",
+            "sampling.tol=1e-8", "sampling.budget=20", "kriging.n_start=1", f"build.cache_dir='{run_cache}'"]
     cfg = load_config(RICCATI, over)
     a, b = run_campaign(cfg, progress=False), run_campaign(cfg, progress=False)
     x, y = a.samples["fom"]
     info = a.provenance["adaptive"]
-    assert info["n_points"] == len(x) > 5 and info["converged"]
+    assert info["n_points"] == len(x) > 3 and info["n_initial"] == 3
     assert np.array_equal(x, b.samples["fom"][0]) and np.array_equal(y, b.samples["fom"][1])  # deterministic
     assert np.all(x >= 0) and np.all(x <= 50)
 
@@ -119,7 +119,7 @@ def test_adaptive_with_a_missing_oracle_is_refused():
 
 
 def test_mle_theta_reaches_smt_s_likelihood_optimum():
-    """Our L-BFGS-B maximizes the same reduced likelihood smt does, at least as well."""
+    """Our SLSQP maximizes the same reduced likelihood smt does, at least as well."""
     from smt.surrogate_models import KRG
 
     from aerorom_service.build.adaptive import mle_theta

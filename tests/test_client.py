@@ -119,6 +119,22 @@ def test_a_timed_out_step_retries_the_same_seq_and_is_applied_once(served_rom_fi
         assert same_bits([[x.outputs[o] for o in rom.outputs] for x in out], ref.outputs[1:])
         s.close()
 
+        async def the_same_in_asyncio():
+            a = await aio.AsyncService(service).open(rom.name, retry_interval=0.2)
+            await a.step(q=q[0], mach=mach[0])
+            svc.signal(signal.SIGSTOP)
+            try:
+                with pytest.raises(errors.StepTimeout):
+                    await a.step(t=1.0, q=q[1], mach=mach[1], timeout=0.8)
+            finally:
+                svc.signal(signal.SIGCONT)
+            r = await a.step(t=1.0, q=q[1], mach=mach[1])
+            await a.close()
+            return r
+
+        r = asyncio.run(the_same_in_asyncio())
+        assert r.seq == 2 and r.n == 2 and same_bits([r.outputs[o] for o in rom.outputs], ref.outputs[1])
+
 
 def test_asyncio_sessions_give_the_same_bits_as_sync_ones(served, hypersonic_small):
     rom = hypersonic_small[0]

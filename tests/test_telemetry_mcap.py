@@ -242,8 +242,11 @@ def test_a_stuck_disk_does_not_stall_the_step_path_while_the_queue_has_room(hype
 
 
 def test_rotation_by_size_makes_self_describing_files_that_verify_together(hypersonic_small, tmp_path):
+    from aerorom_service.rom.file import rom_bytes
+
     rom = hypersonic_small[0]
-    rec, runs = record(tmp_path / "rot.mcap", rom, max_bytes=16 * 1024, chunk_size=4096, flush_interval=0.01,
+    limit = len(rom_bytes(rom)) + 48 * 1024  # each file embeds the ROM, then about 48 KiB of steps
+    rec, runs = record(tmp_path / "rot.mcap", rom, max_bytes=limit, chunk_size=4096, flush_interval=0.01,
                        sessions=[{"sid": "long", "options": {}, "n": 400}])
     assert len(rec.files) >= 2
     for p in rec.files:  # each file on its own: metadata, the ROM, the session's open event

@@ -18,7 +18,7 @@ when the loop stops. The seed's eq. 3.4 prints ``s^2 / sigma < 0.01``; we read
 it as eq. 2.22 (``sigma^2`` is what smt and MATLAB call the process variance).
 
 The maximum search (``max_mse_search``): the ratio on a scrambled Sobol cloud
-of ``candidates`` points plus the box corners, then L-BFGS-B with the analytic
+of ``candidates`` points plus the box corners, then SLSQP with the analytic
 gradient of eq. 2.21 from the ``local_starts`` best, mutually distant cloud
 points; the best local optimum is the new point. ``tests/test_adaptive.py``
 checks it against a brute-force grid.
@@ -28,7 +28,7 @@ locations, not on the sampled values, so between re-optimizations the loop
 keeps theta frozen and only refactors ``R`` (what
 :func:`.kriging.refit_with_theta` does, without the mean). Theta is
 re-optimized by maximum likelihood (:func:`mle_theta`: smt's reduced
-likelihood, maximized here with L-BFGS-B and its analytic gradient, which is
+likelihood, maximized here with SLSQP and its analytic gradient, which is
 10-100x faster than smt's own optimizers at these sizes; warm-started at the
 current theta plus one random start) once the points have grown by 10% or by ``refit_every``, whichever comes
 first (so after every point while there are at most 10: with a handful of points
@@ -176,7 +176,7 @@ def mle_theta(
     """Maximum-likelihood theta (d,) of one surface over ``x`` (n, d), ``y`` (n,), in smt's standardised units.
 
     The likelihood is smt ``KRG``'s reduced likelihood (concentrated over
-    beta and sigma^2; what ``fit_surfaces`` maximizes); here L-BFGS-B with its
+    beta and sigma^2; what ``fit_surfaces`` maximizes); here SLSQP with its
     analytic gradient in log10 theta from each row of ``starts`` (k, d),
     within smt's bounds. Returns theta and ``-(log sigma^2 + log|R| / n)``.
     """
@@ -190,8 +190,8 @@ def mle_theta(
     best_v, best_t = np.inf, None
     for z0 in np.atleast_2d(starts):
         z0 = np.clip(np.log10(np.clip(z0, *bounds)), *lb)
-        res = optimize.minimize(_neg_likelihood, z0, args=(D, ys, F, nugget), jac=True, method="L-BFGS-B",
-                                bounds=[tuple(lb)] * z0.size, options={"maxiter": 200})
+        res = optimize.minimize(_neg_likelihood, z0, args=(D, ys, F, nugget), jac=True, method="SLSQP",
+                                bounds=[tuple(lb)] * z0.size, options={"maxiter": 200, "ftol": 1e-10})
         if res.fun < best_v:
             best_v, best_t = float(res.fun), 10.0**res.x
     return best_t, -best_v
@@ -236,7 +236,7 @@ def max_mse_search(
     """The largest ``max_j s_j^2(x) / sigma_j^2`` over the box ``[lo, hi]`` (dimensions with lo == hi are held).
 
     A Sobol cloud of ``candidates`` points plus the corners (or ``cloud``),
-    then bounded L-BFGS-B with the analytic gradient from the
+    then bounded SLSQP with the analytic gradient from the
     ``local_starts`` best cloud points that are at least 0.1 apart (in units
     of the box side), each on the field that dominates at its start.
     """
@@ -272,8 +272,8 @@ def max_mse_search(
             v, g = fld.ratio_and_grad(base)
             return -v, -g[live]
 
-        res = optimize.minimize(neg, pts[i][live], jac=True, method="L-BFGS-B", bounds=bounds,
-                                options={"maxiter": 200, "gtol": 1e-12, "ftol": 1e-14})
+        res = optimize.minimize(neg, pts[i][live], jac=True, method="SLSQP", bounds=bounds,
+                                options={"maxiter": 200, "ftol": 1e-14})
         x = pts[i].copy()
         x[live] = np.clip(res.x, lo[live], hi[live])
         per = np.array([f.ratio(x[None, :])[0] for f in fields])

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import signal
 import sys
 from pathlib import Path
 
@@ -65,21 +66,27 @@ def cmd_serve(args: argparse.Namespace) -> int:
     logging.basicConfig(level=getattr(logging, cfg.log_level.upper()), stream=sys.stderr,
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     service = Service(cfg)
+    # handlers first: a signal arriving right after the ready line must still shut down cleanly
+    old = {sig: signal.signal(sig, service.request_stop) for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
-        service.start()
-    except Exception as e:  # zenoh.ZError: an endpoint in use or unreachable, a bad Zenoh config
-        if type(e).__name__ != "ZError":
-            raise
-        print(f"aerorom serve: error: Zenoh refused to start ({e}); check --listen/--connect/--zenoh-config",
-              file=sys.stderr)
-        return 2
-    ids = ", ".join(e.id for e in service.registry.entries())
-    where = " ".join(cfg.listen) or "(no listener)"
-    if cfg.connect:
-        where += " connected to " + " ".join(cfg.connect)
-    print(f"aerorom serve: ready: instance {service.iid}, prefix {cfg.prefix}, {cfg.mode} on {where}, ROMs: {ids}",
-          flush=True)
-    service.serve_forever()
+        try:
+            service.start()
+        except Exception as e:  # zenoh.ZError: an endpoint in use or unreachable, a bad Zenoh config
+            if type(e).__name__ != "ZError":
+                raise
+            print(f"aerorom serve: error: Zenoh refused to start ({e}); check --listen/--connect/--zenoh-config",
+                  file=sys.stderr)
+            return 2
+        ids = ", ".join(e.id for e in service.registry.entries())
+        where = " ".join(cfg.listen) or "(no listener)"
+        if cfg.connect:
+            where += " connected to " + " ".join(cfg.connect)
+        print(f"aerorom serve: ready: instance {service.iid}, prefix {cfg.prefix}, {cfg.mode} on {where}, ROMs: {ids}",
+              flush=True)
+        service.serve_forever(install_signals=False)
+    finally:
+        for sig, handler in old.items():
+            signal.signal(sig, handler)
     print(f"aerorom serve: instance {service.iid} stopped", flush=True)
     return 0
 

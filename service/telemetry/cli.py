@@ -20,6 +20,8 @@ import time
 
 __all__ = ["add_replay_parser", "add_recover_parser", "cmd_replay", "cmd_recover", "parse_speed"]
 
+_UNSET = object()  # --speed not given: each action's own default
+
 
 def parse_speed(text: str) -> float | None:
     """``max`` -> None (as fast as possible), else a factor > 0 on the recorded pace."""
@@ -52,7 +54,7 @@ def add_replay_parser(subparsers) -> argparse.ArgumentParser:
                    help="re-publish the recorded inputs against a running service (default tcp/127.0.0.1:7447) "
                         "and compare its replies with the recorded ones")
     p.add_argument("--prefix", default="aerorom", help="key prefix of the service for --zenoh (default: aerorom)")
-    p.add_argument("--speed", type=parse_speed, default="unset", metavar="X|max",
+    p.add_argument("--speed", type=parse_speed, default=_UNSET, metavar="X|max",
                    help="pace of --rerun and --zenoh: X times the recorded pace, or max "
                         "(default: recorded pace for --rerun, max for --zenoh)")
     p.add_argument("--linger", type=float, default=None, metavar="SECONDS",
@@ -129,7 +131,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
         except ValueError as e:
             print(f"aerorom replay: error: {e}", file=sys.stderr)
             return 2
-        speed = 1.0 if args.speed == "unset" else args.speed
+        speed = 1.0 if args.speed is _UNSET else args.speed
         if any(t.kind == "serve" for t in targets):
             stats = _replay_serving(lg, targets, speed, args)
         else:
@@ -142,7 +144,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
         from .replay import replay_zenoh
 
         acted = True
-        speed = None if args.speed == "unset" else args.speed
+        speed = None if args.speed is _UNSET else args.speed
         report = replay_zenoh(lg, args.zenoh, speed=speed, prefix=args.prefix)
         print(report.summary())
         rc = max(rc, 0 if report.ok else 1)

@@ -31,7 +31,7 @@ from typing import Any, Iterable, Mapping, Protocol, runtime_checkable
 
 import numpy as np
 
-__all__ = ["Recorder", "StepResultLike", "session_info", "Recorders", "EVENT_KINDS", "STEP_FIELDS"]
+__all__ = ["Recorder", "StepResultLike", "session_info", "Recorders", "make_recorders", "EVENT_KINDS", "STEP_FIELDS"]
 
 log = logging.getLogger("aerorom.telemetry")
 
@@ -141,3 +141,25 @@ class Recorders:
 
     def __len__(self) -> int:
         return len(self.recorders)
+
+
+def make_recorders(*, record: str | None = None, rerun: Iterable[str] = (), encoding: str = "msgpack",
+                   max_bytes: int = 0, max_seconds: float = 0.0,
+                   service: Mapping[str, Any] | None = None) -> Recorders | None:
+    """The recorders ``aerorom serve`` asks for: MCAP logs under ``record``, a Rerun stream to ``rerun`` targets.
+
+    None when neither is asked for (the service then skips the calls).
+    ``service``: version, instance and configuration for the log's metadata.
+    """
+    out: list[Recorder] = []
+    if record:
+        from .mcap_recorder import McapRecorder
+
+        out.append(McapRecorder(record, service=service, encoding=encoding, max_bytes=max_bytes,
+                                max_seconds=max_seconds))
+    targets = list(rerun or ())
+    if targets:
+        from .rerun_stream import RerunStreamer
+
+        out.append(RerunStreamer(targets))
+    return Recorders(out) if out else None

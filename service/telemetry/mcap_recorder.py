@@ -134,8 +134,8 @@ class McapRecorder:
         self._steps_written = 0
         self._steps_durable = 0
         self._events_written = 0
+        self._failed = 0
         self._closed = False
-        self._flush_waiters: list[threading.Event] = []
         self._writer = None
         self._open_file()
         self._q = Backlog("mcap-recorder", self._handle, maxsize=queue_size, policy="block", tick=_TICK,
@@ -197,7 +197,7 @@ class McapRecorder:
             "queue_depth": len(self._q),
             "max_depth": q.max_depth,
             "blocked": q.blocked,
-            "lost": q.lost,
+            "lost": q.lost + self._failed,
             "files": [str(p) for p in self.files],
         }
 
@@ -223,6 +223,7 @@ class McapRecorder:
         self._channel_ids: dict[tuple[str | None, str], int] = {}
         self._attached: set[str] = set()
         self._file_t0 = _mono_ns()
+        self._file_first_step = self._steps_written
         self._pending = 0
         self._last_flush = _mono_ns()
         svc = self.service
@@ -312,32 +313,50 @@ class McapRecorder:
     def _handle(self, items: list) -> None:
         for item in items:
             yield_gil()
-            op = item[0]
-            if op == "step":
-                self._write_step(*item[1:])
-            elif op == "event":
-                _, sid, kind, detail, ts = item
-                s = self._sessions.get(sid)
-                if kind == "reset" and s is not None:
-                    s.next_seq = 1
-                    s.last_mask = 0
-                    detail.setdefault("next_seq", 1)
-                self._write_event(sid, kind, detail, ts)
-                if kind == "close":
-                    self._sessions.pop(sid, None)
-            elif op == "open":
-                _, sid, info, ts = item
-                rom = info.get("rom")
-                plain = plain_info(info)
-                plain["attachment"] = C.attachment_name(str(plain.get("content_hash") or ""))
-                self._sessions[sid] = _Session(plain)
-                self._attach(plain, rom)
-                self._write_event(sid, "open", plain, ts)
-            elif op == "flush":
+            try:
+                if self._handle_one(item):
+                    return
+            except Exception:
+                self._failed += 1
+                if self._failed == 1:
+                    log.exception("MCAP recorder: writing a %r record to %s failed; it is lost (counted in "
+                                  "stats()['lost'])", item[0], self.path)
+                elif self._failed & (self._failed - 1) == 0:
+                    log.error("MCAP recorder: %d record(s) lost to write errors so far", self._failed)
+        self._idle()  # also under a sustained load, when the queue never runs empty
+
+    def _handle_one(self, item: tuple) -> bool:
+        """Write one queued item; True after the final "stop"."""
+        op = item[0]
+        if op == "step":
+            self._write_step(*item[1:])
+        elif op == "event":
+            _, sid, kind, detail, ts = item
+            s = self._sessions.get(sid)
+            if kind == "reset" and s is not None:
+                s.next_seq = 1
+                s.last_mask = 0
+                detail.setdefault("next_seq", 1)
+            self._write_event(sid, kind, detail, ts)
+            if kind == "close":
+                self._sessions.pop(sid, None)
+        elif op == "open":
+            _, sid, info, ts = item
+            rom = info.get("rom")
+            plain = plain_info(info)
+            plain["attachment"] = C.attachment_name(str(plain.get("content_hash") or ""))
+            self._sessions[sid] = _Session(plain)
+            self._attach(plain, rom)
+            self._write_event(sid, "open", plain, ts)
+        elif op == "flush":
+            try:
                 self._flush()
+            finally:
                 item[1].set()
-            elif op == "stop":
-                self._finish(item[1])
+        elif op == "stop":
+            self._finish(item[1])
+            return True
+        return False
 
     def _write_step(self, sid: str, request: bytes, reply: bytes, t: float, seq: int, result, ts: int) -> None:
         s = self._sessions.get(sid)
@@ -381,8 +400,6 @@ class McapRecorder:
         self._pending = 0
         self._last_flush = _mono_ns()
         self._steps_durable = self._steps_written
-        for ev in self._flush_waiters:
-            ev.set()
 
     def _idle(self) -> None:
         if self._writer is None:
@@ -390,7 +407,7 @@ class McapRecorder:
         now = _mono_ns()
         if self._pending and now - self._last_flush >= self.flush_interval * 1e9:
             self._flush()
-        if self.max_bytes or self.max_seconds:
+        if (self.max_bytes or self.max_seconds) and self._steps_written > self._file_first_step:
             size = self._stream.tell()
             if (self.max_bytes and size >= self.max_bytes) or \
                     (self.max_seconds and now - self._file_t0 >= self.max_seconds * 1e9):

@@ -270,11 +270,13 @@ def write_csv(log_or_paths, directory: str | Path) -> list[Path]:
 class _Pacer:
     """Sleeps so that recorded times ``log_time`` (ns) are replayed ``speed`` times as fast (None: no waiting)."""
 
-    def __init__(self, speed: float | None, sleep: Callable[[float], None] = time.sleep):
+    def __init__(self, speed: float | None, sleep: Callable[[float], None] = time.sleep,
+                 clock: Callable[[], float] = time.monotonic):
         if speed is not None and not speed > 0:
             raise ValueError(f"speed must be > 0 (or max), got {speed}")
         self.speed = speed
         self._sleep = sleep
+        self._clock = clock
         self._t0_log: int | None = None
         self._t0 = 0.0
 
@@ -282,10 +284,10 @@ class _Pacer:
         if self.speed is None or log_time is None:
             return
         if self._t0_log is None:
-            self._t0_log, self._t0 = log_time, time.monotonic()
+            self._t0_log, self._t0 = log_time, self._clock()
             return
         due = self._t0 + (log_time - self._t0_log) / 1e9 / self.speed
-        left = due - time.monotonic()
+        left = due - self._clock()
         if left > 0:
             self._sleep(left)
 
@@ -320,11 +322,11 @@ def replay_rerun(log_or_paths, targets: str | Sequence[str], *, speed: float | N
                 rs.session_opened(sid, info)
             elif kind == "exchange":
                 x = payload
+                # msgpack again whatever the log's encoding: the streamer reads wire messages
                 if x.applied:
-                    rs.step(sid, x.request_bytes or _pack(x.request), x.reply_bytes or _pack(x.reply), x.t, x.seq,
-                            x.step_result())
+                    rs.step(sid, _pack(x.request), _pack(x.reply), x.t, x.seq, x.step_result())
                 elif x.error is not None:
-                    rs.step(sid, x.request_bytes or _pack(x.request), _pack(x.error), x.t, x.seq, None)
+                    rs.step(sid, _pack(x.request), _pack(x.error), x.t, x.seq, None)
             else:
                 ev = payload
                 if ev.get("kind") in ("out_of_box", "error"):

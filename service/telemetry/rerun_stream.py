@@ -15,9 +15,10 @@ What the viewer shows, per session ``sid`` (one entity subtree
 ``/sessions/{sid}``), on a ``step`` (sequence: the request's ``seq``) and a
 ``sim_time`` (duration: the request's ``t``) timeline:
 
-* ``inputs/{name}``: conditions and modal inputs, one scalar series each;
-* ``fc/{output}``: the blended correction factor ``f_c``;
-* ``outputs/{output}``: the outputs ``Q``;
+* ``inputs``: conditions and modal inputs, one series each (named after
+  them), in the ROM's order (conditions, then modes);
+* ``fc``: the blended correction factor ``f_c``, one series per output;
+* ``outputs``: the outputs ``Q``, one series per output;
 * ``events``: open, close, reset, refused requests, out-of-box changes and
   skipped steps, as a text log;
 * ``surfaces/{output}``: once per session, the ROM's correction-factor
@@ -31,7 +32,7 @@ correction factors and outputs, the event log and the surfaces.
 
 **Off the step path; may thin out.** ``step`` puts a tuple on a bounded
 queue (policy ``skip``) and returns; a thread sends the queued steps in
-columns (``send_columns``, one call per series per batch). When the viewer
+columns (``send_columns``, one call per series group per batch). When the viewer
 or the machine cannot keep up and the queue is full, steps are skipped for
 the live view only, and counted: ``stats()["skipped"]``, a
 ``/sessions/{sid}/skipped`` series, a line in the session's event log and a
@@ -123,7 +124,7 @@ def parse_target(text: str) -> RerunTarget:
 
 
 def entity(sid: str, *parts: str) -> str:
-    """The entity path of a session's series, e.g. ``entity(sid, "outputs", "cl")``."""
+    """The entity path of a session's part, e.g. ``entity(sid, "outputs")``."""
     return "/".join(("sessions", sid, *parts))
 
 
@@ -280,6 +281,9 @@ class RerunStreamer:
         plain = plain_info(info)
         s = self._sessions[sid] = _Session(sid, plain)
         opts = plain.get("options", {})
+        for group, names in (("inputs", s.inputs), ("fc", [f"f_c {o}" for o in s.outputs]), ("outputs", s.outputs)):
+            if names:
+                self.rec.log(entity(sid, group), rr.SeriesLines(names=names), static=True)
         self.rec.set_time("step", sequence=0)
         self.rec.set_time("sim_time", duration=0.0)
         self.rec.log(entity(sid, "events"), rr.TextLog(
@@ -369,15 +373,14 @@ class RerunStreamer:
             send_columns = self.rec.send_columns
 
             def send(path: str, values: np.ndarray) -> None:
+                # one call per series group and batch: each call costs ~0.2 ms, rows are (B, k)
                 send_columns(path, indexes=index, columns=rr.Scalars.columns(scalars=values))
                 yield_gil()
 
-            for j, name in enumerate(s.inputs):
-                send(entity(sid, "inputs", name), X[:, j])
-            names = s.outputs or [f"out{j}" for j in range(Q.shape[1])]
-            for j, name in enumerate(names):
-                send(entity(sid, "fc", name), fc[:, j])
-                send(entity(sid, "outputs", name), Q[:, j])
+            if s.inputs:
+                send(entity(sid, "inputs"), X)
+            send(entity(sid, "fc"), fc)
+            send(entity(sid, "outputs"), Q)
             s.last_seq, s.last_t = int(seqs[-1]), float(ts[-1])
             names_in = s.inputs
             for it in ok:

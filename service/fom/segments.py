@@ -1,0 +1,262 @@
+"""The Method of Segments (seed sec. 4.3.1): a simplified model of the AGARD
+wing reference model built from steady rigid-wing runs only.
+
+1. the semi-span is cut into ``n_segments`` (11) chordwise-rigid segments of equal width;
+2. the wing model (:class:`~.wing.AgardWing`, same settings) is "run" steady and rigid over a
+   lattice of (Mach, angle of attack): every strip at the same incidence, no deformation;
+3. each segment's lift, drag and pitching moment (about its own mid-span quarter chord) are
+   summed from the strips it covers and kriged over (Mach, alpha), one smt ``KRG`` per
+   segment and quantity, split into sub- and supersonic surfaces at ``region_edge``;
+4. at a modal state each segment takes the angle of attack of its chord line at mid-span,
+   ``alpha_s = alpha0 - sum_k h_k q_k (phi_k(TE) - phi_k(LE)) / c``, plunge neglected;
+5. its loads come off its surfaces at (Mach, alpha_s) and are summed with the segment areas
+   and moment arms into ``cl, cd, cm`` and the generalized forces.
+
+It neglects what the full model has and it has not: memory and surface velocities
+(``simulate`` is quasi-steady), chordwise camber of the modes, the spanwise variation of
+incidence inside a segment and the spanwise coupling of the circulation. The kriging
+fits are done once per process and settings, on first use (a few seconds).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import threading
+from typing import Any, Mapping
+
+import numpy as np
+
+from ..options import Options
+from .interface import FullOrderModel, ModelInfo
+from .wing import AgardWing
+
+__all__ = ["MethodOfSegments", "DEFAULT_TABLE_MACHS", "DEFAULT_TABLE_ALPHAS"]
+
+#: Mach lattice of the rigid runs: denser through the transonic region
+DEFAULT_TABLE_MACHS = [0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.85, 0.9, 0.93, 0.96, 0.98, 1.0,
+                       1.02, 1.05, 1.1, 1.15, 1.2, 1.3, 1.5, 1.7, 2.0, 2.4, 3.0]
+#: angles of attack of the rigid runs [deg], mirrored to negative angles
+DEFAULT_TABLE_ALPHAS = [0.0, 1.5, 3.0, 4.5, 6.0, 8.0, 10.0, 12.5, 15.0]
+
+_FIT_MEMO: dict[str, Any] = {}
+_FIT_LOCK = threading.Lock()
+
+
+class MethodOfSegments(FullOrderModel):
+    """Method of Segments on the AGARD wing reference model (seed sec. 4.3.1): steady, rigid-segment, kriged.
+
+    Takes every :class:`AgardWing` option (the wing it stands for) plus its own; same
+    conditions, modes and outputs as the wing, so it serves as a ``[simplified]`` model.
+    """
+
+    kind = "agard-wing-segments"
+
+    def _declare_options(self, options: Options) -> None:
+        AgardWing._declare_options(self, options)  # type: ignore[arg-type]  # the wing's options, same meaning
+        options.declare(
+            "n_segments", 11, types=int, desc="Chordwise-rigid spanwise segments of equal width (seed: 11).",
+            check=lambda v: v >= 1, check_desc="must be an integer >= 1",
+        )
+        options.declare(
+            "table_machs", list(DEFAULT_TABLE_MACHS), types=list,
+            desc="Mach numbers of the steady rigid runs (sorted, within [0.1, 5]; include region_edge).",
+            check=lambda v: len(v) >= 2 and all(isinstance(x, (int, float)) and 0.1 <= x <= 5 for x in v)
+            and list(v) == sorted(set(v)),
+            check_desc="must be a sorted list of at least two distinct Mach numbers within [0.1, 5]",
+        )
+        options.declare(
+            "table_alphas", list(DEFAULT_TABLE_ALPHAS), types=list,
+            desc="Angles of attack [deg] of the steady rigid runs, >= 0, starting at 0 (mirrored: the section is symmetric).",
+            check=lambda v: len(v) >= 2 and v[0] == 0 and all(isinstance(x, (int, float)) for x in v)
+            and list(v) == sorted(set(v)),
+            check_desc="must be a sorted list of distinct angles starting at 0",
+        )
+        options.declare(
+            "region_edge", 1.0, types=float,
+            desc="Mach at which the segment surfaces split into sub- and supersonic regions (outside the table: one region).",
+        )
+        options.declare(
+            "kriging_starts", 3, types=int, desc="smt KRG hyperparameter optimizer starts per fitted quantity.",
+            check=lambda v: v >= 1, check_desc="must be an integer >= 1",
+        )
+        options.declare(
+            "alpha_limit", "clamp", types=str, values=("clamp", "error"),
+            desc="Segment angles beyond the table: 'clamp' to the largest tabulated angle, or 'error'.",
+        )
+
+    def _setup(self) -> None:
+        o = self.options
+        wing_keys = [opt.name for opt in AgardWing().options.declarations() if opt.name != "model"]
+        self.wing = AgardWing({k: o[k] for k in wing_keys})
+        w = self.wing
+        b, n = o["semi_span"], o["n_segments"]
+        edges = np.linspace(0.0, b, n + 1)
+        self.edges = edges
+        self.y = 0.5 * (edges[:-1] + edges[1:])
+        self.width = np.diff(edges)
+        self.chord = w._chord(self.y)
+        self.x_le = w._x_le(self.y)
+        self.x_p = self.x_le + 0.25 * self.chord  # segment reference point: mid-span quarter chord
+        self.area = self.chord * self.width  # exact: the chord is linear in y
+        # share of each strip in each segment (overlap length / strip width)
+        lo = w.y - 0.5 * w.dy
+        hi = w.y + 0.5 * w.dy
+        ov = np.clip(np.minimum(hi[None, :], edges[1:, None]) - np.maximum(lo[None, :], edges[:-1, None]), 0.0, None)
+        self.share = ov / w.dy[None, :]  # (n_seg, J)
+        # chord-line angle per unit q_k at mid-span, and the rigid-chord heave/pitch of each mode at x_p
+        h = np.asarray(o["mode_amplitude"], dtype=float)
+        phi_le, _ = w.mode_shapes(self.x_le, self.y)
+        phi_te, _ = w.mode_shapes(self.x_le + self.chord, self.y)
+        slope = (phi_te - phi_le) / self.chord  # (3, n_seg)
+        self.alpha_per_q = -h[:, None] * slope  # rad per unit q_k
+        self.phi_p = phi_le + slope * (self.x_p - self.x_le)
+        self.theta_p = -slope
+        self._alphas = np.radians(np.asarray(o["table_alphas"], dtype=float))
+        self._machs = np.asarray(o["table_machs"], dtype=float)
+        for M in (self._machs[0], self._machs[-1]):
+            w._check_mach({"mach": float(M)}, None)
+        e = o["region_edge"]
+        self._split = bool(self._machs[0] < e < self._machs[-1])
+        self._surfaces: list[list[Any]] | None = None
+        info = w.info
+        self._info = ModelInfo(
+            name="Method of Segments on the AGARD wing reference model (seed sec. 4.3.1)",
+            conditions=info.conditions,
+            modes=info.modes,
+            outputs=info.outputs,
+            dt=info.dt,
+            description=(
+                f"{n} chordwise-rigid segments, steady rigid runs of the wing model over {self._machs.size} Mach x "
+                f"{2 * self._alphas.size - 1} angles, kriged per segment ({'sub/supersonic split at M = ' + format(e, 'g') if self._split else 'one region'}); "
+                f"wing: {info.description}"
+            ),
+            units=dict(info.units),
+        )
+
+    @property
+    def info(self) -> ModelInfo:
+        return self._info
+
+    # -- the rigid runs and their surfaces --------------------------------------------
+    def rigid_table(self) -> tuple[np.ndarray, np.ndarray]:
+        """The steady rigid runs: ``x`` (n, 2) = (Mach, alpha [rad]) over the lattice (negative angles mirrored)
+        and ``y`` (n_seg, 3, n) = each segment's (cl, cd, cm about its mid-span quarter chord)."""
+        w = self.wing
+        alphas = np.concatenate([-self._alphas[:0:-1], self._alphas])
+        xs, ys = [], []
+        arm = w.x_qc[None, :] - self.x_p[:, None]  # (n_seg, J)
+        wts = self.share * (w.chord * w.dy)[None, :] / self.area[:, None]
+        for M in self._machs:
+            cl, cd, cm = w.section_coefficients(np.full(alphas.size, M), np.repeat(alphas[:, None], w.y.size, axis=1))
+            seg_cl = cl @ wts.T  # (n_alpha, n_seg)
+            seg_cd = cd @ wts.T
+            seg_cm = (cm * w.chord[None, :]) @ wts.T / self.chord[None, :] - np.einsum("aj,sj,sj->as", cl, arm, wts) / self.chord[None, :]
+            xs.append(np.column_stack([np.full(alphas.size, M), alphas]))
+            ys.append(np.stack([seg_cl, seg_cd, seg_cm], axis=0))  # (3, n_alpha, n_seg)
+        x = np.concatenate(xs)
+        y = np.concatenate(ys, axis=1).transpose(2, 0, 1)  # (n_seg, 3, n)
+        return x, y
+
+    def _memo_key(self) -> str:
+        return json.dumps({k: v for k, v in self.options.as_dict().items() if k != "alpha_limit"}, sort_keys=True)
+
+    def surfaces(self) -> list[list[Any]]:
+        """Kriging surfaces ``[region][segment]`` (each a 3-output ``KrigingSurfaces``: cl, cd, cm), fitted on first use.
+
+        Per region and quantity the hyperparameters are optimized once, on the middle segment,
+        and reused for the others (their tables differ mostly in scale; ``refit_with_theta``);
+        every segment still gets its own surface through its own data.
+        """
+        if self._surfaces is not None:
+            return self._surfaces
+        key = self._memo_key()
+        with _FIT_LOCK:
+            if key not in _FIT_MEMO:
+                _FIT_MEMO[key] = self._fit()
+            self._surfaces = _FIT_MEMO[key]
+        return self._surfaces
+
+    def _regions(self) -> list[np.ndarray]:
+        """Table masks per Mach region (the edge Mach belongs to both)."""
+        M = self._machs
+        if not self._split:
+            return [np.ones(M.size, dtype=bool)]
+        e = self.options["region_edge"]
+        return [M <= e, M >= e]
+
+    def _fit(self) -> list[list[Any]]:
+        import warnings
+
+        from ..build.kriging import KrigingFitWarning, fit_surfaces, refit_with_theta
+
+        x, y = self.rigid_table()
+        n_alpha = 2 * self._alphas.size - 1
+        mid = self.options["n_segments"] // 2
+        out = []
+        for mask in self._regions():
+            rows = np.repeat(mask, n_alpha)
+            xr = x[rows]
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", KrigingFitWarning)
+                ref = fit_surfaces(xr, y[mid][:, rows], n_start=self.options["kriging_starts"], hyper_opt="Cobyla",
+                                   nugget=1e-10, seed=1)
+                region = [ref if s == mid else refit_with_theta(ref, xr, y[s][:, rows], nugget=1e-10, seed=1)
+                          for s in range(self.options["n_segments"])]
+            out.append(region)
+        return out
+
+    # -- the FOM interface -------------------------------------------------------------
+    def segment_alpha(self, q: np.ndarray) -> np.ndarray:
+        """Chord-line angle of attack [rad] of each segment at mid-span, ``(N, n_seg)`` for ``q`` (N, 3)."""
+        return math.radians(self.options["alpha0"]) + np.asarray(q, dtype=float) @ self.alpha_per_q
+
+    def segment_coefficients(self, mach: np.ndarray, alpha: np.ndarray) -> np.ndarray:
+        """Each segment's (cl, cd, cm) off its surfaces at Mach (N,) and its angle (N, n_seg): ``(N, n_seg, 3)``."""
+        lim = self._alphas[-1]
+        if self.options["alpha_limit"] == "error" and np.any(np.abs(alpha) > lim):
+            raise ValueError(
+                f"{self.kind}: a segment angle of attack {math.degrees(float(np.max(np.abs(alpha)))):.3g} deg is "
+                f"beyond the rigid-run table (+-{math.degrees(lim):g} deg); widen table_alphas or set alpha_limit='clamp'"
+            )
+        alpha = np.clip(alpha, -lim, lim)
+        mach = np.clip(mach, self._machs[0], self._machs[-1])
+        surf = self.surfaces()
+        region = (mach > self.options["region_edge"]).astype(int) if self._split else np.zeros(mach.size, dtype=int)
+        out = np.empty(alpha.shape + (3,))
+        for r in np.unique(region):
+            rows = region == r
+            for s in range(alpha.shape[1]):
+                out[rows, s] = surf[r][s].predict(np.column_stack([mach[rows], alpha[rows, s]]))
+        return out
+
+    def _loads(self, mach: np.ndarray, q: np.ndarray) -> np.ndarray:
+        c = self.segment_coefficients(mach, self.segment_alpha(q))
+        cl, cd, cm = c[..., 0], c[..., 1], c[..., 2]
+        w = self.wing
+        wt = self.area / w.area  # segment area / S
+        out = np.empty((len(mach), 6))
+        out[:, 0] = cl @ wt
+        out[:, 1] = cd @ wt
+        out[:, 2] = (cm * self.chord - cl * (self.x_p - w.x_ref)) @ wt / w.c_ref
+        out[:, 3:] = (cl * wt) @ self.phi_p.T + (cm * (self.chord * wt)) @ self.theta_p.T
+        return out
+
+    def steady(self, conditions: Mapping[str, float], q: np.ndarray) -> np.ndarray:
+        """Summed segment loads ``(6,)`` at the held modal state ``q``."""
+        q = self.wing._check_q(q, ndim=1)[None, :]
+        mach = self.wing._check_mach(conditions, None)
+        return self._loads(mach, q)[0]
+
+    def simulate(self, conditions: Mapping[str, np.ndarray], q: np.ndarray) -> np.ndarray:
+        """Quasi-steady history ``(N, 6)``: the steady segment loads at every row (no memory, no surface velocity)."""
+        q = self.wing._check_q(q, ndim=2)
+        mach = self.wing._check_mach(conditions, len(q))
+        return self._loads(mach, q)
+
+    def settle_steps(self, conditions: Mapping[str, float] | None = None) -> int:
+        """Quasi-steady: settled at once."""
+        return 2
+
+    def provenance(self) -> dict[str, Any]:
+        return {"model": self.kind, "settings": self.options.as_dict()}

@@ -1,0 +1,259 @@
+"""The Rerun stream: one subtree per session, the recorded values, surfaces, a blueprint; loopback only; counted skips.
+
+Every wait is bounded; nothing asserts a timing. The rerun CLI runs with its
+analytics disabled.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import threading
+import time
+import warnings
+from pathlib import Path
+
+import msgpack
+import numpy as np
+import pytest
+
+from aerorom_service.online.evaluator import Simulation, SimulationOptions
+from aerorom_service.telemetry.rerun_stream import RerunStreamer, entity, fc_surfaces, parse_target
+from aerorom_service.telemetry.synthetic import drive
+
+os.environ["RERUN_ANALYTICS"] = "0"
+
+SESSIONS = (
+    {"sid": "one", "options": {"variant": "corrected", "blend": "1"}, "n": 90, "reset_at": 60},
+    {"sid": "two", "options": {"variant": "corrected", "blend": "2", "out_of_box": "error"}, "n": 70},
+)
+
+
+def read_rrd(path) -> dict[str, list]:
+    """entity path -> list of (step or None, value(s)) of every row of every chunk."""
+    from rerun.chunk import RrdReader
+
+    rows: dict[str, list] = {}
+    reader = RrdReader(path)
+    chunks = [ch for store in reader.recordings() for ch in reader.stream(store=store)]
+    for ch in chunks:
+        rb = ch.to_record_batch()
+        names = rb.schema.names
+        step = rb.column("step").to_pylist() if "step" in names else [None] * rb.num_rows
+        for col in ("Scalars:scalars", "TextLog:text", "Tensor:data"):
+            if col in names:
+                vals = rb.column(col).to_pylist()
+                rows.setdefault(ch.entity_path, []).extend(zip(step, vals))
+    return rows
+
+
+def series(rows, path) -> tuple[list, list]:
+    """``(steps, values)`` of an entity's rows in step order; a value is the row's list of scalars."""
+    pts = sorted(rows.get("/" + path, []), key=lambda sv: sv[0])
+    return [s for s, _ in pts], [v for _, v in pts]
+
+
+def test_targets_are_files_or_loopback_grpc_only():
+    assert parse_target("out/live.rrd").kind == "file"
+    t = parse_target("serve")
+    assert (t.kind, t.url) == ("serve", "rerun+http://127.0.0.1:9876/proxy")
+    assert parse_target("serve:9900").value == "9900"
+    assert parse_target("connect:9877").value == "rerun+http://127.0.0.1:9877/proxy"
+    assert parse_target("rerun+http://localhost:9876/proxy").kind == "connect"
+    for bad in ("rerun+http://10.0.0.2:9876/proxy", "rerun+http://0.0.0.0:9876/proxy", "rerun://example.com:1/proxy",
+                "serve:notaport", "connect:70000", "out.txt", "rerun+http://127.0.0.1:9876/"):
+        with pytest.raises(ValueError):
+            parse_target(bad)
+
+
+@pytest.fixture(scope="module")
+def streamed(hypersonic_small, tmp_path_factory):
+    rom = hypersonic_small[0]
+    path = tmp_path_factory.mktemp("rerun") / "live.rrd"
+    rs = RerunStreamer([str(path)], recording_id="test-live", grid=9)
+    runs = drive(rs, rom, SESSIONS)
+    rs.close()
+    return path, runs, rs.stats()
+
+
+def test_the_rrd_holds_every_sessions_inputs_fc_and_outputs_on_step_and_sim_time(streamed, hypersonic_small):
+    from rerun.chunk import RrdReader
+
+    rom = hypersonic_small[0]
+    path, runs, stats = streamed
+    assert stats["skipped"] == 0 and stats["lost"] == 0
+    rows = read_rrd(path)
+    for r in runs:
+        applied = [(s, res, req) for s, res, req in zip(r.seqs, r.results, r.requests) if res is not None]
+        # a reset restarts seq: compare as multisets of (step, values)
+        for group in ("outputs", "fc"):
+            steps, vals = series(rows, entity(r.sid, group))
+            assert sorted(zip(steps, vals)) == sorted((s, getattr(res, group).tolist()) for s, res, _ in applied)
+        steps, vals = series(rows, entity(r.sid, "inputs"))
+        want = []
+        for s, _, req in applied:
+            m = msgpack.unpackb(req)
+            want.append((s, [*m["conditions"], *m["q"]]))
+        assert sorted(zip(steps, vals)) == sorted(want)
+    for ch in RrdReader(path).stream():
+        if ch.entity_path.startswith("/sessions/") and ch.entity_path.endswith("/outputs") and ch.num_rows > 1:
+            assert {"step", "sim_time"} <= set(ch.timeline_names)
+            sim_time = ch.to_record_batch().column("sim_time").to_pylist()
+            assert all(t.total_seconds() > 0 for t in sim_time)
+    assert RrdReader(path).blueprints(), "no blueprint sent"
+
+
+def test_events_are_a_text_log_per_session(streamed):
+    path, runs, _ = streamed
+    rows = read_rrd(path)
+    one = " | ".join(v[0] for _, v in rows["/" + entity("one", "events")])
+    assert "open: ROM" in one and "reset" in one and "close" in one and "out_of_box" in one
+    two = " | ".join(v[0] for _, v in rows["/" + entity("two", "events")])
+    assert "refused seq" in two and "out_of_box" in two
+
+
+def test_surfaces_are_shown_once_per_session_and_are_the_evaluators_fc(streamed, hypersonic_small):
+    rom = hypersonic_small[0]
+    path, _, _ = streamed
+    rows = read_rrd(path)
+    for sid, opts in (("one", SESSIONS[0]["options"]), ("two", SESSIONS[1]["options"])):
+        surf = fc_surfaces(rom, opts, 9)
+        for k, out in enumerate(rom.outputs):
+            (row,) = rows["/" + entity(sid, "surfaces", out)]  # static: logged once
+            tensor = row[1][0]
+            assert tensor["shape"] == [len(rom.modes), 9, 9] and tensor["names"][0].startswith("mode")
+            assert np.array(tensor["buffer"]).tobytes() == surf["fc"][k].tobytes()
+    # the surface values are the evaluator's f_c at those inputs, bit for bit (f_c has no memory)
+    opts = SESSIONS[0]["options"]
+    surf = fc_surfaces(rom, opts, 9)
+    nc = len(rom.conditions)
+    for i in range(len(rom.modes)):
+        for a in (0, 4, 8):
+            for j in (0, 3, 8):
+                q = np.clip(np.zeros(len(rom.modes)), rom.box_lo[nc:], rom.box_hi[nc:])
+                q[i] = surf["amplitudes"][i, a]
+                r = Simulation(rom, SimulationOptions(**opts)).step([surf["machs"][j]], q)
+                np.testing.assert_array_equal(surf["fc"][:, i, a, j], r.fc)
+
+
+def test_a_linear_session_has_no_surfaces(hypersonic_small):
+    assert fc_surfaces(hypersonic_small[0], {"variant": "linear"}) is None
+
+
+def test_a_slow_viewer_thins_the_live_view_counts_every_skip_and_never_stalls_the_step_path(
+        hypersonic_small, tmp_path, caplog):
+    rom = hypersonic_small[0]
+    gate = threading.Event()
+
+    class SlowViewer(RerunStreamer):
+        def _send_steps(self, pending):
+            if pending:
+                assert gate.wait(30), "test gate never opened"
+            super()._send_steps(pending)
+
+    path = tmp_path / "slow.rrd"
+    rs = SlowViewer([str(path)], queue_size=8, surfaces=False)
+    done = threading.Event()
+    runs = []
+    caplog.set_level(logging.WARNING, logger="aerorom.telemetry")
+    producer = threading.Thread(target=lambda: (runs.extend(drive(rs, rom, [{"sid": "s", "options": {}, "n": 300}])),
+                                                done.set()))
+    producer.start()
+    assert done.wait(30), "the step path stalled behind a slow viewer"
+    skipped = rs.stats()["skipped"]
+    assert skipped > 0 and rs.stats()["skipped_by_session"] == {"s": skipped}
+    gate.set()
+    rs.close()
+    producer.join(10)
+    rows = read_rrd(path)
+    steps, _ = series(rows, entity("s", "outputs"))
+    assert len(steps) == 300 - skipped  # every step not counted as skipped was shown
+    _, counter = series(rows, entity("s", "skipped"))
+    assert counter[-1] == [skipped]
+    assert any("skipped" in v[0] for _, v in rows["/" + entity("s", "events")])
+    assert any(f"skipped {skipped} step(s)" in r.getMessage() or "skipped" in r.getMessage() for r in caplog.records)
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _listening(port: int) -> set[str]:
+    """The local addresses listening on ``port`` (hex, from /proc/net/tcp and tcp6)."""
+    found = set()
+    for name in ("/proc/net/tcp", "/proc/net/tcp6"):
+        try:
+            lines = Path(name).read_text().splitlines()[1:]
+        except OSError:
+            continue
+        for line in lines:
+            f = line.split()
+            addr, p = f[1].rsplit(":", 1)
+            if int(p, 16) == port and f[3] == "0A":
+                found.add(addr)
+    return found
+
+
+@pytest.fixture(scope="module")
+def rerun_cli():
+    exe = shutil.which("rerun", path=os.path.dirname(os.sys.executable)) or shutil.which("rerun")
+    if exe is None:
+        pytest.skip("the rerun CLI is not installed")
+    env = {**os.environ, "RERUN_ANALYTICS": "0"}
+    subprocess.run([exe, "analytics", "disable"], env=env, capture_output=True, timeout=60, check=True)
+    return exe, env
+
+
+def test_grpc_targets_serve_and_connect_on_loopback_only(hypersonic_small, tmp_path, rerun_cli):
+    """Our server (serve:PORT) is bound to 127.0.0.1; a headless rerun CLI pulls from it and, as a viewer
+    listening on 127.0.0.1, takes a second stream (connect:PORT); its saved .rrd holds both."""
+    exe, env = rerun_cli
+    rom = hypersonic_small[0]
+    serve_port, viewer_port = _free_port(), _free_port()
+    server = RerunStreamer([f"serve:{serve_port}"], recording_id="served", surfaces=False)
+    assert _listening(serve_port) == {"0100007F"}  # 127.0.0.1, nothing else
+    out = tmp_path / "viewer.rrd"
+    viewer = subprocess.Popen([exe, "--bind", "127.0.0.1", "--port", str(viewer_port), "--connect",
+                               server.targets[0].url, "--save", str(out)], env=env,
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.monotonic() + 30
+        while not _listening(viewer_port):
+            assert viewer.poll() is None and time.monotonic() < deadline, "the rerun CLI did not start"
+            time.sleep(0.05)
+        assert _listening(viewer_port) == {"0100007F"}
+        drive(server, rom, [{"sid": "via-server", "options": {}, "n": 40}])
+        client = RerunStreamer([f"connect:{viewer_port}"], recording_id="connected", surfaces=False)
+        drive(client, rom, [{"sid": "via-connect", "options": {}, "n": 30}])
+        client.close()
+        server.flush()
+
+        def arrived() -> bool:
+            try:
+                with warnings.catch_warnings():
+                    warnings.simplefilter("ignore")  # the CLI's .rrd has no footer until it stops
+                    rows = read_rrd(out)
+            except Exception:
+                return False
+            a = series(rows, entity("via-server", "outputs"))[0]
+            b = series(rows, entity("via-connect", "outputs"))[0]
+            return len(a) == 40 and len(b) == 30
+
+        deadline = time.monotonic() + 30
+        while not arrived():
+            assert time.monotonic() < deadline, "the streams did not reach the viewer"
+            time.sleep(0.2)
+    finally:
+        viewer.send_signal(signal.SIGINT)
+        try:
+            viewer.wait(10)
+        except subprocess.TimeoutExpired:
+            viewer.kill()
+            viewer.wait(10)
+        server.close()
