@@ -575,6 +575,66 @@ class Service:
         self._sessions.add(s)
         return s
 
+    def step_many(self, sessions: Sequence["Session"], steps: Sequence[Mapping[str, Any]], *,
+                  timeout: float | None = None, retry_interval: float = 1.0) -> list[StepReply]:
+        """One step of each of ``sessions``, in one message per instance (the service batches them).
+
+        ``steps[k]`` holds session ``k``'s step as ``step()``'s keywords
+        (``q``, ``t``, conditions by name or ``conditions``). Each entry is the
+        very request ``step()`` would send (same seq semantics, cached replies
+        on a retry). Every session advances on its own success; if any entry
+        was refused, the first error is raised after the others were applied,
+        with ``details["results"]`` holding a StepReply or an exception per entry.
+        """
+        if len(sessions) != len(steps):
+            raise ValueError(f"{len(sessions)} sessions but {len(steps)} steps")
+        if len({id(x) for x in sessions}) != len(sessions):
+            raise ValueError("step_many takes each session at most once")
+        groups: dict[str, list[int]] = {}
+        requests: list[bytes] = []
+        for k, (sess, st) in enumerate(zip(sessions, steps)):
+            sess._check_open()
+            st = dict(st)
+            q = st.pop("q")
+            t = st.pop("t", 0.0)
+            requests.append(sess._request(sess.next_seq, t, q, st.pop("conditions", None), st))
+            groups.setdefault(sess.instance, []).append(k)
+        pending = {iid: P.encode(P.batch_request([(sessions[k].id, requests[k]) for k in ks]))
+                   for iid, ks in groups.items()}
+        deadline = _mono() + (self.timeout if timeout is None else timeout)
+        answers: list[dict | None] = [None] * len(sessions)
+        while pending:
+            wait = max(0.05, min(retry_interval, deadline - _mono()))
+            handlers = {iid: self.zenoh.get(self.keys.batch(iid), payload=m, encoding=_ENCODING, timeout=wait)
+                        for iid, m in pending.items()}  # all instances at once
+            for iid, handler in handlers.items():
+                for reply in handler:
+                    ok = reply.ok
+                    if ok is None or iid not in pending:
+                        continue
+                    msg = P.decode(ok.payload.to_bytes(), _MAX_REPLY_BYTES)
+                    if "error" in msg:
+                        raise error_from_reply(msg)
+                    for k, data in zip(groups[iid], msg["replies"]):
+                        answers[k] = P.decode(data, _MAX_REPLY_BYTES)
+                    del pending[iid]
+            if pending and _mono() >= deadline:
+                raise StepTimeout(f"no batch reply from instance(s) {sorted(pending)} within the timeout")
+        results: list = []
+        first: AeroromError | None = None
+        for sess, msg in zip(sessions, answers):
+            if "error" in msg:
+                err = error_from_reply(msg)
+                results.append(err)
+                first = first or err
+            else:
+                sess.next_seq = msg["seq"] + 1
+                results.append(StepReply(msg, sess.outputs, sess.inputs))
+        if first is not None:
+            first.details["results"] = results
+            raise first
+        return results
+
     def _candidates(self, rom: str, instance: str | None, t: float) -> list[str]:
         found = self.instances(t) if instance is None or instance not in self._instances else self._instances
         if not found:

@@ -12,6 +12,7 @@ instance ``iid``, session ``sid`` and client ``cid``::
     {prefix}/i/{iid}/s/{sid}/in        client publishes step requests
     {prefix}/i/{iid}/s/{sid}/out       service publishes step replies, errors, events
     {prefix}/i/{iid}/s/{sid}/step      queryable: the same step as query/reply
+    {prefix}/i/{iid}/batch             queryable: one step of many sessions in one message
     {prefix}/alive/i/{iid}             liveliness token of a service instance
     {prefix}/alive/s/{iid}/{sid}       liveliness token of a session (declared by the service)
     {prefix}/alive/c/{cid}             liveliness token of a client (declared by the client)
@@ -47,6 +48,9 @@ __all__ = [
     "step_reply",
     "error_reply",
     "event_closed",
+    "batch_request",
+    "parse_batch_request",
+    "batch_reply",
     "open_request",
     "parse_open_request",
     "session_request",
@@ -129,6 +133,8 @@ MESSAGES = (
     "reset_reply",
     "step_request",
     "step_reply",
+    "batch_request",
+    "batch_reply",
     "error_reply",
     "event",
 )
@@ -200,6 +206,9 @@ class Keys:
 
     def all_step(self, iid: str) -> str:
         return f"{self.prefix}/i/{iid}/s/*/step"
+
+    def batch(self, iid: str) -> str:
+        return f"{self.prefix}/i/{iid}/batch"
 
     def alive_instance(self, iid: str) -> str:
         return f"{self.prefix}/alive/i/{iid}"
@@ -327,6 +336,37 @@ def error_reply(code: str, message: str, **details: Any) -> dict:
 def event_closed(session: str, reason: str, message: str = "") -> dict:
     """Service -> client on the session's out key: the service closed the session."""
     return {"v": PROTOCOL_VERSION, "event": "closed", "session": session, "reason": reason, "message": message}
+
+
+# -- batch ------------------------------------------------------------------------
+_BATCH_FIELDS = frozenset(("v", "steps"))
+
+
+def batch_request(steps: Sequence[tuple[str, bytes]]) -> dict:
+    """Client -> instance: ``[session id, step request bytes]`` per session, at most one per session.
+
+    Each entry's bytes are exactly what the session's ``in`` key would carry,
+    so a retry of the batch is a retry of each step (same bytes, same seq).
+    """
+    return {"v": PROTOCOL_VERSION, "steps": [[sid, bytes(b)] for sid, b in steps]}
+
+
+def parse_batch_request(msg: dict) -> list[tuple[str, bytes]]:
+    _only(msg, _BATCH_FIELDS, "a batch request")
+    steps = msg.get("steps")
+    if type(steps) is not list:
+        raise _bad(f"field 'steps' must be an array of [session, step bytes], got {type(steps).__name__}")
+    out = []
+    for k, e in enumerate(steps):
+        if type(e) is not list or len(e) != 2 or type(e[0]) is not str or type(e[1]) is not bytes:
+            raise _bad(f"steps[{k}] must be [session id string, step request as msgpack bin], got {e!r:.80}")
+        out.append((e[0], e[1]))
+    return out
+
+
+def batch_reply(replies: Sequence[bytes]) -> dict:
+    """Instance -> client: each entry's reply bytes (a step reply or an error reply), in request order."""
+    return {"v": PROTOCOL_VERSION, "replies": list(replies)}
 
 
 # -- control --------------------------------------------------------------------

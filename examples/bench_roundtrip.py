@@ -9,7 +9,8 @@ instance; then measures from this process, in the manner of zenoh-python's
   (the same QoS as the served steps: BLOCK, express off);
 * served: ``session.step(...)`` (pub/sub) and, with ``--rpc``, the query/reply form;
 * ``--sessions N``: N sessions stepping concurrently (one thread each,
-  pipelined ``run``): total session-steps per second.
+  pipelined ``run``): total session-steps per second; and the same N
+  sessions stepped together by ``Service.step_many`` (one message per step).
 
     python examples/bench_roundtrip.py --rom ROM.arom --samples 5000
 """
@@ -23,7 +24,6 @@ import subprocess
 import sys
 import threading
 import time
-from pathlib import Path
 
 import numpy as np
 import zenoh
@@ -113,6 +113,21 @@ def throughput(service, rom_id: str, n_sessions: int, steps: int) -> float:
     return n_sessions * steps / elapsed
 
 
+def throughput_batched(service, rom_id: str, n_sessions: int, steps: int) -> float:
+    """The same sessions stepped together: one ``step_many`` message per time step."""
+    sessions = [service.open(rom_id) for _ in range(n_sessions)]
+    m = len(sessions[0].modes)
+    row = {"q": [1.0] + [0.0] * (m - 1), **{n: 8.0 for n in sessions[0].conditions}}
+    rows = [row] * n_sessions
+    t0 = time.perf_counter()
+    for _ in range(steps):
+        service.step_many(sessions, rows)
+    elapsed = time.perf_counter() - t0
+    for s in sessions:
+        s.close()
+    return n_sessions * steps / elapsed
+
+
 def main(rom: str | None, samples: int, warmup: int, rpc: bool, sessions: list[int], steps: int) -> dict:
     env = dict(os.environ)
     serve_port, pong_port = free_port(), free_port()
@@ -150,6 +165,10 @@ def main(rom: str | None, samples: int, warmup: int, rpc: bool, sessions: list[i
                     results["served step (query/reply)"] = stats(served(session, samples, warmup))
             for n in sessions:
                 results[f"throughput, {n} session(s), session-steps/s"] = throughput(service, rom_id, n, steps)
+            for n in sessions:
+                if n > 1:
+                    results[f"throughput, {n} sessions via step_many, session-steps/s"] = throughput_batched(
+                        service, rom_id, n, steps)
         return results
     finally:
         for p in (pong_proc, server):

@@ -183,3 +183,27 @@ def test_after_a_service_restart_the_client_reconnects_and_reopens(served_rom_fi
             s2.close()
     finally:
         svc.stop()
+
+
+def test_step_many_steps_several_sessions_in_one_message_with_the_same_bits(served, hypersonic_small):
+    rom = hypersonic_small[0]
+    mach, q = inputs(12, seed=4)
+    options = [{}, {"blend": "2"}, {"variant": "linear"}, {}]
+    refs = [Simulation(rom, SimulationOptions(**o)).run(mach[:, None], q) for o in options]
+    with connect(served.endpoint) as service:
+        sessions = [service.open(rom.name, **o) for o in options]
+        got = []
+        for i in range(12):
+            got.append(service.step_many(sessions, [{"t": i * rom.dt, "q": q[i], "mach": mach[i]}] * len(sessions)))
+        for k, s in enumerate(sessions):
+            assert s.next_seq == 13
+            assert same_bits([[got[i][k].outputs[o] for o in rom.outputs] for i in range(12)], refs[k].outputs)
+        with pytest.raises(errors.InputRejected) as e:
+            service.step_many(sessions[:2], [{"q": [np.nan, 0, 0], "mach": 7.0}, {"q": q[0], "mach": mach[0]}])
+        results = e.value.details["results"]
+        assert isinstance(results[0], errors.InputRejected) and results[1].seq == 13
+        assert sessions[0].next_seq == 13 and sessions[1].next_seq == 14
+        with pytest.raises(ValueError):
+            service.step_many([sessions[0], sessions[0]], [{"q": q[0], "mach": 7.0}] * 2)
+        for s in sessions:
+            s.close()

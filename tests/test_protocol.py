@@ -84,6 +84,15 @@ def test_step_request_fields_are_checked_and_named(msg, word):
     assert e.value.code == "bad_message" and word in e.value.message
 
 
+def test_batch_requests_are_checked():
+    entries = [("s1", b"\x80"), ("s2", b"\x81")]
+    assert P.parse_batch_request(P.decode(P.encode(P.batch_request(entries)))) == entries
+    for steps in ("x", [["s1"]], [["s1", "not bytes"]], [[1, b"x"]]):
+        with pytest.raises(P.ProtocolError) as e:
+            P.parse_batch_request({"v": 1, "steps": steps})
+        assert e.value.code == "bad_message"
+
+
 def test_open_request_options_are_checked():
     rom, client, opts = P.parse_open_request(P.open_request("r", "c1", {"blend": "2"}))
     assert (rom, client) == ("r", "c1") and opts == {**P.OPEN_OPTIONS, "blend": "2"}
@@ -131,6 +140,8 @@ EXAMPLES = {
     "reset_reply": {"v": 1, "session": "s1", "next_seq": 1},
     "step_request": P.step_request(1, 0.0, [8.0], [1.0, 0.0, 0.0]),
     "step_reply": P.step_reply(1, 0.0, 1, [0.1], [1.0], [0.0], [1.0], 0, 12.5, [1e-9]),
+    "batch_request": P.batch_request([("s1", P.encode(P.step_request(1, 0.0, [8.0], [1.0, 0.0, 0.0])))]),
+    "batch_reply": P.batch_reply([P.encode(P.error_reply("seq_gap", "m", expected_seq=2))]),
     "error_reply": P.error_reply("seq_gap", "seq 5 is ahead", seq=5, expected_seq=2, session="s1"),
     "event": P.event_closed("s1", "shutdown", "bye"),
 }

@@ -11,14 +11,13 @@ import os
 import re
 
 import msgpack
-import numpy as np
 import pytest
 
 from aerorom_service.telemetry import channels as C
 from aerorom_service.telemetry.cli import add_recover_parser, add_replay_parser
 from aerorom_service.telemetry.mcap_recorder import McapRecorder
 from aerorom_service.telemetry.reader import read_log
-from aerorom_service.telemetry.replay import _Pacer, replay_rerun, replay_zenoh, verify, write_csv
+from aerorom_service.telemetry.replay import _Pacer, replay_rerun, replay_zenoh, verify
 from aerorom_service.telemetry.rerun_stream import entity
 from aerorom_service.telemetry.synthetic import drive
 

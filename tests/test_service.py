@@ -354,6 +354,12 @@ def test_two_instances_behind_a_router_share_the_sessions(served_rom_file, hyper
                     y = s.run({"q": q, "mach": mach})
                     assert same_bits(y.outputs, ref.outputs)
                     assert s.keys["in"].startswith(f"aerorom/i/{s.instance}/")
+                    s.reset()
+                together = [service.step_many(sessions, [{"q": q[i], "mach": mach[i]}] * len(sessions))
+                            for i in range(len(mach))]  # one query per instance per step
+                for k in range(len(sessions)):
+                    assert same_bits([[together[i][k].outputs[o] for o in rom.outputs] for i in range(len(mach))],
+                                     ref.outputs)
                 for s in sessions:
                     s.close()
             assert "opened session" in a.log() and "opened session" in b.log()

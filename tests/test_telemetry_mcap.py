@@ -205,7 +205,8 @@ def test_a_stuck_disk_blocks_the_step_path_once_the_queue_is_full_and_loses_no_s
         files.append(GatedFile(p, gate))
         return files[-1]
 
-    rec = McapRecorder(path=tmp_path / "slow.mcap", opener=opener, queue_size=8, flush_interval=0.01)
+    # tiny chunks: the writer writes (and so gets stuck) at once, whatever the machine's speed
+    rec = McapRecorder(path=tmp_path / "slow.mcap", opener=opener, queue_size=8, flush_interval=0.01, chunk_size=256)
     gate.clear()  # the disk stops
     runs = []
     producer = threading.Thread(target=lambda: runs.extend(drive(rec, rom, [{"sid": "s", "options": {}, "n": 150}])))
@@ -228,7 +229,7 @@ def test_a_stuck_disk_does_not_stall_the_step_path_while_the_queue_has_room(hype
     gate = threading.Event()
     gate.set()
     rec = McapRecorder(path=tmp_path / "slow.mcap", opener=lambda p: GatedFile(p, gate), queue_size=1000,
-                       flush_interval=0.01)
+                       flush_interval=0.01, chunk_size=256)
     gate.clear()
     done = threading.Event()
     producer = threading.Thread(target=lambda: (drive(rec, rom, [{"sid": "s", "options": {}, "n": 150}]), done.set()))

@@ -12,6 +12,7 @@ import shutil
 import signal
 import socket
 import subprocess
+import sys
 import threading
 import time
 import warnings
@@ -202,7 +203,7 @@ def _listening(port: int) -> set[str]:
 
 @pytest.fixture(scope="module")
 def rerun_cli():
-    exe = shutil.which("rerun", path=os.path.dirname(os.sys.executable)) or shutil.which("rerun")
+    exe = shutil.which("rerun", path=os.path.dirname(sys.executable)) or shutil.which("rerun")
     if exe is None:
         pytest.skip("the rerun CLI is not installed")
     env = {**os.environ, "RERUN_ANALYTICS": "0"}

@@ -146,8 +146,11 @@ def surfaces(rom, path: Path, *, key: str = "fom", outputs: Sequence[str] | None
             ax = axes[row, col]
             k = rom.outputs.index(o)
             if nc:
-                cf = ax.contourf(M, Q, fc[:, k].reshape(M.shape), levels=20, cmap="viridis")
-                fig.colorbar(cf, ax=ax, shrink=0.85)
+                cf = ax.contourf(M, Q, fc[:, k].reshape(M.shape) - 1.0, levels=20, cmap="viridis")
+                cb = fig.colorbar(cf, ax=ax, shrink=0.85)
+                cb.formatter.set_powerlimits((-2, 2))
+                cb.ax.yaxis.set_offset_position("left")
+                cb.set_label("f_c - 1", fontsize=8)
                 if samples is not None:
                     others = [j for j in range(len(rom.modes)) if j != i]
                     near = np.all(np.abs(samples[:, [nc + j for j in others]]) < 1e-12, axis=1) if others else \
@@ -157,15 +160,15 @@ def surfaces(rom, path: Path, *, key: str = "fom", outputs: Sequence[str] | None
                 ax.set_xlabel(rom.conditions[0])
                 ax.set_ylabel(rom.modes[i])
             else:
-                ax.plot(qv, fc[:, k], "k-")
+                ax.plot(qv, fc[:, k] - 1.0, "k-")
                 if samples is not None:
                     xs = np.zeros((len(samples), len(rom.modes)))
                     xs[:, i] = samples[:, i]
-                    ax.plot(samples[:, i], cs.surfaces[s][0].predict(xs)[:, k], "ro", ms=4, mfc="none")
+                    ax.plot(samples[:, i], cs.surfaces[s][0].predict(xs)[:, k] - 1.0, "ro", ms=4, mfc="none")
                 ax.set_xlabel(rom.modes[i])
-                ax.set_ylabel("f_c")
+                ax.set_ylabel("f_c - 1")
             ms = f", Ms {rom.step_machs[s]:g}" if nc else ""
-            ax.set_title(f"f_c {o} ({key} samples{ms})", fontsize=9)
+            ax.set_title(f"f_c {o} ({key} samples{ms})", fontsize=9, pad=12)
     fig.tight_layout()
     return _save(fig, path)
 

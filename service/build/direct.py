@@ -7,11 +7,19 @@
     f_c = (y_nonlin + delta) / (y_lin + delta)                     (eq. 2.10)
 
 with ``y_nonlin = model.steady(M, q) - Q0(M)`` (the ROM's ``Q0`` table,
-interpolated linearly as the builder does, ``builder.q0_at``) and
+interpolated linearly as the builder does, ``builder.q0_at``; or, with
+``baseline="model"``, the simplified model's own undeformed value
+``model.steady(M, 0)``) and
 ``y_lin = sum_i (q_i+ H+_i[inf] + q_i- H-_i[inf])`` from the ROM's settled
 step responses at ``Ms[s]`` (sign-aware, as the convolution). These are the
 numbers the builder fits the kriging surfaces of variant B to, so A is B
 without the kriging interpolation error (and without its speed).
+
+Why ``baseline="model"`` exists: when the simplified model's ``Q0`` differs
+from the full-order one (third- against full-order piston theory on the
+wedge: a few percent of ``cl``), ``steady - Q0_fom`` carries that constant
+difference into ``y_nonlin``, and at ``q = 0`` ``f_c != 1``; the ROM is then
+offset by ``Q0_simplified - Q0_fom``, which dominates small-amplitude runs.
 """
 
 from __future__ import annotations
@@ -31,7 +39,10 @@ __all__ = ["DirectCorrection"]
 class DirectCorrection:
     """``fc_source(s, x, out)`` for variant A from ``model``'s steady solve (a model object or its settings)."""
 
-    def __init__(self, rom: ReducedOrderModel, model: FullOrderModel | dict[str, Any]):
+    def __init__(self, rom: ReducedOrderModel, model: FullOrderModel | dict[str, Any], *, baseline: str = "rom"):
+        if baseline not in ("rom", "model"):
+            raise ValueError(f"baseline must be 'rom' (the ROM's Q0 table) or 'model' (the model's own), got {baseline!r}")
+        self.baseline = baseline
         if not isinstance(model, FullOrderModel):
             model = create_model(model)
         info = model.info
@@ -60,7 +71,9 @@ class DirectCorrection:
             return self._last_nl
         cond = {n: float(x[k]) for k, n in enumerate(self.rom.conditions)}
         y = np.asarray(self.model.steady(cond, x[self._nc :]), dtype=np.float64)
-        if self._mach is None:
+        if self.baseline == "model":
+            y0 = np.asarray(self.model.steady(cond, np.zeros(len(self.rom.modes))), dtype=np.float64)
+        elif self._mach is None:
             y0 = self.rom.q0_values[0]
         else:
             y0 = q0_at(self.rom.q0_machs, self.rom.q0_values, float(x[self._mach]))

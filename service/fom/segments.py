@@ -23,6 +23,7 @@ from __future__ import annotations
 import json
 import math
 import threading
+from dataclasses import dataclass
 from typing import Any, Mapping
 
 import numpy as np
@@ -39,8 +40,14 @@ DEFAULT_TABLE_MACHS = [0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.85, 0.9, 0.93, 0.96, 0.98
 #: angles of attack of the rigid runs [deg], mirrored to negative angles
 DEFAULT_TABLE_ALPHAS = [0.0, 1.5, 3.0, 4.5, 6.0, 8.0, 10.0, 12.5, 15.0]
 
-_FIT_MEMO: dict[str, Any] = {}
+_FIT_MEMO: dict[str, "_Surfaces"] = {}
 _FIT_LOCK = threading.Lock()
+
+
+@dataclass(frozen=True)
+class _Surfaces:
+    base: Any  # PchipInterpolator: Mach -> (n_seg, 3) segment coefficients at alpha = 0
+    increments: list  # [region][segment] -> KrigingSurfaces of (dcl, dcd, dcm) over (mach coordinate, alpha)
 
 
 class MethodOfSegments(FullOrderModel):
@@ -77,7 +84,19 @@ class MethodOfSegments(FullOrderModel):
             desc="Mach at which the segment surfaces split into sub- and supersonic regions (outside the table: one region).",
         )
         options.declare(
-            "kriging_starts", 3, types=int, desc="smt KRG hyperparameter optimizer starts per fitted quantity.",
+            "kriging_theta", [2.0, 0.5], types=list,
+            desc="KRG squared-exponential hyperparameters (theta_Mach, theta_alpha) in smt's standardized inputs; "
+            "smt's likelihood optimum on the default lattice, held fixed (no optimizer run).",
+            check=lambda v: len(v) == 2 and all(isinstance(x, (int, float)) and x > 0 for x in v),
+            check_desc="must be a list of two numbers > 0",
+        )
+        options.declare(
+            "kriging_optimize", False, types=bool,
+            desc="Re-optimize theta with smt's likelihood (Cobyla) on the middle segment per region and quantity "
+            "instead of kriging_theta (slow: 10-40 s per region).",
+        )
+        options.declare(
+            "kriging_starts", 1, types=int, desc="Optimizer starts when kriging_optimize is true.",
             check=lambda v: v >= 1, check_desc="must be an integer >= 1",
         )
         options.declare(
@@ -118,7 +137,10 @@ class MethodOfSegments(FullOrderModel):
             w._check_mach({"mach": float(M)}, None)
         e = o["region_edge"]
         self._split = bool(self._machs[0] < e < self._machs[-1])
-        self._surfaces: list[list[Any]] | None = None
+        from scipy.interpolate import PchipInterpolator
+
+        self._warp = PchipInterpolator(self._machs, np.arange(self._machs.size, dtype=float))
+        self._surfaces: _Surfaces | None = None
         info = w.info
         self._info = ModelInfo(
             name="Method of Segments on the AGARD wing reference model (seed sec. 4.3.1)",
@@ -161,13 +183,17 @@ class MethodOfSegments(FullOrderModel):
     def _memo_key(self) -> str:
         return json.dumps({k: v for k, v in self.options.as_dict().items() if k != "alpha_limit"}, sort_keys=True)
 
-    def surfaces(self) -> list[list[Any]]:
-        """Kriging surfaces ``[region][segment]`` (each a 3-output ``KrigingSurfaces``: cl, cd, cm), fitted on first use.
+    def mach_coordinate(self, mach: Any) -> np.ndarray:
+        """The Mach input of the surfaces: the table's own index coordinate (monotone cubic in Mach).
 
-        Per region and quantity the hyperparameters are optimized once, on the middle segment,
-        and reused for the others (their tables differ mostly in scale; ``refit_with_theta``);
-        every segment still gets its own surface through its own data.
+        The lattice is dense where the loads change fast (through Mach 1) and sparse where they
+        change slowly; kriging over the lattice index instead of Mach makes one correlation length
+        fit the whole range.
         """
+        return self._warp(np.asarray(mach, dtype=float))
+
+    def surfaces(self) -> "_Surfaces":
+        """The fitted segment surfaces (on first use; shared by every instance with the same settings in a process)."""
         if self._surfaces is not None:
             return self._surfaces
         key = self._memo_key()
@@ -185,26 +211,43 @@ class MethodOfSegments(FullOrderModel):
         e = self.options["region_edge"]
         return [M <= e, M >= e]
 
-    def _fit(self) -> list[list[Any]]:
+    def _fit(self) -> "_Surfaces":
+        """Per segment: the alpha = 0 runs along Mach (monotone cubic) and the increments over alpha kriged.
+
+        ``c_s(M, alpha) = c_s(M, 0) + dc_s(M, alpha)``; ``dc_s`` is one smt ``KRG`` per segment, quantity
+        and Mach region over (mach_coordinate(M), alpha), with ``kriging_theta`` held fixed (or, with
+        ``kriging_optimize``, smt's likelihood optimum on the middle segment, reused for the others).
+        """
         import warnings
+
+        from scipy.interpolate import PchipInterpolator
 
         from ..build.kriging import KrigingFitWarning, fit_surfaces, refit_with_theta
 
         x, y = self.rigid_table()
         n_alpha = 2 * self._alphas.size - 1
-        mid = self.options["n_segments"] // 2
-        out = []
+        at_zero = np.isclose(x[:, 1], 0.0)
+        base = y[:, :, at_zero]  # (n_seg, 3, n_mach)
+        base_fn = PchipInterpolator(self._machs, base, axis=2)
+        inc = y - np.repeat(base, n_alpha, axis=2)
+        inc[:, :, at_zero] = 0.0
+        xk = np.column_stack([self.mach_coordinate(x[:, 0]), x[:, 1]])
+        o = self.options
+        mid = o["n_segments"] // 2
+        regions = []
         for mask in self._regions():
             rows = np.repeat(mask, n_alpha)
-            xr = x[rows]
+            xr = xk[rows]
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore", KrigingFitWarning)
-                ref = fit_surfaces(xr, y[mid][:, rows], n_start=self.options["kriging_starts"], hyper_opt="Cobyla",
-                                   nugget=1e-10, seed=1)
-                region = [ref if s == mid else refit_with_theta(ref, xr, y[s][:, rows], nugget=1e-10, seed=1)
-                          for s in range(self.options["n_segments"])]
-            out.append(region)
-        return out
+                if o["kriging_optimize"]:
+                    theta = fit_surfaces(xr, inc[mid][:, rows], n_start=o["kriging_starts"], hyper_opt="Cobyla",
+                                         nugget=1e-8, seed=1).theta
+                else:
+                    theta = np.asarray(o["kriging_theta"], dtype=float)
+                regions.append([refit_with_theta(theta, xr, inc[s][:, rows], nugget=1e-8, seed=1)
+                                for s in range(o["n_segments"])])
+        return _Surfaces(base=base_fn, increments=regions)
 
     # -- the FOM interface -------------------------------------------------------------
     def segment_alpha(self, q: np.ndarray) -> np.ndarray:
@@ -212,7 +255,10 @@ class MethodOfSegments(FullOrderModel):
         return math.radians(self.options["alpha0"]) + np.asarray(q, dtype=float) @ self.alpha_per_q
 
     def segment_coefficients(self, mach: np.ndarray, alpha: np.ndarray) -> np.ndarray:
-        """Each segment's (cl, cd, cm) off its surfaces at Mach (N,) and its angle (N, n_seg): ``(N, n_seg, 3)``."""
+        """Each segment's (cl, cd, cm) off its surfaces at Mach (N,) and its angle (N, n_seg): ``(N, n_seg, 3)``.
+
+        Mach is held at the table's ends outside it; angles beyond the table follow ``alpha_limit``.
+        """
         lim = self._alphas[-1]
         if self.options["alpha_limit"] == "error" and np.any(np.abs(alpha) > lim):
             raise ValueError(
@@ -220,14 +266,15 @@ class MethodOfSegments(FullOrderModel):
                 f"beyond the rigid-run table (+-{math.degrees(lim):g} deg); widen table_alphas or set alpha_limit='clamp'"
             )
         alpha = np.clip(alpha, -lim, lim)
-        mach = np.clip(mach, self._machs[0], self._machs[-1])
+        mach = np.clip(np.asarray(mach, dtype=float), self._machs[0], self._machs[-1])
         surf = self.surfaces()
+        out = np.moveaxis(surf.base(mach), -1, 0).copy()  # (N, n_seg, 3)
+        zeta = self.mach_coordinate(mach)
         region = (mach > self.options["region_edge"]).astype(int) if self._split else np.zeros(mach.size, dtype=int)
-        out = np.empty(alpha.shape + (3,))
         for r in np.unique(region):
-            rows = region == r
+            rows = np.flatnonzero(region == r)
             for s in range(alpha.shape[1]):
-                out[rows, s] = surf[r][s].predict(np.column_stack([mach[rows], alpha[rows, s]]))
+                out[rows, s] += surf.increments[r][s].predict(np.column_stack([zeta[rows], alpha[rows, s]]))
         return out
 
     def _loads(self, mach: np.ndarray, q: np.ndarray) -> np.ndarray:
@@ -257,6 +304,3 @@ class MethodOfSegments(FullOrderModel):
     def settle_steps(self, conditions: Mapping[str, float] | None = None) -> int:
         """Quasi-steady: settled at once."""
         return 2
-
-    def provenance(self) -> dict[str, Any]:
-        return {"model": self.kind, "settings": self.options.as_dict()}

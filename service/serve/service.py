@@ -11,6 +11,8 @@ Zenoh's own threads, never a dropped message):
   several replies into one write);
 * ``step-queries``: the queryable ``{prefix}/i/{iid}/s/*/step`` (the same
   step as query/reply);
+* ``batches``: the queryable ``{prefix}/i/{iid}/batch``: one step of many
+  sessions in one message (a simulator driving many sessions at once);
 * ``control``: the queryable ``{prefix}/i/{iid}/ctl/*`` (catalog, open, close, reset);
 * ``clients``: liveliness of ``{prefix}/alive/c/*``; a client whose token is
   gone for ``client_grace`` seconds has its sessions freed;
@@ -73,10 +75,12 @@ class Service:
         self._step_sub = z.declare_subscriber(keys.all_in(iid), zenoh.handlers.FifoChannel(depth))
         self._step_qable = z.declare_queryable(keys.all_step(iid), zenoh.handlers.FifoChannel(depth))
         self._ctl_qable = z.declare_queryable(keys.ctl_all(iid), zenoh.handlers.FifoChannel(256))
+        self._batch_qable = z.declare_queryable(keys.batch(iid), zenoh.handlers.FifoChannel(256))
         self._clients_sub = z.liveliness().declare_subscriber(
             keys.alive_clients(), zenoh.handlers.FifoChannel(1024), history=True
         )
         for name, target in (("steps", self._step_loop), ("step-queries", self._step_query_loop),
+                             ("batches", self._batch_loop),
                              ("control", self._ctl_loop), ("clients", self._clients_loop)):
             th = threading.Thread(target=self._guard, args=(name, target), name=f"aerorom-{name}", daemon=True)
             th.start()
@@ -178,19 +182,63 @@ class Service:
                     self._answer_unknown(key)
                 else:
                     items.append((sess, s.payload.to_bytes()))
-            sessions = sorted({id(sess): sess for sess, _ in items}.values(), key=lambda x: x.sid)
-            for sess in sessions:
-                sess.lock.acquire()
-            try:
-                live = [(sess, p) for sess, p in items if not sess.closed]
-                for sess, _ in items:
-                    if sess.closed:
+            self._run_batch(items, publish=True)
+
+    def _run_batch(self, items: list, publish: bool) -> list:
+        """``step_batch`` under every session's lock (taken in sid order, so threads never deadlock).
+
+        With ``publish``, each reply goes out on its session's publisher (and a
+        closed session's request is answered as unknown); returns the replies,
+        ``None`` for requests of sessions closed meanwhile.
+        """
+        sessions = sorted({id(sess): sess for sess, _ in items}.values(), key=lambda x: x.sid)
+        for sess in sessions:
+            sess.lock.acquire()
+        try:
+            live = [k for k, (sess, _) in enumerate(items) if not sess.closed]
+            out: list = [None] * len(items)
+            for k, reply in zip(live, step_batch([items[k] for k in live])):
+                out[k] = reply
+            if publish:
+                for (sess, _), reply in zip(items, out):
+                    if reply is None:
                         self._answer_unknown(self.keys.session_in(self.iid, sess.sid))
-                for (sess, _), reply in zip(live, step_batch(live)):
-                    sess.publisher.put(reply)
-            finally:
-                for sess in sessions:
-                    sess.lock.release()
+                    else:
+                        sess.publisher.put(reply)
+            return out
+        finally:
+            for sess in sessions:
+                sess.lock.release()
+
+    def _batch_loop(self) -> None:
+        """One step of many sessions per query: ``[session, step bytes]`` in, the replies' bytes out."""
+        recv, reply_key = self._batch_qable.recv, self.keys.batch(self.iid)
+        while True:
+            query = recv()
+            with query:
+                payload = query.payload
+                data = payload.to_bytes() if payload is not None else b""
+                try:
+                    entries = P.parse_batch_request(P.decode(data, self.config.max_message_bytes))
+                    if len(entries) > self.config.max_batch:
+                        raise P.ProtocolError(P.ErrorCode.TOO_LARGE.value,
+                                              f"batch of {len(entries)} steps; at most {self.config.max_batch}")
+                except P.ProtocolError as e:
+                    query.reply(reply_key, P.encode(e.reply()), encoding=_ENCODING)
+                    continue
+                replies: list = [None] * len(entries)
+                items, where = [], []
+                for k, (sid, step) in enumerate(entries):
+                    sess = self._sessions.get(sid)
+                    if sess is not None:
+                        items.append((sess, step))
+                        where.append(k)
+                for k, reply in zip(where, self._run_batch(items, publish=False) if items else []):
+                    replies[k] = reply
+                for k, (sid, _) in enumerate(entries):
+                    if replies[k] is None:
+                        replies[k] = self._unknown_session(self.keys.session_step(self.iid, sid))
+                query.reply(reply_key, P.encode(P.batch_reply(replies)), encoding=_ENCODING)
 
     def _answer_unknown(self, in_key: str) -> None:
         """An unknown or closed session's step: answered on the out key next to the in key."""

@@ -21,11 +21,14 @@ is logged).
 
 **Crash safety.** Chunks are small (``chunk_size``, default 64 KiB) and the
 writer flushes to the operating system at least every ``flush_interval``
-seconds (default 0.1 s) while there is something new. A ``kill -9`` of the
-service therefore loses at most the steps handed to ``step()`` in the last
-``flush_interval + tick`` seconds (0.12 s by default) before the kill, plus
-any backlog still queued (none unless the disk was falling behind):
-``stats()["durable_steps"]`` is the count already flushed. The file is then
+seconds (default 0.1 s) while there is something new, also under a
+sustained load. A ``kill -9`` of the service therefore loses at most the
+steps handed to ``step()`` in the last ``flush_interval + tick`` seconds
+(0.12 s by default) before the kill, plus the writer's backlog, which it
+keeps under about 256 steps (:meth:`~.worker.Backlog.yield_if_keeping_up`);
+only a disk slower than the step rate lets the backlog grow, up to
+``queue_size``, and the log says so. ``stats()["durable_steps"]`` is the
+count already flushed. The file is then
 truncated (no summary, no footer): ``aerorom recover`` rewrites it as a valid
 MCAP file. ``fsync=True`` also survives power loss to the same bound, at the
 cost of an ``fsync`` per flush.
@@ -50,7 +53,7 @@ from typing import IO, Any, Callable, Mapping
 
 from . import channels as C
 from .interface import plain_info
-from .worker import Backlog, yield_gil
+from .worker import Backlog
 
 __all__ = ["McapRecorder", "DEFAULT_CHUNK_SIZE", "DEFAULT_FLUSH_INTERVAL", "DEFAULT_QUEUE_SIZE"]
 
@@ -312,7 +315,7 @@ class McapRecorder:
 
     def _handle(self, items: list) -> None:
         for item in items:
-            yield_gil()
+            self._q.yield_if_keeping_up()
             try:
                 if self._handle_one(item):
                     return

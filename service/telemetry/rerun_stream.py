@@ -27,8 +27,9 @@ What the viewer shows, per session ``sid`` (one entity subtree
   other modes at 0, blended over step-response Machs as the session's
   options blend them (:func:`fc_surfaces`);
 
-and a blueprint with one tab per session: a panel each for inputs,
-correction factors and outputs, the event log and the surfaces.
+and a blueprint with one tab per session (the 16 most recently opened): a
+panel each for inputs, correction factors and outputs, the event log and
+the surfaces.
 
 **Off the step path; may thin out.** ``step`` puts a tuple on a bounded
 queue (policy ``skip``) and returns; a thread sends the queued steps in
@@ -52,13 +53,15 @@ from typing import Any, Iterable, Mapping, Sequence
 import numpy as np
 
 from .interface import plain_info
-from .worker import Backlog, yield_gil
+from .worker import Backlog
 
 __all__ = ["RerunStreamer", "RerunTarget", "parse_target", "fc_surfaces", "DEFAULT_PORT", "entity"]
 
 log = logging.getLogger("aerorom.telemetry")
 
 DEFAULT_PORT = 9876
+#: tabs in the blueprint: the most recently opened sessions
+MAX_TABS = 16
 _LOOPBACK = ("127.0.0.1", "localhost", "[::1]", "::1")
 
 
@@ -188,7 +191,7 @@ class RerunStreamer:
 
     def __init__(self, targets: str | Sequence[str], *, app_id: str = "aerorom", recording_id: str | None = None,
                  queue_size: int = 4096, policy: str = "skip", surfaces: bool = True, grid: int = 33,
-                 server_memory_limit: str = "256MiB", tick: float = 0.05, flush_timeout: float = 10.0):
+                 server_memory_limit: str = "256MiB", tick: float = 0.05, flush_timeout: float = 3.0):
         os.environ.setdefault("RERUN_ANALYTICS", "0")  # nothing leaves the machine
         import rerun as rr
         import rerun.blueprint as rrb
@@ -305,6 +308,8 @@ class RerunStreamer:
                 for k, out in enumerate(s.outputs):
                     self.rec.log(entity(sid, "surfaces", out), rr.Tensor(surf["fc"][k], dim_names=dims), static=True)
         self._views[sid] = self._session_view(s)
+        while len(self._views) > MAX_TABS:  # the most recent sessions; older ones stay in the entity tree
+            del self._views[next(iter(self._views))]
         self.rec.send_blueprint(self._blueprint(), make_active=True, make_default=True)
 
     def _session_view(self, s: _Session):
@@ -336,6 +341,9 @@ class RerunStreamer:
         self.rec.log(entity(sid, "events"), rr.TextLog(text, level=level))
         if kind == "reset":
             s.last_mask = 0
+        elif kind == "close":
+            self._report_skips()
+            self._sessions.pop(sid, None)  # its tab and data stay; the stream keeps no state of it
 
     def _send_steps(self, pending: dict[str, list]) -> None:
         rr = self._rr
@@ -375,7 +383,7 @@ class RerunStreamer:
             def send(path: str, values: np.ndarray) -> None:
                 # one call per series group and batch: each call costs ~0.2 ms, rows are (B, k)
                 send_columns(path, indexes=index, columns=rr.Scalars.columns(scalars=values))
-                yield_gil()
+                self._q.yield_if_keeping_up()
 
             if s.inputs:
                 send(entity(sid, "inputs"), X)
@@ -398,7 +406,9 @@ class RerunStreamer:
     def _report_skips(self, final: bool = False) -> None:
         rr = self._rr
         for sid, n in list(self._skipped.items()):
-            s = self._session(sid)
+            s = self._sessions.get(sid)
+            if s is None:  # closed: its skips were reported at the close
+                continue
             if n == s.skipped_shown:
                 continue
             new = n - s.skipped_shown

@@ -138,3 +138,63 @@ def drive(recorder: Recorder, rom, sessions: Sequence[Mapping[str, Any]], *, n: 
                 st["next"] = seq + 1
             st["i"] = i + 1
     return [run[4] for run in runs]
+
+
+DEMO_SESSIONS = (
+    {"sid": "demo-corrected", "options": {"variant": "corrected", "blend": "1"}},
+    {"sid": "demo-nearest", "options": {"variant": "corrected", "blend": "2"}, "reset_at": 250},
+    {"sid": "demo-linear", "options": {"variant": "linear", "out_of_box": "error"}},
+)
+
+
+def record_demo(rom, out_dir, *, n: int = 400, encoding: str = "msgpack") -> tuple:
+    """An MCAP log and a Rerun ``.rrd`` of a three-session synthetic run, in ``out_dir``; returns their paths."""
+    from pathlib import Path
+
+    from .interface import Recorders
+    from .mcap_recorder import McapRecorder
+    from .rerun_stream import RerunStreamer
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    mcap_path, rrd_path = out / "demo.mcap", out / "demo.rrd"
+    mcap = McapRecorder(path=mcap_path, encoding=encoding, service={"instance": "demo"})
+    rerun = RerunStreamer([str(rrd_path)], policy="block", recording_id="aerorom-demo")
+    drive(Recorders([mcap, rerun]), rom, DEMO_SESSIONS, n=n)
+    mcap.close()
+    rerun.close()
+    return mcap_path, rrd_path
+
+
+def main(argv=None) -> int:
+    """``python -m aerorom_service.telemetry.synthetic [ROM] --out DIR``: record the demo run and say how to open it."""
+    import argparse
+    import os
+
+    p = argparse.ArgumentParser(prog="python -m aerorom_service.telemetry.synthetic", description=record_demo.__doc__)
+    p.add_argument("rom", nargs="?", help="ROM file (.arom); default: the service's default ROM")
+    p.add_argument("--out", default="recordings", help="folder to write demo.mcap and demo.rrd to (default recordings)")
+    p.add_argument("-n", "--steps", type=int, default=400, help="steps per session (default 400)")
+    p.add_argument("--encoding", default="msgpack", choices=["msgpack", "json"], help="MCAP message encoding")
+    args = p.parse_args(argv)
+    os.environ.setdefault("RERUN_ANALYTICS", "0")
+    from ..rom.file import load_rom
+
+    if args.rom:
+        rom = load_rom(args.rom)
+    else:
+        from ..serve.registry import ensure_default_rom
+
+        rom = load_rom(ensure_default_rom())
+    mcap_path, rrd_path = record_demo(rom, args.out, n=args.steps, encoding=args.encoding)
+    print(f"recorded {len(DEMO_SESSIONS)} sessions of {args.steps} steps of {rom.name}:")
+    print(f"  MCAP log  {mcap_path}   check it: aerorom replay {mcap_path} --verify")
+    print(f"  Rerun     {rrd_path}   open it:  rerun {rrd_path}   (run `rerun analytics disable` once first)")
+    print("  Foxglove: record with --encoding json, then open the .mcap file (docs/telemetry.md)")
+    return 0
+
+
+if __name__ == "__main__":
+    import sys
+
+    sys.exit(main())

@@ -16,8 +16,10 @@ When the queue holds ``maxsize`` items the policy decides:
   resets: rare) are queued beyond ``maxsize``, up to twice it; only past
   that (a stuck consumer and a flood of them) does their producer wait.
 
-Consumers call :func:`yield_gil` between items, so a producer that needs
-the GIL gets it within one item's work, not one batch's.
+Consumers call :meth:`Backlog.yield_if_keeping_up` between items, so a
+producer that needs the GIL gets it within one item's work, not one
+batch's, as long as the consumer keeps up (backlog under ``yield_below``,
+256 items); further behind, the consumer holds on to the GIL to catch up.
 
 A ``handle`` that raises loses its batch: counted in ``stats.lost`` and
 logged (the first failure with its traceback), never silently.
@@ -81,6 +83,7 @@ class Backlog:
         self.policy = policy
         self.tick = float(tick)
         self.batch = int(batch)
+        self.yield_below = max(1, min(256, self.maxsize // 4))
         self.stats = BacklogStats()
         self._handle = handle
         self._idle = idle
@@ -134,6 +137,20 @@ class Backlog:
 
     def __len__(self) -> int:
         return len(self._dq)
+
+    def yield_if_keeping_up(self) -> None:
+        """Consumers call this between items: :func:`yield_gil` while the backlog is short.
+
+        Yielding after every item keeps the step path's latency low (the
+        step thread gets the GIL back at once), but a producer that never
+        releases the GIL would then starve the consumer. So once the backlog
+        reaches ``yield_below`` items the consumer stops yielding and catches
+        up, holding the GIL for up to the interpreter's switch interval at a
+        time: the backlog stays near ``yield_below`` (what a kill -9 may lose
+        beyond the last flush) instead of growing to ``maxsize``.
+        """
+        if len(self._dq) < self.yield_below:
+            yield_gil()
 
     # -- consumer side ---------------------------------------------------------------
     def _run(self) -> None:
