@@ -1,0 +1,169 @@
+"""``make bench``: measure everything side by side in one run and write ``docs/benchmarks.md``.
+
+    python -m aerorom_service.bench --out docs/benchmarks.md [--quick] [--only inprocess,served]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import sys
+import time
+from pathlib import Path
+
+from . import inprocess
+
+
+def machine_facts() -> dict:
+    import numpy as np
+
+    facts = {
+        "python": platform.python_version(),
+        "numpy": np.__version__,
+        "cpus": os.cpu_count(),
+        "platform": platform.platform(),
+    }
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    facts["cpu"] = line.split(":", 1)[1].strip()
+                    break
+        facts["load_average_at_start"] = os.getloadavg()
+    except OSError:
+        pass
+    return facts
+
+
+def _plot_scaling(scaling: dict, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, len(scaling), figsize=(4 * len(scaling), 3.2))
+    for ax, (label, rows) in zip(axes, scaling.items()):
+        xs = [r[0] for r in rows]
+        ax.plot(xs, [r[1]["median"] for r in rows], "o-", label="median")
+        ax.plot(xs, [r[1]["p99"] for r in rows], "s--", label="p99")
+        ax.set_xlabel(label)
+        ax.set_ylabel("us per step")
+        if max(xs) / max(min(xs), 1) > 50:
+            ax.set_xscale("log")
+        ax.grid(alpha=0.3)
+    axes[0].legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def _plot_flat(rows: list, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 3))
+    ax.plot([r[0] for r in rows], [r[1] for r in rows], "o-")
+    ax.set_xlabel("step of the run")
+    ax.set_ylabel("median us per step (block of 2000)")
+    ax.set_ylim(0, max(r[1] for r in rows) * 1.3)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def run_inprocess(quick: bool, fig_dir: Path) -> tuple[list[str], dict]:
+    lines, data = [], {}
+    n = 400 if quick else 1500
+    t0 = time.perf_counter()
+    scaling = inprocess.scaling_study(n_steps=n)
+    data["scaling"] = scaling
+    _plot_scaling(scaling, fig_dir / "evaluator_scaling.png")
+    lines += ["## In-process evaluator", "",
+              "`python -m aerorom_service.bench --only inprocess`. Cost of one `Simulation.step` (dict conditions, "
+              "list inputs, a fresh result object) on synthetic ROMs; each sweep varies one size, the others at "
+              "m = 3 modes, p = 3 outputs, L = 500 memory, n = 100 kriging points, S = 1 step Mach.", "",
+              "![evaluator scaling](figures/evaluator_scaling.png)", ""]
+    for label, rows in scaling.items():
+        lines += [f"| {label} | median us | p90 | p99 | max |", "|---:|---:|---:|---:|---:|"]
+        lines += [f"| {v} | {r['median']:.1f} | {r['p90']:.1f} | {r['p99']:.1f} | {r['max']:.0f} |" for v, r in rows]
+        lines.append("")
+    target = inprocess.target_case(n_steps=1000 if quick else 5000)
+    data["target"] = target
+    met = target["median"] <= 50.0
+    lines += ["### Target: 3 modes, 3 outputs, 1,000 kriging points, 2,500-step memory, one step Mach", "",
+              f"median {target['median']:.1f} us, p90 {target['p90']:.1f}, p99 {target['p99']:.1f} "
+              f"(target: at most 50 us median): **{'met' if met else 'not met'}**.", ""]
+    flat = inprocess.flatness_study(total=20_000 if quick else 60_000)
+    data["flatness"] = flat
+    _plot_flat(flat, fig_dir / "evaluator_flatness.png")
+    first, last = flat[0][1], flat[-1][1]
+    lines += ["### Cost against run length", "",
+              f"One run of {flat[-1][0]} steps (L = 2500): median of the first block {first:.1f} us, of the last "
+              f"{last:.1f} us (ratio {last / first:.2f}); the state is bounded by the memory length, so the cost "
+              "does not grow with the run.", "", "![flat](figures/evaluator_flatness.png)", ""]
+    pred = inprocess.predictor_study()
+    data["predictor"] = pred
+    lines += ["## Kriging predictor against smt `predict_values`", "",
+              "Same fitted surface (d = 4, frozen theta), same query points.", "",
+              "| points n | smt, one point (us) | ours, one point (us) | smt, batch of 200 (us/pt) | ours, batch (us/pt) | max abs diff |",
+              "|---:|---:|---:|---:|---:|---:|"]
+    lines += [f"| {r['n']} | {r['smt_one_us']:.0f} | {r['ours_one_us']:.1f} | {r['smt_batch_us']:.1f} | "
+              f"{r['ours_batch_us']:.1f} | {r['max_abs_diff']:.1e} |" for r in pred]
+    lines.append("")
+    fom = inprocess.rom_vs_fom_study()
+    data["rom_vs_fom"] = fom
+    lines += ["## ROM against its full-order model, whole run against whole run", "",
+              "Best of 5. Our full-order models are analytic reference models, not CFD: the piston-theory airfoil "
+              "has no memory and is vectorized over the whole run, so it is *faster* than a per-step ROM; the "
+              "comparison that matters (against OpenFOAM) needs the CFD backend.", "",
+              "| model | steps | full-order s | ROM s | full-order / ROM |", "|---|---:|---:|---:|---:|"]
+    lines += [f"| {r['model']} | {r['steps']} | {r['fom_s']:.3f} | {r['rom_s']:.3f} | {r['ratio']:.2f} |" for r in fom]
+    lines += ["", f"(in-process section: {time.perf_counter() - t0:.0f} s)", ""]
+    return lines, data
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m aerorom_service.bench", description=__doc__)
+    ap.add_argument("--out", default="docs/benchmarks.md", help="Markdown report to write")
+    ap.add_argument("--quick", action="store_true", help="fewer samples (a smoke run, not for the record)")
+    ap.add_argument("--only", default="", help="comma-separated sections: inprocess, served")
+    a = ap.parse_args(argv)
+    out = Path(a.out)
+    fig_dir = out.parent / "figures"
+    fig_dir.mkdir(parents=True, exist_ok=True)
+    sections = set(filter(None, a.only.split(","))) or {"inprocess", "served"}
+    t0 = time.perf_counter()
+    facts = machine_facts()
+    lines = ["# Benchmarks", "",
+             f"Written by `make bench` (`python -m aerorom_service.bench --out {a.out}`). Every figure below was "
+             "measured in the same run, next to its baseline; this machine is shared and noisy, so compare "
+             "figures within one report, not across reports.", "",
+             "Machine: " + ", ".join(f"{k} {v}" for k, v in facts.items()), ""]
+    data: dict = {"machine": facts}
+    if "served" in sections:
+        try:
+            from . import served
+        except ImportError as e:  # the served benchmarks need the service
+            lines += ["## Served", "", f"not run: {e}", ""]
+        else:
+            s_lines, s_data = served.run(quick=a.quick, fig_dir=fig_dir)
+            lines += s_lines
+            data["served"] = s_data
+    if "inprocess" in sections:
+        i_lines, i_data = run_inprocess(a.quick, fig_dir)
+        lines += i_lines
+        data["inprocess"] = i_data
+    lines += [f"Total benchmark time: {time.perf_counter() - t0:.0f} s.", ""]
+    out.write_text("\n".join(lines))
+    (out.with_suffix(".json")).write_text(json.dumps(data, indent=1, default=str))
+    print(f"wrote {out} ({time.perf_counter() - t0:.0f} s)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,187 @@
+"""In-process benchmarks: the evaluator's cost per step against the sizes of a ROM and
+the length of a run, our kriging predictor against smt's, and ROM against
+full-order model, whole run against whole run.
+
+Scaling runs use synthetic ROMs (random settled step responses, kriging
+surfaces refitted with frozen hyperparameters) so every size can be built in
+well under a second; the cost of a step does not depend on the numbers.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import replace
+
+import numpy as np
+
+from ..build.kriging import refit_with_theta
+from ..build.sampling import latin_hypercube
+from ..rom.file import content_hash
+from ..rom.model import CorrectionSet, ReducedOrderModel
+from ..online.evaluator import Simulation
+
+__all__ = ["synthetic_rom", "step_costs", "percentiles", "scaling_study", "flatness_study", "predictor_study",
+           "rom_vs_fom_study"]
+
+
+def synthetic_rom(*, m: int = 3, p: int = 3, L: int = 2500, n_points: int = 100, S: int = 1, seed: int = 0) -> ReducedOrderModel:
+    rng = np.random.default_rng(seed)
+    d = 1 + m
+    lo = np.array([5.0] + [-50.0] * m)
+    hi = np.array([9.0] + [50.0] * m)
+    tau = max(L / 6.0, 1.0)
+    j = np.arange(L)
+    shape = 1.0 - np.exp(-(j + 1) / tau)
+    shape[-1] = 1.0 - np.exp(-L / tau)
+    amp = rng.normal(size=(S, m, 1, p)) * 1e-3
+    plus = amp * shape[None, None, :, None]
+    minus = -1.3 * plus
+    x = latin_hypercube(lo, hi, n_points, criterion="center", seed=seed)
+    y = 1.0 + 0.01 * np.sin(x @ rng.normal(size=(d, p)) * 0.05).T
+    surf = refit_with_theta(np.full((p, d), 0.5), x, y)
+    machs = np.linspace(6.0, 8.0, S) if S > 1 else np.array([8.0])
+    rom = ReducedOrderModel(
+        name=f"synthetic-m{m}-p{p}-L{L}-n{n_points}-S{S}",
+        conditions=("mach",), modes=tuple(f"q{i + 1}" for i in range(m)), outputs=tuple(f"y{k}" for k in range(p)),
+        dt=1e-3, box_lo=lo, box_hi=hi, step_machs=machs,
+        step_plus=np.ascontiguousarray(plus), step_minus=np.ascontiguousarray(minus),
+        q0_machs=np.linspace(5.0, 9.0, 9), q0_values=rng.normal(size=(9, p)) * 1e-3, delta=np.full(p, 100.0),
+        corrections={"fom": CorrectionSet(region_edges=np.array([5.0, 9.0]), surfaces=tuple((surf,) for _ in range(S)))},
+        provenance={"synthetic": True},
+    ).validate()
+    return replace(rom, content_hash=content_hash(rom))
+
+
+def step_costs(rom: ReducedOrderModel, n_steps: int, *, mach: float = 7.3, seed: int = 1, warmup: int = 50) -> np.ndarray:
+    """Wall time of each ``Simulation.step`` (seconds), after ``warmup`` steps."""
+    rng = np.random.default_rng(seed)
+    m = len(rom.modes)
+    q = rng.uniform(-40, 40, size=(n_steps + warmup, m))
+    sim = Simulation(rom)
+    cond = {"mach": mach}
+    out = np.empty(n_steps)
+    clock = time.perf_counter
+    for i in range(warmup):
+        sim.step(cond, q[i])
+    for i in range(n_steps):
+        t0 = clock()
+        sim.step(cond, q[warmup + i])
+        out[i] = clock() - t0
+    return out
+
+
+def percentiles(samples_s: np.ndarray) -> dict[str, float]:
+    us = np.asarray(samples_s) * 1e6
+    return {"median": float(np.median(us)), "p90": float(np.percentile(us, 90)),
+            "p99": float(np.percentile(us, 99)), "max": float(us.max())}
+
+
+def scaling_study(n_steps: int = 1500) -> dict[str, list[tuple[int, dict]]]:
+    """Median step cost against each size, the others at m=3, p=3, L=500, n=100, S=1."""
+    base = dict(m=3, p=3, L=500, n_points=100, S=1)
+    sweeps = {
+        "memory length L": ("L", [2, 100, 500, 2500, 10000]),
+        "modes m": ("m", [1, 3, 6, 10]),
+        "outputs p": ("p", [1, 3, 6, 12]),
+        "kriging points n": ("n_points", [10, 100, 300, 1000]),
+        "step-response Machs S": ("S", [1, 2, 5]),
+    }
+    res: dict[str, list[tuple[int, dict]]] = {}
+    for label, (key, values) in sweeps.items():
+        rows = []
+        for v in values:
+            rom = synthetic_rom(**{**base, key: v})
+            rows.append((v, percentiles(step_costs(rom, n_steps))))
+        res[label] = rows
+    return res
+
+
+def target_case(n_steps: int = 5000) -> dict:
+    """Issue 7's target: three modes, three outputs, 1,000 kriging points, 2,500-step memory, one step Mach."""
+    rom = synthetic_rom(m=3, p=3, L=2500, n_points=1000, S=1)
+    return percentiles(step_costs(rom, n_steps))
+
+
+def flatness_study(total: int = 60_000, block: int = 2000) -> list[tuple[int, float]]:
+    """Median step cost per block of ``block`` steps along one long run (it must stay flat)."""
+    rom = synthetic_rom(m=3, p=3, L=2500, n_points=100, S=1)
+    costs = step_costs(rom, total, warmup=10)
+    return [(int((k + 1) * block), float(np.median(costs[k * block : (k + 1) * block]) * 1e6)) for k in range(total // block)]
+
+
+def predictor_study(n_points=(100, 300, 1000), batch: int = 200) -> list[dict]:
+    """Our numpy predictor against smt's ``predict_values`` on the same fitted surfaces and points."""
+    from smt.surrogate_models import KRG
+
+    out = []
+    rng = np.random.default_rng(3)
+    for n in n_points:
+        x = rng.uniform(-1, 1, size=(n, 4))
+        y = 1 + 0.01 * np.sin(3 * x @ rng.normal(size=4))
+        sm = KRG(print_global=False, theta0=[0.5] * 4, hyper_opt="NoOp", nugget=1e-10)
+        sm.set_training_values(x, y)
+        sm.train()
+        surf = refit_with_theta(np.full((1, 4), 0.5), x, y[None, :])
+        xq = rng.uniform(-1, 1, size=(batch, 4))
+        t0 = time.perf_counter()
+        ys = sm.predict_values(xq)
+        t_smt_batch = (time.perf_counter() - t0) / batch
+        t0 = time.perf_counter()
+        yo = surf.predict(xq)
+        t_ours_batch = (time.perf_counter() - t0) / batch
+        one = np.empty(1)
+        work = surf.workspace()
+        t0 = time.perf_counter()
+        for row in xq:
+            surf.predict_into(row, one, work)
+        t_ours_one = (time.perf_counter() - t0) / batch
+        t0 = time.perf_counter()
+        for row in xq[:50]:
+            sm.predict_values(row[None, :])
+        t_smt_one = (time.perf_counter() - t0) / 50
+        out.append({"n": n, "smt_one_us": t_smt_one * 1e6, "ours_one_us": t_ours_one * 1e6,
+                    "smt_batch_us": t_smt_batch * 1e6, "ours_batch_us": t_ours_batch * 1e6,
+                    "max_abs_diff": float(np.abs(ys[:, 0] - yo[:, 0]).max())})
+    return out
+
+
+def rom_vs_fom_study() -> list[dict]:
+    """Whole run against whole run for every full-order model we have."""
+    from ..build.builder import build_from_config
+    from ..build.config import load_config
+    from ..campaign.runner import sinusoid_inputs
+    from ..defaults import DEFAULT_CONFIG, ensure_default_rom
+    from ..fom import create_model
+    from ..rom.file import load_rom
+
+    rows = []
+    rom = load_rom(ensure_default_rom(quiet=True))
+    cfg = load_config(DEFAULT_CONFIG)
+    fom = create_model(cfg.fom)
+    q = sinusoid_inputs([40.0, -20.0, 15.0], [600.0, 350.0, 800.0], 2500, rom.dt)
+    cond = np.full((2500, 1), 7.0)
+    rows.append(_time_pair("hypersonic half-diamond, full piston theory", 2500,
+                           lambda: fom.simulate({"mach": cond[:, 0]}, q), lambda: Simulation(rom).run(cond, q)))
+    from pathlib import Path
+
+    ric_cfg = load_config(Path(__file__).resolve().parents[2] / "examples" / "riccati.toml")
+    ric_rom, _ = build_from_config(ric_cfg, progress=False)
+    ric = create_model(ric_cfg.fom)
+    n = 3000
+    x = (25 * (1 - np.cos(2 * np.pi * 0.1 * (np.arange(n) + 1) * 0.01)))[:, None]
+    rows.append(_time_pair(f"Riccati circuit (alpha 1, memory {ric_rom.memory_length} steps)", n,
+                           lambda: ric.simulate({}, x), lambda: Simulation(ric_rom).run(None, x)))
+    return rows
+
+
+def _time_pair(label: str, n: int, fom_run, rom_run, repeats: int = 5) -> dict:
+    def best(fn):
+        ts = []
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            fn()
+            ts.append(time.perf_counter() - t0)
+        return min(ts)
+
+    t_fom, t_rom = best(fom_run), best(rom_run)
+    return {"model": label, "steps": n, "fom_s": t_fom, "rom_s": t_rom, "ratio": t_fom / t_rom}
