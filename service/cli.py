@@ -169,6 +169,12 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a config value")
     t.add_argument("-q", "--quiet", action="store_true", help="no summary line")
     t.set_defaults(func=_cmd_truth)
+
+    # subcommands whose code lives beside the service (telemetry) or the builder (assessment)
+    from .telemetry.cli import add_recover_parser, add_replay_parser
+
+    add_replay_parser(sub)
+    add_recover_parser(sub)
     return p
 
 

@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import logging
 import os
-import shutil
 import signal
 import socket
 import subprocess
@@ -201,11 +200,35 @@ def _listening(port: int) -> set[str]:
     return found
 
 
+def _listening_of(pid: int) -> set[str]:
+    """``addr:port`` (hex) of every listening TCP socket the process ``pid`` holds."""
+    inodes = set()
+    for fd in Path(f"/proc/{pid}/fd").iterdir():
+        try:
+            target = os.readlink(fd)
+        except OSError:
+            continue
+        if target.startswith("socket:["):
+            inodes.add(target[8:-1])
+    found = set()
+    for name in ("/proc/net/tcp", "/proc/net/tcp6"):
+        for line in Path(name).read_text().splitlines()[1:]:
+            f = line.split()
+            if f[3] == "0A" and f[9] in inodes:
+                found.add(f[1])
+    return found
+
+
 @pytest.fixture(scope="module")
 def rerun_cli():
-    exe = shutil.which("rerun", path=os.path.dirname(sys.executable)) or shutil.which("rerun")
-    if exe is None:
+    """The rerun binary itself (not the ``rerun`` Python wrapper, so signals and pids are its own)."""
+    try:
+        import rerun_cli as pkg
+    except ImportError:
         pytest.skip("the rerun CLI is not installed")
+    exe = os.path.join(os.path.dirname(pkg.__file__), "rerun")
+    if not os.access(exe, os.X_OK):
+        pytest.skip("the rerun CLI binary is missing")
     env = {**os.environ, "RERUN_ANALYTICS": "0"}
     subprocess.run([exe, "analytics", "disable"], env=env, capture_output=True, timeout=60, check=True)
     return exe, env
@@ -222,13 +245,15 @@ def test_grpc_targets_serve_and_connect_on_loopback_only(hypersonic_small, tmp_p
     out = tmp_path / "viewer.rrd"
     viewer = subprocess.Popen([exe, "--bind", "127.0.0.1", "--port", str(viewer_port), "--connect",
                                server.targets[0].url, "--save", str(out)], env=env,
-                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
     try:
         deadline = time.monotonic() + 30
         while not _listening(viewer_port):
             assert viewer.poll() is None and time.monotonic() < deadline, "the rerun CLI did not start"
             time.sleep(0.05)
         assert _listening(viewer_port) == {"0100007F"}
+        addrs = _listening_of(viewer.pid)
+        assert addrs and all(a.startswith("0100007F:") for a in addrs), addrs  # the viewer listens on loopback only
         drive(server, rom, [{"sid": "via-server", "options": {}, "n": 40}])
         client = RerunStreamer([f"connect:{viewer_port}"], recording_id="connected", surfaces=False)
         drive(client, rom, [{"sid": "via-connect", "options": {}, "n": 30}])
@@ -251,10 +276,10 @@ def test_grpc_targets_serve_and_connect_on_loopback_only(hypersonic_small, tmp_p
             assert time.monotonic() < deadline, "the streams did not reach the viewer"
             time.sleep(0.2)
     finally:
-        viewer.send_signal(signal.SIGINT)
+        os.killpg(viewer.pid, signal.SIGINT)  # its own process group: only what this test started
         try:
             viewer.wait(10)
         except subprocess.TimeoutExpired:
-            viewer.kill()
+            os.killpg(viewer.pid, signal.SIGKILL)
             viewer.wait(10)
         server.close()
