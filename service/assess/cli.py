@@ -48,11 +48,35 @@ def add_assess_parser(subparsers) -> argparse.ArgumentParser:
     a.add_argument("--mode", default=None, help="mode driven in a sweep (default: the first with a non-empty box)")
     a.add_argument("--mach", type=float, default=None, help="Mach of a sweep (default: the last step-response Mach)")
     a.add_argument("--amplitude", type=float, default=None, help="modal amplitude of a frequency sweep")
+    a.add_argument("--a-baseline", default="rom", choices=["rom", "model"],
+                   help="variant A's y_nonlin baseline: the ROM's Q0 (as B's samples) or the simplified model's own")
     a.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a config value, e.g. sampling.n_lhs=40")
     a.add_argument("--workers", type=int, default=0, help="parallel full-order runs (default: the config's build.workers)")
     a.add_argument("-q", "--quiet", action="store_true", help="no progress bars or summary")
     a.set_defaults(func=cmd_assess)
     return a
+
+
+def _command(args) -> str:
+    """The ``aerorom assess`` command line that reproduces ``args`` (defaults left out)."""
+    parts = ["aerorom", "assess", args.target, "--out", args.out]
+    defaults = {"cases": 45, "against": "fom", "steps": 2500, "seed": 7, "convergence": 4, "a_baseline": "rom"}
+    if args.sweep:
+        defaults["cases"] = args.cases  # unused by sweeps
+    for key, default in defaults.items():
+        if getattr(args, key) != default:
+            parts += [f"--{key.replace('_', '-')}", str(getattr(args, key))]
+    for key in ("variants", "omega", "values"):
+        v = getattr(args, key)
+        if v:
+            parts += [f"--{key}", ",".join(f"{x:g}" if isinstance(x, float) else str(x) for x in v)]
+    for key in ("sweep", "mode", "mach", "amplitude"):
+        v = getattr(args, key)
+        if v is not None:
+            parts += [f"--{key}", f"{v:g}" if isinstance(v, float) else str(v)]
+    for kv in args.set or []:
+        parts += ["--set", kv]
+    return " ".join(shlex.quote(p) for p in parts)
 
 
 def cmd_assess(args) -> int:
@@ -77,12 +101,11 @@ def cmd_assess(args) -> int:
         a = assess(target, n_cases=args.cases, against=args.against, variants=args.variants, n_steps=args.steps,
                    seed=args.seed, omega=omega, workers=args.workers or None, convergence=args.convergence,
                    sweep=args.sweep, values=args.values, mode=args.mode, mach=args.mach, sweep_omega=sweep_omega,
-                   amplitude=args.amplitude, progress=progress)
+                   amplitude=args.amplitude, a_baseline=args.a_baseline, progress=progress)
     except AssessError as e:
         print(f"aerorom assess: error: {e}", file=sys.stderr)
         return 2
-    command = "aerorom assess " + " ".join(shlex.quote(v) for v in sys.argv[2:]) if sys.argv[1:2] == ["assess"] else None
-    files = write_report(a, args.out, command=command)
+    files = write_report(a, args.out, command=_command(args))
     if not args.quiet:
         from .report import stats_table
 

@@ -135,6 +135,7 @@ class Assessment:
     n_steps: int
     seed: int
     omega: tuple[float, float] | None = None  # lhs frequency range
+    a_baseline: str = "rom"
     sweep: dict[str, Any] | None = None  # parameter, values, mode, mach, omega / amplitude, k
     convergence: dict[str, Any] | None = None  # variant -> {"n_points": [...], "l1_mean": [[p]...], ...}
     seconds: dict[str, float] = field(default_factory=dict)
@@ -228,6 +229,7 @@ def assess(
     mach: float | None = None,
     sweep_omega: float | None = None,
     amplitude: float | None = None,
+    a_baseline: str = "rom",
     progress: bool | None = None,
 ) -> Assessment:
     """Run the test cases through the truth model and every variant; see the module docstring.
@@ -236,7 +238,10 @@ def assess(
     [simplified] model, B the ROM's simplified-model correction set) and
     records why the others were left out; naming a variant that cannot run is
     an error. ``convergence`` (lhs runs only) is the number of sample-count
-    levels of the fig. 5.4 study, 0 to skip it.
+    levels of the fig. 5.4 study, 0 to skip it. ``a_baseline`` is variant A's
+    ``y_nonlin`` baseline (:class:`..build.direct.DirectCorrection`): ``"rom"``
+    (the ROM's ``Q0``, what B's samples use) or ``"model"`` (the simplified
+    model's own undeformed value).
     """
     rom = target.rom
     t_start = time.perf_counter()
@@ -282,11 +287,16 @@ def assess(
                   for c in cases]
             sweep_info["k"] = None if any(k is None for k in ks) else ks
         omega = None
+    fc_source = None
+    if "A" in chosen:
+        from ..build.direct import DirectCorrection
+
+        fc_source = DirectCorrection(rom, simplified, baseline=a_baseline)
     cmp = compare(rom, truth_settings, cases, variants=chosen, workers=workers, cache_dir=cache_dir,
-                  progress=progress, simplified=simplified)
+                  progress=progress, fc_source=fc_source)
     result = Assessment(target=target, kind=sweep or "lhs", against=against, truth_settings=dict(truth_settings),
                         variants=chosen, skipped=skipped, comparison=cmp, n_steps=n_steps, seed=seed,
-                        omega=omega, sweep=sweep_info)
+                        omega=omega, sweep=sweep_info, a_baseline=a_baseline)
     if sweep is None and convergence > 0:
         result.convergence = _convergence(result, convergence, progress)
     result.seconds = {"total": time.perf_counter() - t_start, **{f"rom_{v}": s for v, s in cmp.rom_seconds.items()}}

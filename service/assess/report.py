@@ -70,7 +70,7 @@ def results_dict(a: Assessment, command: str | None = None) -> dict[str, Any]:
                 "box": {k: list(v) for k, v in rom.box().items()}, "step_machs": rom.step_machs.tolist(),
                 "sample_counts": prov.get("sample_counts"),
                 "adaptive": (prov.get("campaign") or {}).get("adaptive")},
-        "kind": a.kind, "against": a.against, "truth": a.truth_settings, "variants": a.variants,
+        "kind": a.kind, "against": a.against, "a_baseline": a.a_baseline, "truth": a.truth_settings, "variants": a.variants,
         "skipped": a.skipped, "n_cases": len(a.cases), "n_steps": a.n_steps, "seed": a.seed,
         "omega": list(a.omega) if a.omega else None, "sweep": a.sweep,
         "stats": a.stats(),
@@ -113,8 +113,8 @@ def write_report(a: Assessment, out: str | Path, *, command: str | None = None) 
     lines = [f"# ROM assessment: {rom.name}", ""]
     lines += [
         f"- ROM: `{a.target.source}` ({rom.content_hash or 'unsaved'}), inputs {', '.join(rom.inputs)}, "
-        f"outputs {', '.join(rom.outputs)}, step-response Machs "
-        f"{', '.join(f'{m:g}' for m in rom.step_machs) if rom.conditions else '-'}",
+        f"outputs {', '.join(rom.outputs)}"
+        + (f", step-response Machs {', '.join(f'{m:g}' for m in rom.step_machs)}" if rom.conditions else ""),
         f"- truth: the {'full-order' if a.against == 'fom' else 'simplified'} model "
         f"(`{truth.get('model')}`" + (f", theory {truth['theory']}" if "theory" in truth else "") + ")",
     ]
@@ -140,7 +140,9 @@ def write_report(a: Assessment, out: str | Path, *, command: str | None = None) 
                      + f", {fixed}, {a.n_steps} steps of {rom.dt:g} s (tables 3.1-3.2)")
         lines.append("")
     lines += ["## Variants", "", "| ROM | f_c | seed ch. 3 name |", "|---|---|---|"]
-    lines += [f"| {v} | {VARIANT_TEXT[v]} | {SEED_CH3_NAME[v]} |" for v in a.variants]
+    base = {"rom": "y_nonlin = steady - the ROM's Q0", "model": "y_nonlin = steady - the model's own steady at q = 0"}
+    lines += [f"| {v} | {VARIANT_TEXT[v]}" + (f" ({base[a.a_baseline]})" if v == "A" else "") + f" | {SEED_CH3_NAME[v]} |"
+              for v in a.variants]
     for v, why in a.skipped.items():
         lines.append(f"| {v} | not run: {why} | {SEED_CH3_NAME[v]} |")
     lines.append("")
@@ -149,7 +151,7 @@ def write_report(a: Assessment, out: str | Path, *, command: str | None = None) 
                   "![errors per variant](errors.png)", ""]
     else:
         lines += ["## Errors along the sweep (eq. 2.19)", "", _sweep_table(a), "", "![sweep](sweep.png)", "",
-                  f"## Mean over the sweep", "", stats_table(a), ""]
+                  "## Mean over the sweep", "", stats_table(a), ""]
     lines += ["## Worst and median cases (figs. 3.15, 3.17; tables 3.5-3.6)", ""]
     for o in main_outputs:
         lines += [f"### {o}", "", _case_table(a, o), "", f"![{o} histories](history_{o}.png)", ""]

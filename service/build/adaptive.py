@@ -76,6 +76,7 @@ class MSEField:
         n, d = self.xn.shape
         if self.theta.shape != (d,):
             raise ValueError(f"theta must have shape ({d},), got {self.theta.shape}")
+        self._lin = np.flatnonzero(np.ptp(self.xn, axis=0) > 0) if n > 1 else np.arange(d)  # trend columns
         dx = self.xn[:, None, :] - self.xn[None, :, :]
         R = np.exp(-np.sum(self.theta * np.abs(dx) ** self.power, axis=-1))
         np.fill_diagonal(R, 1.0 + nugget)
@@ -91,8 +92,9 @@ class MSEField:
                    power=surf.power)
 
     def _f(self, xn: np.ndarray) -> np.ndarray:
+        """Regression terms: 1, and for ``poly="linear"`` the inputs that vary over the training points."""
         one = np.ones((xn.shape[0], 1))
-        return one if self.poly == "constant" else np.hstack([one, xn])
+        return one if self.poly == "constant" else np.hstack([one, xn[:, self._lin]])
 
     def ratio(self, x: np.ndarray) -> np.ndarray:
         """``s^2 / sigma^2`` at ``x`` (B, d) -> (B,), clipped at 0 like smt."""
@@ -123,7 +125,7 @@ class MSEField:
         value = 1.0 - r @ a + u @ Au
         Jf = np.zeros((f.size, xs.size))
         if self.poly != "constant":
-            Jf[1:] = np.eye(xs.size)
+            Jf[1 + np.arange(self._lin.size), self._lin] = 1.0
         grad = -2.0 * (a @ J) + 2.0 * Au @ (self.M @ J - Jf)
         return float(value), grad / self.x_scale
 
@@ -185,7 +187,7 @@ def mle_theta(
     ys = (y - y.mean()) / (y.std(ddof=1) if y.size > 1 and y.std() > 0 else 1.0)
     D = np.abs(xn[None, :, :] - xn[:, None, :]).transpose(2, 0, 1) ** power  # (d, n, n)
     one = np.ones((x.shape[0], 1))
-    F = one if poly == "constant" else np.hstack([one, xn])
+    F = one if poly == "constant" else np.hstack([one, xn[:, np.ptp(xn, axis=0) > 0]])
     lb = np.log10(bounds)
     best_v, best_t = np.inf, None
     for z0 in np.atleast_2d(starts):

@@ -9,6 +9,8 @@ from typing import Any, Mapping
 from .halfdiamond import HalfDiamondPiston
 from .interface import FullOrderModel, ModelInfo
 from .riccati import RiccatiCircuit
+from .segments import MethodOfSegments
+from .wing import AgardWing
 
 __all__ = [
     "MODELS",
@@ -18,6 +20,8 @@ __all__ = [
     "ModelInfo",
     "HalfDiamondPiston",
     "RiccatiCircuit",
+    "AgardWing",
+    "MethodOfSegments",
 ]
 
 #: registry key (``fom.model`` in configs) -> plugin class
@@ -60,3 +64,5 @@ def create_model(settings: Mapping[str, Any]) -> FullOrderModel:
 
 register_model(HalfDiamondPiston)
 register_model(RiccatiCircuit)
+register_model(AgardWing)
+register_model(MethodOfSegments)

@@ -15,11 +15,12 @@ wing reference model built from steady rigid-wing runs only.
 It neglects what the full model has and it has not: memory and surface velocities
 (``simulate`` is quasi-steady), chordwise camber of the modes, the spanwise variation of
 incidence inside a segment and the spanwise coupling of the circulation. The kriging
-fits are done once per process and settings, on first use (a few seconds).
+fits are done once per process and settings, on first use (about a second).
 """
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 import threading
@@ -36,18 +37,90 @@ __all__ = ["MethodOfSegments", "DEFAULT_TABLE_MACHS", "DEFAULT_TABLE_ALPHAS"]
 
 #: Mach lattice of the rigid runs: denser through the transonic region
 DEFAULT_TABLE_MACHS = [0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.85, 0.9, 0.93, 0.96, 0.98, 1.0,
-                       1.02, 1.05, 1.1, 1.15, 1.2, 1.3, 1.5, 1.7, 2.0, 2.4, 3.0]
+                       1.02, 1.05, 1.1, 1.15, 1.2, 1.3, 1.5, 1.7, 2.0, 2.4, 2.7, 3.0]
 #: angles of attack of the rigid runs [deg], mirrored to negative angles
 DEFAULT_TABLE_ALPHAS = [0.0, 1.5, 3.0, 4.5, 6.0, 8.0, 10.0, 12.5, 15.0]
 
 _FIT_MEMO: dict[str, "_Surfaces"] = {}
 _FIT_LOCK = threading.Lock()
+_POWERS = np.array([1.0, 2.0, 1.0])  # cl, cm odd in alpha; cd even
+
+
+class _RegionSlopes:
+    """The segment surfaces of one Mach region, evaluated together.
+
+    Each segment's ``KrigingSurfaces`` (3 outputs, fitted by smt ``KRG``, constant trend) is kept
+    and its predictor ``y = y_mean + y_std (beta + r(x)^T gamma)``, ``r_i = exp(-sum_d theta_d
+    (x_d - x_id)^2)`` on standardized inputs, is evaluated for all segments at once, each at its
+    own angle of attack: the same formula as ``KrigingSurfaces.predict``, one numpy pass instead
+    of one call per segment.
+    """
+
+    def __init__(self, surfaces: list[Any]):
+        first = surfaces[0]
+        for k in surfaces[1:]:
+            if not (np.array_equal(k.x_train, first.x_train) and np.array_equal(k.x_offset, first.x_offset)
+                    and np.array_equal(k.x_scale, first.x_scale)):
+                raise ValueError("segment surfaces of one region must share their training inputs")
+        if any(k.poly != "constant" or k.corr != "squar_exp" for k in surfaces):
+            raise ValueError("segment surfaces must use a constant trend and squar_exp correlation")
+        self.surfaces = surfaces
+        self.offset, self.scale = first.x_offset, first.x_scale
+        self.x_norm = (first.x_train - first.x_offset) / first.x_scale  # (n, 2)
+        self.theta = np.stack([k.theta for k in surfaces])  # (n_seg, 3, 2)
+        self.gamma = np.stack([k.gamma for k in surfaces])  # (n_seg, 3, n)
+        self.beta = np.stack([k.beta[:, 0] for k in surfaces])  # (n_seg, 3)
+        self.y_mean = np.stack([k.y_mean for k in surfaces])
+        self.y_std = np.stack([k.y_std for k in surfaces])
+        self.shared_theta = bool(np.all(self.theta == self.theta[0, 0]))
+
+    def predict(self, zeta: np.ndarray, alpha: np.ndarray) -> np.ndarray:
+        """``(N, n_seg, 3)`` at Mach coordinate ``zeta`` (N,) and segment angles ``alpha`` (N, n_seg)."""
+        N, S = alpha.shape
+        n = self.x_norm.shape[0]
+        out = np.empty((N, S, 3))
+        block = max(1, (1 << 20) // (S * n * (1 if self.shared_theta else 3)))
+        for b0 in range(0, N, block):
+            z = (zeta[b0 : b0 + block] - self.offset[0]) / self.scale[0]
+            a = (alpha[b0 : b0 + block] - self.offset[1]) / self.scale[1]
+            dz2 = (z[:, None] - self.x_norm[None, :, 0]) ** 2  # (b, n)
+            da2 = (a[:, :, None] - self.x_norm[None, None, :, 1]) ** 2  # (b, S, n)
+            if self.shared_theta:
+                t = self.theta[0, 0]
+                r = np.exp(-(t[0] * dz2[:, None, :] + t[1] * da2))  # (b, S, n)
+                acc = np.einsum("bsn,sqn->bsq", r, self.gamma)
+            else:
+                r = np.exp(-(self.theta[None, :, :, 0, None] * dz2[:, None, None, :]
+                             + self.theta[None, :, :, 1, None] * da2[:, :, None, :]))  # (b, S, 3, n)
+                acc = np.einsum("bsqn,sqn->bsq", r, self.gamma)
+            out[b0 : b0 + block] = self.y_mean + self.y_std * (self.beta + acc)
+        return out
+
+
+@functools.cache
+def _wing_option_names() -> tuple[str, ...]:
+    """The options this model shares with the wing it stands for."""
+    opts = Options("wing")
+    AgardWing._declare_options(AgardWing.__new__(AgardWing), opts)
+    return tuple(opt.name for opt in opts.declarations())
+
+
+def _single_thread_blas():
+    """One BLAS thread for the small (~200 x 200) kriging factorizations: threaded OpenBLAS on a busy
+    machine is orders of magnitude slower for them (threadpoolctl comes with smt's scikit-learn)."""
+    try:
+        from threadpoolctl import threadpool_limits
+    except ImportError:  # pragma: no cover - optional
+        import contextlib
+
+        return contextlib.nullcontext()
+    return threadpool_limits(limits=1, user_api="blas")
 
 
 @dataclass(frozen=True)
 class _Surfaces:
-    base: Any  # PchipInterpolator: Mach -> (n_seg, 3) segment coefficients at alpha = 0
-    increments: list  # [region][segment] -> KrigingSurfaces of (dcl, dcd, dcm) over (mach coordinate, alpha)
+    base: Any  # CubicSpline: Mach -> (n_seg, 3) segment coefficients at alpha = 0
+    slopes: list  # [region] -> _RegionSlopes of (dcl/alpha, dcd/alpha^2, dcm/alpha) over (mach coordinate, alpha)
 
 
 class MethodOfSegments(FullOrderModel):
@@ -80,6 +153,12 @@ class MethodOfSegments(FullOrderModel):
             check_desc="must be a sorted list of distinct angles starting at 0",
         )
         options.declare(
+            "segment_angle", "thin-airfoil", types=str, values=("thin-airfoil", "chord-line"),
+            desc="Segment angle of attack at mid-span: 'thin-airfoil' (the deformed chord's mean slope with the "
+            "(1 - cos theta) weight, the angle of the flat plate with the same circulation) or 'chord-line' "
+            "(leading to trailing edge, the literal chordwise-rigid segment).",
+        )
+        options.declare(
             "region_edge", 1.0, types=float,
             desc="Mach at which the segment surfaces split into sub- and supersonic regions (outside the table: one region).",
         )
@@ -106,8 +185,7 @@ class MethodOfSegments(FullOrderModel):
 
     def _setup(self) -> None:
         o = self.options
-        wing_keys = [opt.name for opt in AgardWing().options.declarations() if opt.name != "model"]
-        self.wing = AgardWing({k: o[k] for k in wing_keys})
+        self.wing = AgardWing({k: o[k] for k in _wing_option_names()})
         w = self.wing
         b, n = o["semi_span"], o["n_segments"]
         edges = np.linspace(0.0, b, n + 1)
@@ -123,14 +201,18 @@ class MethodOfSegments(FullOrderModel):
         hi = w.y + 0.5 * w.dy
         ov = np.clip(np.minimum(hi[None, :], edges[1:, None]) - np.maximum(lo[None, :], edges[:-1, None]), 0.0, None)
         self.share = ov / w.dy[None, :]  # (n_seg, J)
-        # chord-line angle per unit q_k at mid-span, and the rigid-chord heave/pitch of each mode at x_p
+        # angle of attack per unit q_k at mid-span, and each mode's heave and pitch at x_p
         h = np.asarray(o["mode_amplitude"], dtype=float)
-        phi_le, _ = w.mode_shapes(self.x_le, self.y)
-        phi_te, _ = w.mode_shapes(self.x_le + self.chord, self.y)
-        slope = (phi_te - phi_le) / self.chord  # (3, n_seg)
-        self.alpha_per_q = -h[:, None] * slope  # rad per unit q_k
-        self.phi_p = phi_le + slope * (self.x_p - self.x_le)
-        self.theta_p = -slope
+        if o["segment_angle"] == "chord-line":
+            phi_le, _ = w.mode_shapes(self.x_le, self.y)
+            phi_te, _ = w.mode_shapes(self.x_le + self.chord, self.y)
+            self.alpha_per_q = -h[:, None] * (phi_te - phi_le) / self.chord  # (3, n_seg)
+        else:  # thin-airfoil: the wing's own chordwise weighting, at the segment mid-span
+            xc = self.x_le[:, None] + (w._xc - w.x_le[:, None])[:1] / w.chord[0] * self.chord[:, None]
+            _, dphi = w.mode_shapes(xc, np.broadcast_to(self.y[:, None], xc.shape))
+            self.alpha_per_q = -h[:, None] * (dphi @ w._wc)
+        phi_p, dphi_p = w.mode_shapes(self.x_p, self.y)
+        self.phi_p, self.theta_p = phi_p, -dphi_p
         self._alphas = np.radians(np.asarray(o["table_alphas"], dtype=float))
         self._machs = np.asarray(o["table_machs"], dtype=float)
         for M in (self._machs[0], self._machs[-1]):
@@ -199,7 +281,8 @@ class MethodOfSegments(FullOrderModel):
         key = self._memo_key()
         with _FIT_LOCK:
             if key not in _FIT_MEMO:
-                _FIT_MEMO[key] = self._fit()
+                with _single_thread_blas():
+                    _FIT_MEMO[key] = self._fit()
             self._surfaces = _FIT_MEMO[key]
         return self._surfaces
 
@@ -212,42 +295,47 @@ class MethodOfSegments(FullOrderModel):
         return [M <= e, M >= e]
 
     def _fit(self) -> "_Surfaces":
-        """Per segment: the alpha = 0 runs along Mach (monotone cubic) and the increments over alpha kriged.
+        """Per segment: the alpha = 0 runs along Mach (monotone cubic) and kriged secant slopes over alpha.
 
-        ``c_s(M, alpha) = c_s(M, 0) + dc_s(M, alpha)``; ``dc_s`` is one smt ``KRG`` per segment, quantity
-        and Mach region over (mach_coordinate(M), alpha), with ``kriging_theta`` held fixed (or, with
-        ``kriging_optimize``, smt's likelihood optimum on the middle segment, reused for the others).
+        ``c_s(M, alpha) = c_s(M, 0) + alpha^p g_s(M, alpha)`` with ``p = 1`` for the odd ``cl, cm`` and
+        ``p = 2`` for the even ``cd``: the surfaces are exact at ``alpha = 0`` (the undeformed wing's
+        loads are the rigid runs themselves) and their relative error does not grow at small angles,
+        where ``f_c`` is decided. ``g_s`` is one smt ``KRG`` per segment, quantity and Mach region over
+        ``(mach_coordinate(M), alpha)``, fitted to the runs at ``alpha != 0`` with ``kriging_theta`` held
+        fixed (or, with ``kriging_optimize``, smt's likelihood optimum on the middle segment, reused for
+        the others).
         """
         import warnings
 
-        from scipy.interpolate import PchipInterpolator
+        from scipy.interpolate import CubicSpline
 
         from ..build.kriging import KrigingFitWarning, fit_surfaces, refit_with_theta
 
         x, y = self.rigid_table()
         n_alpha = 2 * self._alphas.size - 1
-        at_zero = np.isclose(x[:, 1], 0.0)
+        at_zero = x[:, 1] == 0.0
         base = y[:, :, at_zero]  # (n_seg, 3, n_mach)
-        base_fn = PchipInterpolator(self._machs, base, axis=2)
-        inc = y - np.repeat(base, n_alpha, axis=2)
-        inc[:, :, at_zero] = 0.0
-        xk = np.column_stack([self.mach_coordinate(x[:, 0]), x[:, 1]])
+        base_fn = CubicSpline(self._machs, base, axis=2)
+        a = x[:, 1]
+        safe = np.where(at_zero, 1.0, a)
+        slope = (y - np.repeat(base, n_alpha, axis=2)) / (safe[None, None, :] ** _POWERS[None, :, None])
+        xk = np.column_stack([self.mach_coordinate(x[:, 0]), a])
         o = self.options
         mid = o["n_segments"] // 2
         regions = []
         for mask in self._regions():
-            rows = np.repeat(mask, n_alpha)
+            rows = np.repeat(mask, n_alpha) & ~at_zero
             xr = xk[rows]
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore", KrigingFitWarning)
                 if o["kriging_optimize"]:
-                    theta = fit_surfaces(xr, inc[mid][:, rows], n_start=o["kriging_starts"], hyper_opt="Cobyla",
+                    theta = fit_surfaces(xr, slope[mid][:, rows], n_start=o["kriging_starts"], hyper_opt="Cobyla",
                                          nugget=1e-8, seed=1).theta
                 else:
                     theta = np.asarray(o["kriging_theta"], dtype=float)
-                regions.append([refit_with_theta(theta, xr, inc[s][:, rows], nugget=1e-8, seed=1)
-                                for s in range(o["n_segments"])])
-        return _Surfaces(base=base_fn, increments=regions)
+                regions.append(_RegionSlopes([refit_with_theta(theta, xr, slope[s][:, rows], nugget=1e-8, seed=1)
+                                              for s in range(o["n_segments"])]))
+        return _Surfaces(base=base_fn, slopes=regions)
 
     # -- the FOM interface -------------------------------------------------------------
     def segment_alpha(self, q: np.ndarray) -> np.ndarray:
@@ -273,8 +361,8 @@ class MethodOfSegments(FullOrderModel):
         region = (mach > self.options["region_edge"]).astype(int) if self._split else np.zeros(mach.size, dtype=int)
         for r in np.unique(region):
             rows = np.flatnonzero(region == r)
-            for s in range(alpha.shape[1]):
-                out[rows, s] += surf.increments[r][s].predict(np.column_stack([zeta[rows], alpha[rows, s]]))
+            g = surf.slopes[r].predict(zeta[rows], alpha[rows])
+            out[rows] += alpha[rows, :, None] ** _POWERS * g
         return out
 
     def _loads(self, mach: np.ndarray, q: np.ndarray) -> np.ndarray:

@@ -151,6 +151,7 @@ class Service:
                 if self._stopping.is_set():
                     return
                 log.exception("%s: unexpected error; going on", name)
+            self._stopping.wait(0.1)  # never a hot loop of failures
 
     def _step_loop(self) -> None:
         """Apply step requests; whatever has queued up meanwhile is taken as one batch (step_many)."""
