@@ -56,8 +56,9 @@ class SignedConvolution:
         self.channels = step_plus.shape[2:]
         self._g_plus = np.ascontiguousarray(impulse_coefficients(np.asarray(step_plus, dtype=np.float64)))
         self._g_minus = np.ascontiguousarray(impulse_coefficients(np.asarray(step_minus, dtype=np.float64)))
-        self._settled_plus = np.ascontiguousarray(step_plus[:, -1])
-        self._settled_minus = np.ascontiguousarray(step_minus[:, -1])
+        self._n_channels = int(np.prod(self.channels, dtype=np.int64))
+        self._settled_plus_list = [row.reshape(-1).tolist() for row in np.asarray(step_plus, dtype=np.float64)[:, -1]]
+        self._settled_minus_list = [row.reshape(-1).tolist() for row in np.asarray(step_minus, dtype=np.float64)[:, -1]]
         L = self.length
         # lag-indexed window acc[w : w + L] inside a buffer twice as long;
         # slid by one each step and folded back every L steps (amortized O(1))
@@ -97,17 +98,26 @@ class SignedConvolution:
         return self._y
 
     def settled(self, u: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
-        """``y_lin = sum_i (u+_i H+_i[inf] + u-_i H-_i[inf])``: the settled linear response to a held ``u``."""
-        if out is None:
-            out = np.zeros(self.channels)
-        else:
-            out.fill(0.0)
+        """``y_lin = sum_i (u+_i H+_i[inf] + u-_i H-_i[inf])``: the settled linear response to a held ``u``.
+
+        Plain float arithmetic over the (few) channels: for small arrays it is
+        several times cheaper than numpy calls, and it is the same IEEE
+        arithmetic (products, then sums in mode order).
+        """
+        acc = [0.0] * self._n_channels
         for i in range(self.n_modes):
             ui = float(u[i])
             if ui > 0.0:
-                out += ui * self._settled_plus[i]
+                h = self._settled_plus_list[i]
             elif ui < 0.0:
-                out += -ui * self._settled_minus[i]
+                ui = -ui
+                h = self._settled_minus_list[i]
+            else:
+                continue
+            acc = [a + ui * hk for a, hk in zip(acc, h)]
+        if out is None:
+            out = np.empty(self.channels)
+        out.reshape(-1)[:] = acc
         return out
 
     def state(self) -> dict[str, np.ndarray]:

@@ -16,6 +16,7 @@ run and a batch run give identical bits.
 from __future__ import annotations
 
 import bisect
+import math
 from dataclasses import dataclass, field
 from typing import Mapping, Sequence
 
@@ -172,7 +173,9 @@ class Simulation:
         self._ylin_acc = np.zeros(self._p)
         self._extrapolate = options.out_of_box == "extrapolate"
         self._bits = (1 << np.arange(self._nc + self._m, dtype=np.int64))
+        self._lo_list, self._hi_list = rom.box_lo.tolist(), rom.box_hi.tolist()
         self._q0_grid = rom.q0_machs.tolist()
+        self._q0_slopes = np.diff(rom.q0_values, axis=0) if rom.q0_machs.size > 1 else None
         self._edges = self._corr.region_edges.tolist() if self._corr is not None else [-np.inf, np.inf]
         self.n = 0
 
@@ -196,11 +199,11 @@ class Simulation:
         x = np.empty(self._nc + self._m)
         x[: self._nc] = self._conditions_row(conditions)
         x[self._nc :] = self._modes_row(q)
-        mask = int(self._check(x[None, :], where="")[0])
+        mask = self._check_one(x)
         rows = np.empty((len(_FIELDS), self._p))
         weights = np.empty(self._conv.channels[0])
         var = np.empty(self._p) if self.options.fc_variance else None
-        self._advance(x, rows, weights, var)
+        self._advance(x, rows, weights, var, mask)
         return StepResult(n=self.n, weights=weights, out_of_box=mask, fc_variance=var,
                           **{f: rows[k] for k, f in enumerate(_FIELDS)})
 
@@ -227,19 +230,18 @@ class Simulation:
         weights = np.empty((N, S))
         var = np.empty((N, p)) if self.options.fc_variance else None
         for i in range(N):
-            self._advance(X[i], rows[i], weights[i], None if var is None else var[i])
+            self._advance(X[i], rows[i], weights[i], None if var is None else var[i], int(masks[i]))
         names = {"outputs": self.rom.outputs, "modes": self.rom.modes, "conditions": self.rom.conditions}
         fields = {f: np.ascontiguousarray(rows[:, k]) for k, f in enumerate(_FIELDS)}
         return RunResult(weights=weights, out_of_box=masks, fc_variance=var, names=names, **fields)
 
     # -- internals ----------------------------------------------------------
-    def _advance(self, x: np.ndarray, rows: np.ndarray, weights: np.ndarray, var) -> None:
-        """One step from the checked input row ``x`` (conditions, modes) into ``rows`` (``_FIELDS`` x p)."""
-        xe = self._x_eval
-        if self._extrapolate:
-            np.copyto(xe, x)
+    def _advance(self, x: np.ndarray, rows: np.ndarray, weights: np.ndarray, var, mask: int) -> None:
+        """One step from the checked input row ``x`` (conditions, modes; out-of-box ``mask``) into ``rows``."""
+        if mask == 0 or self._extrapolate:
+            xe = x  # inside the box, clamping changes nothing
         else:
-            np.clip(x, self._lo, self._hi, out=xe)
+            xe = np.clip(x, self._lo, self._hi, out=self._x_eval)
         q = x[self._nc :]
         y_conv_s = self._conv.push(q)  # (S, p)
         self.n = self._conv.n
@@ -250,7 +252,7 @@ class Simulation:
             mach = float(xe[self._mach_idx])
             w = self._blend.weights(mach)
         weights[:] = w
-        outputs, y_conv, y_lin, fc, y_corr, q0 = rows
+        outputs, y_conv, y_lin, fc, y_corr, q0 = rows[0], rows[1], rows[2], rows[3], rows[4], rows[5]
         self._q0(mach, q0)
         ylin_s = self._conv.settled(q, out=self._ylin_s)
         region = self._region(mach)
@@ -318,9 +320,18 @@ class Simulation:
         t = (mach - grid[j]) / (grid[j + 1] - grid[j])
         if not self._extrapolate:
             t = min(max(t, 0.0), 1.0)
-        np.subtract(vals[j + 1], vals[j], out=out)
-        out *= t
+        np.multiply(self._q0_slopes[j], t, out=out)
         out += vals[j]
+
+    def _check_one(self, x: np.ndarray) -> int:
+        """:meth:`_check` for one row, in plain floats (the common case of a served step)."""
+        mask = 0
+        for k, (v, lo, hi) in enumerate(zip(x.tolist(), self._lo_list, self._hi_list)):
+            if not (lo <= v <= hi):
+                if not math.isfinite(v) or self.options.out_of_box == "error":
+                    return int(self._check(x[None, :], where="")[0])  # raises, naming the input
+                mask |= 1 << k
+        return mask
 
     def _check(self, X: np.ndarray, where: str) -> np.ndarray:
         """Out-of-box masks ``(N,)`` of the input rows ``X``; raises :class:`InputError` on a bad row."""
@@ -437,7 +448,7 @@ def step_many(sims: Sequence[Simulation], X: np.ndarray) -> BatchResult:
         for b, sim in enumerate(sims):  # not batched: per-step model calls or O(n^2) variances
             try:
                 masks[b] = int(sim._check(X[b : b + 1], where="")[0])
-                sim._advance(X[b], rows[b], weights[b], None if not opts.fc_variance else np.empty(p))
+                sim._advance(X[b], rows[b], weights[b], None if not opts.fc_variance else np.empty(p), int(masks[b]))
             except InputError as e:
                 errors[b] = e
         return BatchResult(rows, weights, masks, errors)
@@ -514,7 +525,7 @@ def _q0_many(sim: Simulation, mach, out: np.ndarray) -> None:
     t = (mach - grid[j]) / (grid[j + 1] - grid[j])
     if not sim._extrapolate:
         t = np.minimum(np.maximum(t, 0.0), 1.0)
-    out[:] = (vals[j + 1] - vals[j]) * t[:, None]
+    out[:] = sim._q0_slopes[j] * t[:, None]
     out += vals[j]
 
 
