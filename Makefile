@@ -15,8 +15,10 @@ $(STAMP): pyproject.toml
 
 env: $(STAMP)
 
+# the chapter-3 comparison, then the default ROM served (free port on 127.0.0.1, --record recordings
+# --rerun recordings/demo.rrd) to examples/coupled_simulator.py; prints how to open the log and the .rrd
 demo: $(STAMP)
-	$(BIN)/python examples/demo.py --out docs/figures
+	$(BIN)/python examples/demo.py --out docs/figures --steps 4000 --recordings recordings
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q -x --durations=10

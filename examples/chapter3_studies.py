@@ -108,7 +108,7 @@ def step_mach_figure(reports: dict, path: Path) -> None:
     for ax, o in zip(axes, ("cl", "cd", "cm")):
         for ms, res in reports.items():
             k = np.array(res["sweep"]["k"])
-            l1 = np.array([c["l1"]["C"][res["rom"]["outputs"].index(o)] for c in res["cases"])
+            l1 = np.array([c["l1"]["C"][res["rom"]["outputs"].index(o)] for c in res["cases"]])
             ax.plot(k, l1, "o-", label=f"Ms = {ms:g}")
         ax.set_xlabel("reduced frequency k")
         ax.set_ylabel("$L_1$ [%] (ROM C)")
@@ -147,55 +147,28 @@ def step_response_figure(path: Path) -> None:
     plt.close(fig)
 
 
-def main(work: Path, quick: bool = False, repeats: int = 20) -> None:
+STUDIES = ("multimode", "multimode_adaptive", "multimode_vs_simplified", "mode1_amplitude", "mode1_amplitude_A_own_q0",
+           "mode3_amplitude", "mode1_frequency", "mode3_frequency", "stepmach5_amplitude", "stepmach8_amplitude",
+           *(f"stepmach{ms}_frequency" for ms in (5, 6, 7, 8)))
+
+
+def main(work: Path, quick: bool = False, repeats: int = 20, compose_only: bool = False) -> None:
     import os
 
     os.chdir(ROOT)  # the commands name the example configs relative to the repository
     work = work.resolve()
     work.mkdir(parents=True, exist_ok=True)
-    commands: dict[str, str] = {}
-    cases = ["--cases", "8", "--steps", "800", "--convergence", "2"] if quick else []
     t_all = time.perf_counter()
-    print("adaptive point counts", flush=True)
-    counts = adaptive_counts(2 if quick else repeats)
-    print("multi-mode", flush=True)
-    multi = run([MULTI, *cases], work, "multimode", commands)
-    multi_ad = run([MULTI, *cases, "--set", "sampling.adaptive=true", "--set", "sampling.n_lhs=20"], work,
-                   "multimode_adaptive", commands)
-    multi_simp = run([MULTI, *cases, "--against", "simplified", "--convergence", "0"], work, "multimode_vs_simplified",
-                     commands)
-    print("single-mode sweeps", flush=True)
-    steps = ["--steps", "800"] if quick else []
-    amp1 = [1, 5, 10, 20, 30, 40, 50, 60, 70, 80, 90, 100]
-    amp3 = [1, 5, 10, 15, 20, 25, 30, 35, 40]
-    w = [omega_of_k(k) for k in K_VALUES]
-    wtxt = ",".join(f"{x:.1f}" for x in w)
-    sweeps = {
-        "mode1_amplitude": run([MODE1, "--sweep", "amplitude", "--values", ",".join(map(str, amp1)), "--omega", "125.7",
-                                "--mach", "8", *steps], work, "mode1_amplitude", commands),
-        "mode1_amplitude_A_own_q0": run([MODE1, "--sweep", "amplitude", "--values", ",".join(map(str, amp1)),
-                                         "--omega", "125.7", "--mach", "8", "--variants", "A", "--a-baseline", "model",
-                                         *steps], work, "mode1_amplitude_A_own_q0", commands),
-        "mode3_amplitude": run([MODE3, "--sweep", "amplitude", "--values", ",".join(map(str, amp3)), "--omega", "251.4",
-                                "--mach", "8", *steps], work, "mode3_amplitude", commands),
-        "mode1_frequency": run([MODE1, "--sweep", "frequency", "--values", wtxt, "--amplitude", "40", "--mach", "8",
-                                *steps], work, "mode1_frequency", commands),
-        "mode3_frequency": run([MODE3, "--sweep", "frequency", "--values", wtxt, "--amplitude", "10", "--mach", "8",
-                                *steps], work, "mode3_frequency", commands),
-    }
-    print("step-Mach study", flush=True)
-    ms_amp, ms_freq = {}, {}
-    for ms in (5.0, 6.0, 7.0, 8.0):
-        over = ["--set", f"step_response.machs=[{ms}]"]
-        if ms in (5.0, 8.0):
-            ms_amp[ms] = run([MODE1, "--sweep", "amplitude", "--values", ",".join(map(str, amp1)), "--omega", "125.7",
-                              "--mach", "8", "--variants", "C,D", *over, *steps], work, f"stepmach{ms:g}_amplitude",
-                             commands)
-        ms_freq[ms] = run([MODE1, "--sweep", "frequency", "--values", wtxt, "--amplitude", "40", "--mach", "8",
-                           "--variants", "C,D", *over, *steps], work, f"stepmach{ms:g}_frequency", commands)
+    if not compose_only:
+        run_all(work, quick, repeats)
+    saved = json.loads((work / "studies.json").read_text())
+    res = {name: json.loads((work / name / "results.json").read_text()) for name in STUDIES}
     FIG.mkdir(parents=True, exist_ok=True)
+    ms_freq = {float(ms): res[f"stepmach{ms}_frequency"] for ms in (5, 6, 7, 8)}
+    ms_amp = {5.0: res["stepmach5_amplitude"], 8.0: res["stepmach8_amplitude"]}
     step_mach_figure(ms_freq, FIG / "ch3_stepmach_frequency.png")
-    step_response_figure(FIG / "ch3_step_responses.png")
+    if not compose_only or not (FIG / "ch3_step_responses.png").exists():
+        step_response_figure(FIG / "ch3_step_responses.png")
     figs = {
         "errors": copy_fig(work, "multimode", "errors.png", "ch3_multimode_errors.png"),
         "hist_cd": copy_fig(work, "multimode", "history_cd.png", "ch3_multimode_history_cd.png"),
@@ -203,7 +176,6 @@ def main(work: Path, quick: bool = False, repeats: int = 20) -> None:
         "surfaces": copy_fig(work, "multimode", "surfaces.png", "ch3_multimode_surfaces.png"),
         "conv": copy_fig(work, "multimode", "convergence.png", "ch3_multimode_convergence.png"),
         "conv_ad": copy_fig(work, "multimode_adaptive", "convergence.png", "ch3_adaptive_convergence.png"),
-        "errors_ad": copy_fig(work, "multimode_adaptive", "errors.png", "ch3_adaptive_errors.png"),
         "m1_amp": copy_fig(work, "mode1_amplitude", "sweep.png", "ch3_mode1_amplitude.png"),
         "m1_hist": copy_fig(work, "mode1_amplitude", "history_cd.png", "ch3_mode1_amplitude_history_cd.png"),
         "m1_surf": copy_fig(work, "mode1_amplitude", "surfaces.png", "ch3_mode1_surfaces.png"),
@@ -213,11 +185,51 @@ def main(work: Path, quick: bool = False, repeats: int = 20) -> None:
         "m3_freq": copy_fig(work, "mode3_frequency", "sweep.png", "ch3_mode3_frequency.png"),
         "ms5_amp": copy_fig(work, "stepmach5_amplitude", "sweep.png", "ch3_stepmach5_amplitude.png"),
     }
-    text = compose(counts, multi, multi_ad, multi_simp, sweeps, ms_amp, ms_freq, figs, commands, work, quick,
-                   time.perf_counter() - t_all)
+    sweeps = {k: res[k] for k in ("mode1_amplitude", "mode1_amplitude_A_own_q0", "mode3_amplitude", "mode1_frequency",
+                                  "mode3_frequency")}
+    text = compose(saved["counts"], res["multimode"], res["multimode_adaptive"], res["multimode_vs_simplified"], sweeps,
+                   ms_amp, ms_freq, figs, saved["commands"], work, saved["quick"],
+                   saved["seconds"] + time.perf_counter() - t_all)
     DOC.parent.mkdir(parents=True, exist_ok=True)
     DOC.write_text(text)
     print(f"wrote {DOC.relative_to(ROOT)} ({time.perf_counter() - t_all:.0f} s)")
+
+
+def run_all(work: Path, quick: bool, repeats: int) -> None:
+    """Every assessment of the chapter, into ``work``; the counts and commands into ``work/studies.json``."""
+    commands: dict[str, str] = {}
+    cases = ["--cases", "8", "--steps", "800", "--convergence", "2"] if quick else []
+    t_all = time.perf_counter()
+    print("adaptive point counts", flush=True)
+    counts = adaptive_counts(2 if quick else repeats)
+    print("multi-mode", flush=True)
+    run([MULTI, *cases], work, "multimode", commands)
+    run([MULTI, *cases, "--set", "sampling.adaptive=true", "--set", "sampling.n_lhs=20"], work,
+        "multimode_adaptive", commands)
+    run([MULTI, *cases, "--against", "simplified", "--convergence", "0"], work, "multimode_vs_simplified", commands)
+    print("single-mode sweeps", flush=True)
+    steps = ["--steps", "800"] if quick else []
+    amp1 = ",".join(map(str, (1, 5, 10, 20, 30, 40, 50, 60, 70, 80, 90, 100)))
+    amp3 = ",".join(map(str, (1, 5, 10, 15, 20, 25, 30, 35, 40)))
+    wtxt = ",".join(f"{omega_of_k(k):.1f}" for k in K_VALUES)
+    m1a = [MODE1, "--sweep", "amplitude", "--values", amp1, "--omega", "125.7", "--mach", "8", *steps]
+    run(m1a, work, "mode1_amplitude", commands)
+    run([*m1a, "--variants", "A", "--a-baseline", "model"], work, "mode1_amplitude_A_own_q0", commands)
+    run([MODE3, "--sweep", "amplitude", "--values", amp3, "--omega", "251.4", "--mach", "8", *steps], work,
+        "mode3_amplitude", commands)
+    run([MODE1, "--sweep", "frequency", "--values", wtxt, "--amplitude", "40", "--mach", "8", *steps], work,
+        "mode1_frequency", commands)
+    run([MODE3, "--sweep", "frequency", "--values", wtxt, "--amplitude", "10", "--mach", "8", *steps], work,
+        "mode3_frequency", commands)
+    print("step-Mach study", flush=True)
+    for ms in (5, 6, 7, 8):
+        over = ["--variants", "C,D", "--set", f"step_response.machs=[{ms}.0]"]
+        if ms in (5, 8):
+            run([*m1a, *over], work, f"stepmach{ms}_amplitude", commands)
+        run([MODE1, "--sweep", "frequency", "--values", wtxt, "--amplitude", "40", "--mach", "8", *steps, *over], work,
+            f"stepmach{ms}_frequency", commands)
+    (work / "studies.json").write_text(json.dumps({"counts": counts, "commands": commands, "quick": quick,
+                                                   "seconds": time.perf_counter() - t_all}, indent=1))
 
 
 def _sweep_rows(res: dict, outputs=("cl", "cd", "cm"), variants=None) -> list[str]:
@@ -263,6 +275,12 @@ def compose(counts, multi, multi_ad, multi_simp, sweeps, ms_amp, ms_freq, figs, 
           f"| range | - | {min(c['counts'])}-{max(c['counts'])} |",
           f"| seconds per repetition (oracle, search, refits) | - | {np.mean(c['seconds']):.0f} |", ""]
     L += ["Counts per seed: " + ", ".join(map(str, c["counts"])) + ".", ""]
+    L += ["How the maximum of s^2 is found (`service/build/adaptive.py`): s^2/sigma^2 (eq. 2.21) on a scrambled "
+          "Sobol cloud of 4096 points plus the 16 box corners, then SLSQP with the analytic gradient from the 4 best "
+          "mutually distant cloud points; `tests/test_adaptive.py` checks that this reaches the maximum of a "
+          "501 x 501 brute-force grid. The rule is applied to the largest ratio over all f_c surfaces (every output, "
+          "step Mach and Mach region). Theta is re-optimized by maximum likelihood after 10% growth or 10 points "
+          "(every point below 10 points) and always before the loop accepts convergence.", ""]
     L += ["We need about half the seed's points. Three reasons we can name: our f_c is smoother (piston theory "
           "everywhere, no shocks moving over a CFD grid); the stopping rule is met the moment the likelihood "
           "recognises that smoothness (the ratio sits near 1 while theta is at its upper bound and falls to ~1e-4 "
@@ -285,7 +303,7 @@ def compose(counts, multi, multi_ad, multi_simp, sweeps, ms_amp, ms_freq, figs, 
     n = multi["n_cases"]
     L += ["## 2. Multi-mode comparison of ROMs A-D (table 3.3, figs. 3.14-3.17)", ""]
     L += [f"{n} Latin-hypercube sinusoidal cases over table 3.3 (Mach 5-9, d1 +-60, d2 +-30, d3 +-25, omega "
-          f"{multi['omega'][0]:.0f}-{multi['omega'][1]:.0f} rad/s), 2500 steps of 2e-5 s, step responses at Mach 8, "
+          f"{multi['omega'][0]:.0f}-{multi['omega'][1]:.0f} rad/s), {multi['n_steps']} steps of 2e-5 s, step responses at Mach 8, "
           f"delta 100. ROM from the example config: {multi['rom']['sample_counts']['fom']} points (100 LHS + 5 "
           "zero-amplitude).", "", f"`{commands['multimode']}`", ""]
     L += mm_table(multi, "LHS ROM") + [""]
@@ -426,6 +444,7 @@ if __name__ == "__main__":
     ap.add_argument("--work", default=str(ROOT / "build" / "chapter3"), help="folder for the report folders")
     ap.add_argument("--quick", action="store_true", help="smoke run: few cases, short runs")
     ap.add_argument("--repeats", type=int, default=20, help="repetitions of the adaptive point count")
+    ap.add_argument("--compose-only", action="store_true", help="rewrite the page from the report folders in --work")
     a = ap.parse_args()
-    main(Path(a.work), a.quick, a.repeats)
+    main(Path(a.work), a.quick, a.repeats, a.compose_only)
     sys.exit(0)

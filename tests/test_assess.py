@@ -91,3 +91,16 @@ def test_default_frequencies_match_table_3_3():
     lo, hi = default_omega(2500, 2e-5)
     assert lo == pytest.approx(100.5, abs=0.1) and hi == pytest.approx(1005.3, abs=0.1)
     assert np.isfinite(lo)
+
+
+def test_chapter3_study_script_compiles():
+    import py_compile
+
+    from tests.conftest import EXAMPLES
+
+    py_compile.compile(str(EXAMPLES / "chapter3_studies.py"), doraise=True)
+    for name in ("hypersonic_mode1.toml", "hypersonic_mode3.toml"):
+        from aerorom_service.build.config import load_config
+
+        cfg = load_config(EXAMPLES / name)
+        assert cfg["sampling"]["adaptive"] and cfg.simplified is not None

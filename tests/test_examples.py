@@ -54,3 +54,23 @@ def test_bench_roundtrip_reports_bare_and_served_numbers(served_rom_file):
                "--warmup", "5", "--rpc", "--sessions", "2", "--steps", "30"], timeout=180)
     for line in ("bare ping-pong", "served step (pub/sub)", "served step (query/reply)", "throughput, 2 session(s)"):
         assert line in out
+
+
+def test_demo_service_part_records_verifies_and_says_how_to_open(served_rom_file, tmp_path):
+    """`make demo`'s second half, quickly: the embedded default ROM (here the test ROM) served, recorded, verified."""
+    import os
+
+    rec = tmp_path / "recordings"
+    env = {**os.environ, "AEROROM_DEFAULT_ROM": str(served_rom_file), "RERUN_ANALYTICS": "0"}
+    p = subprocess.run([PY, str(EXAMPLES / "demo.py"), "--no-comparison", "--steps", "150", "--recordings", str(rec)],
+                       capture_output=True, text=True, timeout=180, cwd=ROOT, env=env)
+    assert p.returncode == 0, p.stdout + p.stderr
+    out = p.stdout
+    assert "--listen tcp/127.0.0.1:" in out and "--record" in out and "--rerun" in out
+    assert "coupled 150 steps" in out and "service stopped (exit code 0)" in out
+    assert "recorded 150 step(s)" in out and "OK: 150/150 step(s) in 1 session(s) bit-identical" in out
+    (log,) = rec.glob("*.mcap")
+    assert f"aerorom replay {log} --verify" in out and f"rerun {rec / 'demo.rrd'}" in out
+    assert "rerun analytics disable" in out and "Foxglove" in out
+    assert (rec / "demo.rrd").stat().st_size > 0 and (rec / "demo-coupled.png").read_bytes()[:8] == PNG
+    assert "log bit-identical offline" in out.splitlines()[-1]

@@ -28,13 +28,17 @@ locations, not on the sampled values, so between re-optimizations the loop
 keeps theta frozen and only refactors ``R`` (what
 :func:`.kriging.refit_with_theta` does, without the mean). Theta is
 re-optimized by maximum likelihood (:func:`mle_theta`: smt's reduced
-likelihood, maximized here with SLSQP and its analytic gradient, which is
-10-100x faster than smt's own optimizers at these sizes; warm-started at the
-current theta plus one random start) once the points have grown by 10% or by ``refit_every``, whichever comes
-first (so after every point while there are at most 10: with a handful of points
-smt's likelihood often puts theta at its upper bound, a surface with no
-correlation), and always before the loop accepts convergence, so the
-stopping rule holds for fitted, not stale, theta.
+likelihood, maximized with SLSQP and its analytic gradient; 10-100x faster
+than smt's own optimizers at these sizes) from the current theta plus one
+random start, once the points have grown by 10% or by ``refit_every``,
+whichever comes first (so after every point while there are at most 10:
+with a handful of points the likelihood often puts theta at its upper bound,
+a surface with no correlation), and always before the loop accepts
+convergence, so the stopping rule holds for fitted, not stale, theta. The
+count can therefore overshoot the every-point count by up to one interval.
+(SLSQP rather than L-BFGS-B: scipy 1.17's L-BFGS-B took ~2 ms per iteration
+here, more than the likelihood itself.) The ROM's own surfaces are fitted
+afterwards by the builder, with smt and the config's ``[kriging]`` options.
 """
 
 from __future__ import annotations
@@ -334,6 +338,7 @@ def adaptive_sample(
     kriging: Mapping[str, Any] | None = None,
     seed: int = 1,
     names: Sequence[str] | None = None,
+    keep_surfaces: bool = True,
     progress: bool | None = None,
 ) -> AdaptiveResult:
     """Add points of largest kriging MSE to ``x0`` until eq. 2.22 holds on every surface or ``budget`` points.
@@ -347,6 +352,8 @@ def adaptive_sample(
     and ``n_start`` (Latin-hypercube starts of the first likelihood
     maximization; re-optimizations start from the current theta plus one
     random start); other keys are ignored. Deterministic for a given ``seed``.
+    ``keep_surfaces`` refits the final surfaces with smt at the final theta
+    (:func:`.kriging.refit_with_theta`) into ``result.surfaces``.
     """
     lo_a, hi_a = np.asarray(lo, dtype=np.float64), np.asarray(hi, dtype=np.float64)
     x = np.array(x0, dtype=np.float64, ndmin=2)
@@ -441,7 +448,7 @@ def adaptive_sample(
                 since, fresh, n_at_fit = 0, True, x.shape[0]
     surfaces = {}
     t = targets(x, y)
-    for r, sel in enumerate(_region_masks(x, edges)):
+    for r, sel in enumerate(_region_masks(x, edges) if keep_surfaces else []):
         for g in range(t.shape[0]):
             surfaces[(g, r)] = refit_with_theta(theta[(g, r)], x[sel], t[g][:, sel], corr=kr["corr"], poly=kr["poly"],
                                                 nugget=kr["nugget"], seed=seed)

@@ -165,7 +165,7 @@ def _adaptive_points(cfg: BuildConfig, info, plan: dict[str, Any], steps: list[n
         oracle, plan["lo"], plan["hi"], x0, targets=targets, y0=y0, region_edges=edges, tol=smp["tol"],
         budget=smp["budget"], candidates=smp["candidates"], local_starts=smp["local_starts"],
         refit_every=smp["refit_every"], kriging=cfg["kriging"].as_dict(), seed=smp["seed"], names=names,
-        progress=kw.get("progress"),
+        keep_surfaces=False, progress=kw.get("progress"),
     )
 
 

@@ -5,17 +5,20 @@ wing reference model built from steady rigid-wing runs only.
 2. the wing model (:class:`~.wing.AgardWing`, same settings) is "run" steady and rigid over a
    lattice of (Mach, angle of attack): every strip at the same incidence, no deformation;
 3. each segment's lift, drag and pitching moment (about its own mid-span quarter chord) are
-   summed from the strips it covers and kriged over (Mach, alpha), one smt ``KRG`` per
-   segment and quantity, split into sub- and supersonic surfaces at ``region_edge``;
-4. at a modal state each segment takes the angle of attack of its chord line at mid-span,
-   ``alpha_s = alpha0 - sum_k h_k q_k (phi_k(TE) - phi_k(LE)) / c``, plunge neglected;
+   summed from the strips it covers; the alpha = 0 runs are splined along Mach and the
+   secant slopes over alpha kriged, one smt ``KRG`` per segment and quantity, split into
+   sub- and supersonic surfaces at ``region_edge``;
+4. at a modal state each segment takes one angle of attack from the deformation at its
+   mid-span (``segment_angle``: the thin-airfoil mean slope of the deformed chord, or the
+   leading-to-trailing-edge chord line of the seed), plunge neglected;
 5. its loads come off its surfaces at (Mach, alpha_s) and are summed with the segment areas
    and moment arms into ``cl, cd, cm`` and the generalized forces.
 
-It neglects what the full model has and it has not: memory and surface velocities
-(``simulate`` is quasi-steady), chordwise camber of the modes, the spanwise variation of
-incidence inside a segment and the spanwise coupling of the circulation. The kriging
-fits are done once per process and settings, on first use (about a second).
+What it leaves out of the full model: memory and surface velocities (``simulate`` is
+quasi-steady), the spanwise variation of incidence inside a segment, the spanwise coupling
+of the circulation (and with ``segment_angle = "chord-line"`` the chordwise camber of the
+modes). The kriging fits are done once per process and settings, on first use (1-4 s).
+Agreement with the full model: ``docs/models.md``, section 5.
 """
 
 from __future__ import annotations
@@ -36,8 +39,8 @@ from .wing import AgardWing
 __all__ = ["MethodOfSegments", "DEFAULT_TABLE_MACHS", "DEFAULT_TABLE_ALPHAS"]
 
 #: Mach lattice of the rigid runs: denser through the transonic region
-DEFAULT_TABLE_MACHS = [0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.85, 0.9, 0.93, 0.96, 0.98, 1.0,
-                       1.02, 1.05, 1.1, 1.15, 1.2, 1.3, 1.5, 1.7, 2.0, 2.4, 2.7, 3.0]
+DEFAULT_TABLE_MACHS = [0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.85, 0.875, 0.9, 0.915, 0.93, 0.945, 0.96, 0.98, 1.0,
+                       1.02, 1.05, 1.075, 1.1, 1.15, 1.2, 1.3, 1.4, 1.5, 1.7, 2.0, 2.4, 2.7, 3.0]
 #: angles of attack of the rigid runs [deg], mirrored to negative angles
 DEFAULT_TABLE_ALPHAS = [0.0, 1.5, 3.0, 4.5, 6.0, 8.0, 10.0, 12.5, 15.0]
 
@@ -164,15 +167,16 @@ class MethodOfSegments(FullOrderModel):
         )
         options.declare(
             "kriging_theta", [2.0, 0.5], types=list,
-            desc="KRG squared-exponential hyperparameters (theta_Mach, theta_alpha) in smt's standardized inputs; "
-            "smt's likelihood optimum on the default lattice, held fixed (no optimizer run).",
+            desc="KRG squared-exponential hyperparameters (theta_Mach, theta_alpha) in smt's standardized inputs, "
+            "held fixed (no optimizer run); the mean agreement with the wing model moves by about 0.1 percentage "
+            "point with theta halved or doubled or at smt's likelihood optimum (kriging_optimize).",
             check=lambda v: len(v) == 2 and all(isinstance(x, (int, float)) and x > 0 for x in v),
             check_desc="must be a list of two numbers > 0",
         )
         options.declare(
             "kriging_optimize", False, types=bool,
-            desc="Re-optimize theta with smt's likelihood (Cobyla) on the middle segment per region and quantity "
-            "instead of kriging_theta (slow: 10-40 s per region).",
+            desc="Optimize theta by smt's likelihood (Cobyla) on the middle segment, per region and quantity, "
+            "instead of kriging_theta (a few seconds more; slow on a busy machine).",
         )
         options.declare(
             "kriging_starts", 1, types=int, desc="Optimizer starts when kriging_optimize is true.",

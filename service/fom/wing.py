@@ -35,6 +35,7 @@ __all__ = [
     "AgardWing",
     "MODE_FREQUENCIES_HZ",
     "beta2_regularized",
+    "sweep_compressibility",
     "lift_slope",
     "saturation_angle",
     "zero_lift_drag",
@@ -52,7 +53,7 @@ MODE_FREQUENCIES_HZ = (9.6, 38.2, 48.2)
 
 # -- indicial constants (Leishman 1988, compressible; docs/models.md) ------------------------------
 A1, A2 = 0.3, 0.7  # circulatory lag weights (A1 + A2 = 1: the circulation starts from zero)
-B1, B2 = 0.14, 0.53  # lag rates in semi-chords travelled, scaled by beta^2
+B1, B2 = 0.14, 0.53  # lag rates per semi-chord travelled, scaled by beta_m^2 (AgardWing.time_constants)
 KAPPA_I = 1.5  # impulsive decay: tau_I = KAPPA_I c / (a (1 + M)), acoustic waves leaving the chord
 
 # -- steady section-curve constants ---------------------------------------------------------------
@@ -74,18 +75,28 @@ def beta2_regularized(mach: Any, eps: float) -> Any:
     return np.sqrt((1.0 - m2) ** 2 + eps * eps)
 
 
-def lift_slope(mach: Any, aspect_ratio: float, tan_half_chord_sweep: float, eps: float) -> Any:
-    """Wing lift-curve slope [1/rad], every regime (DATCOM form, regularized; docs/models.md).
+def sweep_compressibility(mach: Any, tan_half_chord_sweep: float, eps: float) -> Any:
+    """``B^2 = k(M) beta~^2 + tan^2 L_c/2``: the compressibility bracket of the DATCOM lift slope.
 
-    ``a = 2 pi A / (2 + sqrt(4 + A^2 (k beta~^2 + tan^2 L_c/2)))`` with the regularized
-    ``beta~^2`` and ``k`` rising smoothly from 1 (subsonic: the DATCOM/Helmbold formula, whose
-    large-``A`` limit is simple sweep theory ``2 pi cos L / sqrt(1 - M^2 cos^2 L)``) to
-    ``pi^2 / 4`` (supersonic: the large-``A`` limit becomes Ackeret's ``4 / sqrt(M^2 - 1)``).
+    ``k`` rises smoothly from 1 (subsonic) to ``pi^2 / 4`` (supersonic) through Mach 1. Subsonic,
+    ``cos^2 L B^2 = 1 - M^2 cos^2 L`` is the ``beta^2`` of the Mach number normal to the sweep
+    (simple sweep theory); with the regularized ``beta~^2`` it stays positive at and beyond Mach 1.
     """
     m = np.asarray(mach, dtype=float)
     k = 1.0 + (math.pi**2 / 4.0 - 1.0) * _sigmoid((m - 1.0) / 0.05)
+    return k * beta2_regularized(m, eps) + tan_half_chord_sweep**2
+
+
+def lift_slope(mach: Any, aspect_ratio: float, tan_half_chord_sweep: float, eps: float) -> Any:
+    """Wing lift-curve slope [1/rad], every regime (DATCOM form, regularized; docs/models.md).
+
+    ``a = 2 pi A / (2 + sqrt(4 + A^2 B^2))`` with ``B^2`` from :func:`sweep_compressibility`:
+    subsonic the DATCOM/Helmbold formula, whose large-``A`` limit is simple sweep theory
+    ``2 pi cos L / sqrt(1 - M^2 cos^2 L)``; supersonic the factor ``pi^2 / 4`` turns the
+    large-``A`` limit into Ackeret's ``4 / sqrt(M^2 - 1)``.
+    """
     A = aspect_ratio
-    return 2.0 * math.pi * A / (2.0 + np.sqrt(4.0 + A * A * (k * beta2_regularized(m, eps) + tan_half_chord_sweep**2)))
+    return 2.0 * math.pi * A / (2.0 + np.sqrt(4.0 + A * A * sweep_compressibility(mach, tan_half_chord_sweep, eps)))
 
 
 def saturation_angle(mach: Any) -> Any:
@@ -197,7 +208,7 @@ class AgardWing(FullOrderModel):
         )
         options.declare(
             "dt", 1e-3, types=float,
-            desc="Time step [s]: ~21 steps per period of the 48 Hz mode; memory time constants 0.2-60 ms.", **pos,
+            desc="Time step [s]: ~21 steps per period of the 48 Hz mode; circulatory time constants 0.05-22 ms.", **pos,
         )
         options.declare(
             "n_strips", 44, types=int, desc="Spanwise strips of equal width (44 = 4 per Method-of-Segments segment).",
@@ -368,19 +379,25 @@ class AgardWing(FullOrderModel):
     def time_constants(self, mach: Any) -> np.ndarray:
         """Indicial time constants [s] ``(tau_1, tau_2, tau_I)`` per strip: shape ``(..., 3, J)``.
 
-        ``tau_i = c / (2 U b_i beta~^2)`` (circulatory, Leishman's ``beta^2`` scaling continued past Mach 1
-        with the regularized ``beta~^2``), ``tau_I = KAPPA_I c / (a (1 + M))`` (impulsive), all times
-        ``memory_scale``.
+        ``tau_i = c / (2 U b_i beta_m^2)``: Leishman's compressible scaling with the sweep-effective
+        ``beta_m^2 = cos^2 L_c/2 B^2`` (:func:`sweep_compressibility`; the normal-Mach ``beta^2``
+        subsonic, regularized through Mach 1, growing supersonic), and ``tau_I = KAPPA_I c / (a (1 + M))``
+        (the impulsive piston load decays as acoustic waves leave the chord); all times ``memory_scale``.
         """
         m = np.asarray(mach, dtype=float)[..., None]
         U = m * self.a_inf
-        bb = beta2_regularized(m, self.options["transonic_eps"])
+        bm = self.beta_m2(m)
         c = self.chord
         k = self.options["memory_scale"]
-        t1 = c / (2.0 * U * B1 * bb)
-        t2 = c / (2.0 * U * B2 * bb)
+        t1 = c / (2.0 * U * B1 * bm)
+        t2 = c / (2.0 * U * B2 * bm)
         tI = KAPPA_I * c / (self.a_inf * (1.0 + m))
         return k * np.stack(np.broadcast_arrays(t1, t2, tI), axis=-2)
+
+    def beta_m2(self, mach: Any) -> Any:
+        """Sweep-effective compressibility ``beta_m^2 = cos^2 L_c/2 B^2`` of the memory (>= ~sin^2 L_c/2)."""
+        cos2 = 1.0 / (1.0 + self.tan_half_chord**2)
+        return cos2 * sweep_compressibility(mach, self.tan_half_chord, self.options["transonic_eps"])
 
     # -- the FOM interface -------------------------------------------------------
     def simulate(self, conditions: Mapping[str, np.ndarray], q: np.ndarray) -> np.ndarray:
@@ -444,13 +461,14 @@ class AgardWing(FullOrderModel):
             cm_qc = -(x_ac(M) - 1/4) cl - SEP_DX (a lam_j alpha_e - cl)
         """
         m = np.asarray(mach, dtype=float)[:, None]
-        a = self.lift_slope(m) * self.schrenk[None, :]
+        a_wing = self.lift_slope(m)
+        a = a_wing * self.schrenk[None, :]
         s = saturation_angle(m)
         th = s * np.tanh(alpha_e / s)
         cl = a * th
         lost = a * (alpha_e - th)  # lift lost to saturation (>= 0 for alpha_e > 0, odd)
-        cd = zero_lift_drag(m, self.options["thickness"]) + lift_drag_factor(m, self.lift_slope(m), self.aspect_ratio) * cl * cl
-        cd = cd + lost * alpha_e
+        k = lift_drag_factor(m, a_wing, self.aspect_ratio)
+        cd = zero_lift_drag(m, self.options["thickness"]) + k * cl * cl + lost * alpha_e
         cm = -(ac_fraction(m) - 0.25) * cl - SEP_DX * lost
         return cl, cd, cm
 

@@ -20,6 +20,11 @@ from .config import ServeConfig, declare_serve_options
 __all__ = ["add_serve_parser", "cmd_serve", "config_from_args", "flag_of"]
 
 
+#: the folder of ``--record`` given without one
+DEFAULT_RECORD_DIR = "recordings"
+_LIST_METAVARS = {"roms": "PATH", "rerun": "TARGET"}
+
+
 def flag_of(name: str) -> str:
     return "--" + name.replace("_", "-")
 
@@ -35,10 +40,13 @@ def add_serve_parser(subparsers) -> argparse.ArgumentParser:
                    help="serve options (.toml, keys named as the options) or a Zenoh configuration (.json5/.json)")
     for o in declare_serve_options(Options("serve")).declarations():
         kw: dict = {"dest": o.name, "default": None, "help": f"{o.desc} (default: {o.default!r})"}
-        if o.types == (list,):
-            kw.update(nargs="+", metavar="PATH" if o.name == "roms" else "ENDPOINT")
+        if o.types == (list,):  # one or more values; the flag may also be repeated
+            kw.update(nargs="+", action="extend", metavar=_LIST_METAVARS.get(o.name, "ENDPOINT"))
         elif o.types is not None:
             kw["type"] = o.types[0]
+        if o.name == "record":  # `--record` alone: the conventional folder
+            kw.update(nargs="?", const=DEFAULT_RECORD_DIR, metavar="DIR")
+            kw["help"] = f"{o.desc} (default: off)"
         if o.values is not None:
             kw["choices"] = list(o.values)
         s.add_argument(flag_of(o.name), **kw)
@@ -83,12 +91,35 @@ def cmd_serve(args: argparse.Namespace) -> int:
             where += " connected to " + " ".join(cfg.connect)
         print(f"aerorom serve: ready: instance {service.iid}, prefix {cfg.prefix}, {cfg.mode} on {where}, ROMs: {ids}",
               flush=True)
+        for line in _recording_lines(service):
+            print(f"aerorom serve: {line}", flush=True)
         service.serve_forever(install_signals=False)
     finally:
         for sig, handler in old.items():
             signal.signal(sig, handler)
     print(f"aerorom serve: instance {service.iid} stopped", flush=True)
+    for r in getattr(service.recorder, "recorders", None) or ():
+        if hasattr(r, "files"):
+            st = r.stats()
+            lost = f", {st['lost']} lost" if st["lost"] else ""
+            print(f"aerorom serve: recorded {st['steps_written']} step(s){lost} to {', '.join(st['files'])}", flush=True)
+        elif hasattr(r, "targets"):
+            st = r.stats()
+            print(f"aerorom serve: streamed to Rerun {', '.join(map(str, r.targets))} "
+                  f"({st['skipped']} step(s) skipped by the live view)", flush=True)
     return 0
+
+
+def _recording_lines(service) -> list[str]:
+    """What the instance records to, for its stdout (the log files' names are known only once started)."""
+    out = []
+    for r in getattr(service.recorder, "recorders", None) or ():
+        files = getattr(r, "files", None)
+        if files:
+            out.append(f"recording to {files[-1]}")
+        for t in getattr(r, "targets", None) or ():
+            out.append(f"streaming to Rerun {t}")
+    return out
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -53,6 +53,17 @@ def _endpoints_ok(x) -> bool:
     return all(isinstance(e, str) and "/" in e for e in x)
 
 
+def _rerun_targets_ok(x) -> bool:
+    from ..telemetry.rerun_stream import parse_target
+
+    try:
+        for t in x:
+            parse_target(t)
+        return True
+    except (ValueError, TypeError):
+        return False
+
+
 def declare_serve_options(opts: Options) -> Options:
     d = opts.declare
     d("roms", [], types=list, desc="ROM files (.arom) and/or folders of them; none: the embedded default ROM (built on first use)")
@@ -78,6 +89,20 @@ def declare_serve_options(opts: Options) -> Options:
       desc="incoming step messages buffered before Zenoh applies back-pressure (never dropped)")
     d("max_batch", 256, types=int, check=_positive, check_desc="must be > 0",
       desc="queued step requests evaluated together at most (sessions of one ROM and options; 1: no batching)")
+    d("record", None, types=str,
+      desc="write an MCAP log of every session, step and event to this folder (docs/telemetry.md); "
+           "off unless given (`--record` alone: recordings/)")
+    d("record_encoding", "msgpack", types=str, values=("msgpack", "json"),
+      desc="encoding of the MCAP log: msgpack (the wire bytes verbatim) or json (for Foxglove)")
+    d("record_max_bytes", 0, types=int, check=_non_negative, check_desc="must be >= 0",
+      desc="start the next MCAP file once one reaches this size in bytes (0: never)")
+    d("record_max_seconds", 0.0, types=float, check=_non_negative, check_desc="must be >= 0",
+      desc="start the next MCAP file once one spans this many seconds (0: never)")
+    d("rerun", [], types=list, check=_rerun_targets_ok,
+      check_desc="must be Rerun targets: FILE.rrd, connect[:PORT], serve[:PORT] or rerun+http://127.0.0.1:PORT/proxy "
+                 "(127.0.0.1 only)",
+      desc="stream every session live to Rerun: FILE.rrd, connect[:PORT] (a viewer on 127.0.0.1), "
+           "serve[:PORT] (a gRPC server on 127.0.0.1 for viewers)")
     d("zenoh_config", None, types=str, desc="JSON5 Zenoh configuration file for all other Zenoh settings")
     d("log_level", "info", types=str, values=("debug", "info", "warning", "error"), desc="log level (stderr)")
     return opts
@@ -104,8 +129,12 @@ class ServeConfig:
         for key in ("roms",):
             if key in data and isinstance(data[key], list):
                 data[key] = [str((base / p) if not Path(p).is_absolute() else p) for p in data[key]]
-        if isinstance(data.get("zenoh_config"), str) and not Path(data["zenoh_config"]).is_absolute():
-            data["zenoh_config"] = str(base / data["zenoh_config"])
+        for key in ("zenoh_config", "record"):
+            if isinstance(data.get(key), str) and not Path(data[key]).is_absolute():
+                data[key] = str(base / data[key])
+        if isinstance(data.get("rerun"), list):  # .rrd files relative to the file's folder too
+            data["rerun"] = [str(base / t) if isinstance(t, str) and t.endswith(".rrd") and not Path(t).is_absolute()
+                             else t for t in data["rerun"]]
         cfg = cls()
         cfg.options.where = f"serve config {path}"
         cfg.options.update(data)

@@ -25,20 +25,27 @@ __all__ = ["RomEntry", "Registry", "default_rom_path", "ensure_default_rom", "RO
 log = logging.getLogger("aerorom.serve")
 
 ROM_SUFFIX = ".arom"
-_ROOT = Path(__file__).resolve().parents[2]
-DEFAULT_CONFIG = _ROOT / "examples" / "hypersonic_halfdiamond.toml"
 
 
 def default_rom_path() -> Path:
-    """Where the embedded default ROM lives: ``$AEROROM_DEFAULT_ROM``, else ``.cache/roms/`` of the project."""
+    """Where the embedded default ROM lives: ``$AEROROM_DEFAULT_ROM``, else :func:`aerorom_service.defaults.default_rom_path`.
+
+    The latter is the file ``make demo`` and ``aerorom`` build on first use
+    (``$AEROROM_HOME/roms``, default ``~/.cache/aerorom/roms``), so the
+    service never builds a second copy.
+    """
     env = os.environ.get("AEROROM_DEFAULT_ROM")
     if env:
         return Path(env)
-    return _ROOT / ".cache" / "roms" / "hypersonic_halfdiamond.arom"
+    from ..defaults import default_rom_path as packaged
+
+    return packaged()
 
 
 def ensure_default_rom() -> Path:
-    """The default ROM's file, built from ``examples/hypersonic_halfdiamond.toml`` first if absent."""
+    """The default ROM's file, built from the packaged chapter-3 configuration first if absent."""
+    from ..defaults import DEFAULT_CONFIG
+
     path = default_rom_path()
     if path.is_file():
         return path
@@ -50,6 +57,7 @@ def ensure_default_rom() -> Path:
     from ..rom.file import save_rom
 
     rom, _ = build_from_config(load_config(DEFAULT_CONFIG, []), progress=False)
+    path.parent.mkdir(parents=True, exist_ok=True)
     save_rom(rom, path)
     return path
 

@@ -22,30 +22,47 @@ Zenoh's own threads, never a dropped message):
 Shutdown, in this order: stop opening sessions; tell every session
 (``closed`` event, reason ``shutdown``) and undeclare its publisher and
 token; undeclare the instance token; close the Zenoh session (which ends
-every ``recv()``); join the threads.
+every ``recv()``); join the threads; close the recorders (the MCAP log gets
+its summary and footer).
+
+Telemetry (``--record DIR``, ``--rerun TARGET``; docs/telemetry.md): the
+recorders made by :func:`~aerorom_service.telemetry.interface.make_recorders`
+are handed to every session, which calls them under its lock; they queue and
+return, and their own threads write. A folder or ``.rrd`` file that cannot
+be written is a :class:`RecordingError` at ``start()``, before any step is
+served.
 """
 
 from __future__ import annotations
 
 import logging
+import os
 import secrets
 import signal
 import threading
 import time
+from pathlib import Path
 
 import zenoh
 
 from aerorom_client import protocol as P
 
+from .. import __version__
+from ..options import OptionError
 from .config import ServeConfig
 from .registry import Registry
+from ..telemetry.interface import session_info
 from .session import ServedSession, step_batch
 
-__all__ = ["Service"]
+__all__ = ["Service", "RecordingError"]
 
 log = logging.getLogger("aerorom.serve")
 
 _ENCODING = zenoh.Encoding(P.ENCODING)
+
+
+class RecordingError(OptionError):
+    """``--record`` / ``--rerun`` asked for a log that cannot be written (``aerorom serve`` exits with 2)."""
 
 
 class Service:
@@ -66,11 +83,17 @@ class Service:
         self._client_gone: dict[str, float] = {}
         self._threads: list[threading.Thread] = []
         self._z: zenoh.Session | None = None
+        self.recorder = None  # telemetry.Recorders, when recording
 
     # -- lifecycle ----------------------------------------------------------------
     def start(self) -> "Service":
         cfg, keys, iid = self.config, self.keys, self.iid
         self._z = z = zenoh.open(cfg.zenoh())
+        try:
+            self.recorder = self._make_recorders()
+        except BaseException:
+            z.close()
+            raise
         depth = cfg.queue_depth
         self._step_sub = z.declare_subscriber(keys.all_in(iid), zenoh.handlers.FifoChannel(depth))
         self._step_qable = z.declare_queryable(keys.all_step(iid), zenoh.handlers.FifoChannel(depth))
@@ -89,6 +112,44 @@ class Service:
         log.info("instance %s up: prefix %r, %d ROM(s): %s", iid, cfg.prefix, len(self.registry),
                  ", ".join(e.id for e in self.registry.entries()))
         return self
+
+    def _make_recorders(self):
+        """The recorders of ``--record`` and ``--rerun`` (None without either); RecordingError if they cannot write."""
+        cfg = self.config
+        if not cfg.record and not cfg.rerun:
+            return None
+        from ..telemetry.interface import make_recorders
+        from ..telemetry.rerun_stream import parse_target
+
+        if cfg.record:
+            folder = Path(cfg.record)
+            try:
+                folder.mkdir(parents=True, exist_ok=True)
+            except OSError as e:
+                raise RecordingError(f"cannot record to folder {folder}: {e.strerror or e}") from None
+            if not os.access(folder, os.W_OK | os.X_OK):
+                raise RecordingError(f"cannot record to folder {folder}: it is not writable")
+        for target in map(parse_target, cfg.rerun):
+            if target.kind == "file":
+                try:  # fail here, before an MCAP file is started, rather than in the Rerun SDK
+                    Path(target.value).parent.mkdir(parents=True, exist_ok=True)
+                    open(target.value, "ab").close()
+                except OSError as e:
+                    raise RecordingError(f"cannot write the Rerun recording {target.value}: {e.strerror or e}") from None
+        try:
+            recorder = make_recorders(record=cfg.record, rerun=cfg.rerun, encoding=cfg.record_encoding,
+                                      max_bytes=cfg.record_max_bytes, max_seconds=cfg.record_max_seconds,
+                                      service={"version": __version__, "instance": self.iid, "config": cfg.as_dict()})
+        except OSError as e:
+            where = e.filename or cfg.record
+            raise RecordingError(f"cannot record to folder {cfg.record} ({where}: {e.strerror or e})") from None
+        except RuntimeError as e:  # the Rerun SDK: a file sink it cannot create
+            raise RecordingError(f"cannot stream to Rerun target(s) {', '.join(cfg.rerun)}: {e}") from None
+        for r in recorder.recorders:
+            files = getattr(r, "files", None)
+            if files:
+                log.info("recording to %s (%s)", files[-1], cfg.record_encoding)
+        return recorder
 
     def request_stop(self, *_args) -> None:
         """Ask ``serve_forever`` to shut down (safe from a signal handler)."""
@@ -125,6 +186,8 @@ class Service:
         self._z.close()
         for th in self._threads:
             th.join(timeout=5.0)
+        if self.recorder is not None:  # sessions told first, then the logs closed
+            self.recorder.close()
         log.info("instance %s stopped", self.iid)
 
     def __enter__(self) -> "Service":
@@ -358,6 +421,10 @@ class Service:
             congestion_control=zenoh.CongestionControl.BLOCK, express=False,
         )
         sess.token = self._z.liveliness().declare_token(keys.alive_session(iid, sid))
+        if self.recorder is not None:  # opened in the log before any of its steps can arrive
+            sess.recorder = self.recorder
+            self.recorder.session_opened(sid, session_info(entry.rom, entry.id, options, client=client,
+                                                           instance=iid, source=entry.source))
         with self._lock:
             self._sessions[sid] = sess
             self._by_in[keys.session_in(iid, sid)] = sess
@@ -383,6 +450,8 @@ class Service:
         sess = self._find_session(msg)
         with sess.lock:
             sess.reset()
+            if sess.recorder is not None:
+                sess.recorder.event(sess.sid, "reset", {"next_seq": 1})
         return {"v": P.PROTOCOL_VERSION, "session": sess.sid, "next_seq": sess.next_seq}
 
     def _close(self, sess: ServedSession, reason: str, message: str) -> None:
@@ -394,6 +463,9 @@ class Service:
             self._by_step.pop(keys.session_step(iid, sess.sid), None)
         with sess.lock:
             sess.closed = True
+            if sess.recorder is not None:
+                sess.recorder.event(sess.sid, "close", {"reason": reason, "message": message,
+                                                        "steps": sess.steps_applied})
             try:
                 if reason != "closed":
                     sess.publisher.put(P.encode(P.event_closed(sess.sid, reason, message)))

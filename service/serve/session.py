@@ -13,6 +13,15 @@ Exactly-once, in-order steps (docs/protocol.md, "Sequence numbers"):
 
 Error replies are not cached. Transport-free: the service hands payload
 bytes in and publishes the bytes that come out.
+
+Telemetry (docs/telemetry.md): with a ``recorder`` set, every request the
+session answers by applying it (with the ``StepResult``) or by refusing it
+(``result=None``: bad input, out of box, gap, stale or conflicting seq) goes
+to ``recorder.step`` with the request and reply bytes verbatim; a reply
+re-sent from the cache is not recorded (it changes nothing), and a request
+that cannot be decoded is an ``error`` event. The calls only queue (the
+recorders have their own threads) and are made under the session's lock, so
+a session's records stay in order.
 """
 
 from __future__ import annotations
@@ -73,6 +82,8 @@ class ServedSession:
         # set by the service: the Zenoh publisher of the out key and the session's liveliness token
         self.publisher = None
         self.token = None
+        # set by the service when it records (aerorom_service.telemetry.Recorder), else None
+        self.recorder = None
 
     # -- steps ----------------------------------------------------------------
     def handle_step(self, payload: bytes) -> bytes:
@@ -86,7 +97,7 @@ class ServedSession:
             r = self.sim.step(c, q)
             us = (_perf() - t0) * 1e6
         except InputError as e:
-            return self.refused(seq, e)
+            return self.refused(seq, e, payload, t)
         return self.commit(seq, t, payload, r, us)
 
     def prepare(self, payload: bytes):
@@ -96,27 +107,40 @@ class ServedSession:
             msg = P.decode(payload, self.max_bytes)
             seq, t, c, q = P.parse_step_request(msg)
         except P.ProtocolError as e:
+            if self.recorder is not None:
+                self.recorder.event(self.sid, "error", {"code": e.code, "message": e.message, "seq": None})
             return P.encode(e.reply(session=self.sid, expected_seq=self.next_seq))
         if seq != self.next_seq:
-            return self._not_next(seq, payload)
+            reply, cached = self._not_next(seq, payload)
+            if not cached and self.recorder is not None:
+                self.recorder.step(self.sid, payload, reply, t, seq, None)
+            return reply
         return seq, t, c, q
 
-    def refused(self, seq: int, e: InputError) -> bytes:
-        """The error reply of a step the evaluator refused (its state did not move)."""
+    def refused(self, seq: int, e: InputError, payload: bytes, t: float) -> bytes:
+        """The error reply of a step the evaluator refused (its state did not move); recorded."""
         if isinstance(e, OutOfBoxError):
-            return P.encode(P.error_reply(P.ErrorCode.OUT_OF_BOX.value, str(e), session=self.sid, seq=seq,
-                                          expected_seq=self.next_seq, inputs=list(e.inputs)))
-        return P.encode(P.error_reply(P.ErrorCode.BAD_INPUT.value, str(e), session=self.sid, seq=seq,
-                                      expected_seq=self.next_seq))
+            reply = P.encode(P.error_reply(P.ErrorCode.OUT_OF_BOX.value, str(e), session=self.sid, seq=seq,
+                                           expected_seq=self.next_seq, inputs=list(e.inputs)))
+        else:
+            reply = P.encode(P.error_reply(P.ErrorCode.BAD_INPUT.value, str(e), session=self.sid, seq=seq,
+                                           expected_seq=self.next_seq))
+        if self.recorder is not None:
+            self.recorder.step(self.sid, payload, reply, t, seq, None)
+        return reply
 
     def commit(self, seq: int, t: float, payload: bytes, r, us: float) -> bytes:
-        """Encode and cache the reply of applied step ``seq`` (``r`` a StepResult); advance ``next_seq``."""
-        return self.commit_lists(seq, t, payload, r.n, r.outputs.tolist(), r.fc.tolist(), r.y_conv.tolist(),
-                                 r.weights.tolist(), int(r.out_of_box), us,
-                                 None if r.fc_variance is None else r.fc_variance.tolist())
+        """Encode, cache and record the reply of applied step ``seq`` (``r`` a StepResult); advance ``next_seq``."""
+        reply = self.commit_lists(seq, t, payload, r.n, r.outputs.tolist(), r.fc.tolist(), r.y_conv.tolist(),
+                                  r.weights.tolist(), int(r.out_of_box), us,
+                                  None if r.fc_variance is None else r.fc_variance.tolist())
+        if self.recorder is not None:
+            self.recorder.step(self.sid, payload, reply, t, seq, r)
+        return reply
 
     def commit_lists(self, seq: int, t: float, payload: bytes, n: int, outputs: list, fc: list, y_conv: list,
                      weights: list, mask: int, us: float, fc_variance: list | None = None) -> bytes:
+        """Encode and cache the reply of applied step ``seq``; advance ``next_seq`` (the caller records it)."""
         reply = P.encode(P.step_reply(seq, t, n, outputs, fc, y_conv, weights, mask, us, fc_variance))
         cache = self._cache
         cache[seq] = (payload, reply)
@@ -126,25 +150,26 @@ class ServedSession:
         self.steps_applied += 1
         return reply
 
-    def _not_next(self, seq: int, payload: bytes) -> bytes:
+    def _not_next(self, seq: int, payload: bytes) -> tuple[bytes, bool]:
+        """``(reply, from_cache)`` for a seq that is not the next one: an error, or the cached reply of a retry."""
         nxt = self.next_seq
         if seq > nxt:
             return P.encode(P.error_reply(
                 P.ErrorCode.SEQ_GAP.value, f"seq {seq} is ahead: the next step this session applies is seq {nxt}",
-                session=self.sid, seq=seq, expected_seq=nxt))
+                session=self.sid, seq=seq, expected_seq=nxt)), False
         hit = self._cache.get(seq)
         if hit is None:
             oldest = next(iter(self._cache), nxt)
             return P.encode(P.error_reply(
                 P.ErrorCode.STALE_SEQ.value,
                 f"seq {seq} was applied but its reply is no longer cached (cached: {oldest}..{nxt - 1}); the next is seq {nxt}",
-                session=self.sid, seq=seq, expected_seq=nxt))
+                session=self.sid, seq=seq, expected_seq=nxt)), False
         if hit[0] != payload:
             return P.encode(P.error_reply(
                 P.ErrorCode.SEQ_CONFLICT.value,
                 f"seq {seq} was already applied with a different message; a retry must resend the same bytes; the next is seq {nxt}",
-                session=self.sid, seq=seq, expected_seq=nxt))
-        return hit[1]
+                session=self.sid, seq=seq, expected_seq=nxt)), False
+        return hit[1], True
 
     # -- control ----------------------------------------------------------------
     def reset(self) -> None:
@@ -219,10 +244,14 @@ def step_batch(items: Sequence[tuple[ServedSession, bytes]]) -> list[bytes]:
             weights, masks = res.weights.tolist(), res.out_of_box.tolist()
             for b, (i, sess, seq, t, _, _) in enumerate(group):
                 err = res.errors[b]
+                payload = items[i][1]
                 if err is not None:
-                    replies[i] = sess.refused(seq, err)
+                    replies[i] = sess.refused(seq, err, payload, t)
                 else:
-                    replies[i] = sess.commit_lists(seq, t, items[i][1], sess.sim.n, outputs[b], fc[b], y_conv[b],
-                                                   weights[b], masks[b], us)
+                    n = sess.sim.n
+                    replies[i] = reply = sess.commit_lists(seq, t, payload, n, outputs[b], fc[b], y_conv[b],
+                                                           weights[b], masks[b], us)
+                    if sess.recorder is not None:
+                        sess.recorder.step(sess.sid, payload, reply, t, seq, res.result(b, n))
         pending = later
     return replies

@@ -1,0 +1,320 @@
+"""The Python slave of an aerorom FMU: each ``doStep`` is one or more served steps.
+
+``aerorom fmu build`` ships this file in the FMU as ``resources/aerorom_fmu.py``
+(pythonfmu loads it into the host's Python interpreter), beside
+``resources/aerorom_fmu.json`` (the ROM's names, ``dt`` and the parameter
+defaults, written at build time) and a copy of the client library as
+``resources/aerorom_fmu_client/``. Nothing here is unpickled: the
+description is JSON and every value travels as msgpack through the client.
+
+Life cycle (FMI 2.0 co-simulation):
+
+* parameters (``endpoint``, ``prefix``, ``rom_id``, ``variant``, ``blend``,
+  ``out_of_box``, ``timeout``) may be set until ``fmi2ExitInitializationMode``;
+* ``fmi2ExitInitializationMode`` connects to the service and opens the
+  session (a service that does not answer within ``timeout`` is an error);
+* ``fmi2DoStep(t, h)``: ``h`` must be a whole multiple ``k >= 1`` of the
+  ROM's ``dt``; the FMU applies ``k`` served steps with the inputs set
+  before the call held (the FMU cannot interpolate inputs), at times
+  ``t, t + dt, ...``; the outputs are those of the last step;
+* ``fmi2Terminate`` (or freeing the instance) closes the session.
+
+Every failure raises :class:`FmuError` after logging ``[code] message``
+through the FMI logger; pythonfmu turns a Python exception into the status
+``fmi2Fatal`` (docs/fmi.md, "Errors"). The session is closed first, so a
+failed FMU leaves nothing open on the service.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+from pythonfmu import Fmi2Causality, Fmi2Slave, Fmi2Variability, Integer, Real, String
+from pythonfmu.default_experiment import DefaultExperiment
+from pythonfmu.enums import Fmi2Initial, Fmi2Status
+
+try:  # the copy shipped in the FMU: the client the FMU was built with
+    import aerorom_fmu_client as _client
+except ImportError:  # running from the source tree (tests of this module)
+    import aerorom_client as _client
+
+SPEC_FILE = "aerorom_fmu.json"
+SPEC_FORMAT = "aerorom-fmu"
+SPEC_VERSION = 1
+#: the FMU's parameters and their FMI types, in the order they are declared
+PARAMETERS = {
+    "endpoint": str, "prefix": str, "rom_id": str, "variant": str, "blend": int, "out_of_box": str,
+    "timeout": float,
+}
+OUT_OF_BOX = ("clamp", "extrapolate", "error")
+#: a step size h is accepted when |h - k dt| <= STEP_TOLERANCE * dt for a whole k >= 1
+STEP_TOLERANCE = 1e-6
+
+
+class FmuError(RuntimeError):
+    """A failure of the FMU; ``code`` is an aerorom error code or one of the FMU's own."""
+
+    def __init__(self, code: str, message: str):
+        super().__init__(f"[{code}] {message}")
+        self.code = code
+
+
+def load_spec(path: Path) -> dict:
+    """The FMU's description (JSON), checked for the fields the slave uses."""
+    spec = json.loads(Path(path).read_text(encoding="utf-8"))
+    if not isinstance(spec, dict) or spec.get("format") != SPEC_FORMAT or spec.get("format_version") != SPEC_VERSION:
+        raise FmuError("bad_fmu", f"{path} is not an {SPEC_FORMAT} description of version {SPEC_VERSION}")
+    rom = spec["rom"]
+    for key in ("conditions", "modes", "outputs"):
+        if not all(isinstance(n, str) for n in rom[key]):
+            raise FmuError("bad_fmu", f"{path}: rom.{key} must be a list of names")
+    if not (isinstance(rom["dt"], float) and math.isfinite(rom["dt"]) and rom["dt"] > 0):
+        raise FmuError("bad_fmu", f"{path}: rom.dt must be a positive number, got {rom['dt']!r}")
+    for name, kind in PARAMETERS.items():
+        if type(spec["parameters"].get(name)) is not kind:
+            raise FmuError("bad_fmu", f"{path}: parameter {name!r} must be a {kind.__name__}")
+    return spec
+
+
+def substeps(step_size: float, dt: float) -> int:
+    """``k`` when ``step_size`` is ``k * dt`` (k >= 1, within ``STEP_TOLERANCE * dt``), else :class:`FmuError`."""
+    k = round(step_size / dt) if math.isfinite(step_size) and step_size > 0 else 0
+    if k < 1 or abs(step_size - k * dt) > STEP_TOLERANCE * dt:
+        raise FmuError(
+            "bad_step_size",
+            f"communication step size {step_size!r} s is not a whole multiple of the ROM's time step dt = {dt!r} s; "
+            f"use dt or k*dt (k = 1, 2, ...)",
+        )
+    return k
+
+
+class AeroRom(Fmi2Slave):
+    author = "aerorom"
+
+    def __init__(self, **kwargs):
+        super().__init__(**kwargs)
+        spec = load_spec(Path(self.resources) / SPEC_FILE)
+        rom = spec["rom"]
+        self.spec = spec
+        self.modelName = spec.get("model_name", "AeroRom")
+        self.description = spec.get("description")
+        self.version = spec.get("version")
+        self.guid = spec["guid"]
+        self.dt: float = rom["dt"]
+        self.conditions: tuple[str, ...] = tuple(rom["conditions"])
+        self.modes: tuple[str, ...] = tuple(rom["modes"])
+        self.outputs: tuple[str, ...] = tuple(rom["outputs"])
+        self.with_fc: bool = bool(spec.get("with_fc", False))
+        self.default_experiment = DefaultExperiment(start_time=0.0, step_size=self.dt)
+
+        self.par = dict(spec["parameters"])
+        self.u = {n: float(spec["inputs_start"][n]) for n in self.conditions + self.modes}
+        self.y = {n: 0.0 for n in self.outputs}
+        self.fc = {n: 0.0 for n in self.outputs}
+        self.seq = 0
+        self.out_of_box_mask = 0
+        self._service = None
+        self._session = None
+        self._t_next: float | None = None
+        self._failed: str | None = None
+
+        inp, out, par = Fmi2Causality.input, Fmi2Causality.output, Fmi2Causality.parameter
+        cont, fixed, disc = Fmi2Variability.continuous, Fmi2Variability.fixed, Fmi2Variability.discrete
+        rid = spec["rom"]["id"]
+        for n in self.conditions:
+            self.register_variable(Real(n, causality=inp, variability=cont, description=f"condition '{n}' of ROM {rid}",
+                                        getter=self._getter(self.u, n), setter=self._input_setter(n)), nested=False)
+        for n in self.modes:
+            self.register_variable(Real(n, causality=inp, variability=cont, description=f"modal input '{n}' of ROM {rid}",
+                                        getter=self._getter(self.u, n), setter=self._input_setter(n)), nested=False)
+        for n in self.outputs:
+            self.register_variable(Real(n, causality=out, variability=cont,
+                                        description=f"output '{n}' (Q) after the last served step",
+                                        getter=self._getter(self.y, n)), nested=False)
+        if self.with_fc:
+            for n in self.outputs:
+                self.register_variable(Real(f"fc.{n}", causality=out, variability=cont,
+                                            description=f"blended correction factor f_c of '{n}' after the last served step",
+                                            getter=self._getter(self.fc, n)), nested=False)
+        self.register_variable(Integer("seq", causality=out, variability=disc,
+                                       description="sequence number of the last served step (0 before the first)",
+                                       getter=lambda: self.seq), nested=False)
+        if len(self.conditions) + len(self.modes) <= 31:
+            self.register_variable(Integer(
+                "out_of_box_mask", causality=out, variability=disc,
+                description="inputs outside the sampled box during the last doStep: bit k = input k (conditions, then modes)",
+                getter=lambda: self.out_of_box_mask), nested=False)
+        descriptions = {
+            "endpoint": "Zenoh endpoint of the aerorom service (e.g. tcp/127.0.0.1:7447)",
+            "prefix": "key-expression prefix of the service",
+            "rom_id": "ROM to open (id, name or content hash); its names and dt must be the ones this FMU was built for",
+            "variant": "ROM variant: corrected, B or linear (aliases C, D)",
+            "blend": "Mach blending: 1 linear, 2 nearest",
+            "out_of_box": "policy for inputs outside the sampled box: clamp, extrapolate or error",
+            "timeout": "seconds to wait for the service (connect, open, each step) before an FMI error",
+        }
+        for name, kind in PARAMETERS.items():
+            cls = {str: String, int: Integer, float: Real}[kind]
+            self.register_variable(cls(name, causality=par, variability=fixed, initial=Fmi2Initial.exact,
+                                       description=descriptions[name], getter=self._getter(self.par, name),
+                                       setter=self._param_setter(name, kind)), nested=False)
+
+    # -- variables ------------------------------------------------------------
+    @staticmethod
+    def _getter(values: dict, name: str):
+        return lambda: values[name]
+
+    def _input_setter(self, name: str):
+        def set_input(value):
+            self.u[name] = float(value)
+        return set_input
+
+    def _param_setter(self, name: str, kind: type):
+        def set_param(value):
+            if self._session is not None:
+                self._fail("fixed_parameter", f"parameter {name!r} is fixed: set it before fmi2ExitInitializationMode")
+            self.par[name] = kind(value)
+        return set_param
+
+    # -- model description ----------------------------------------------------
+    def to_xml(self, model_options=None):
+        """pythonfmu's description, plus what FMI 2.0 asks for that it leaves out.
+
+        * ``ModelStructure/InitialUnknowns`` lists every output (all are
+          ``initial="calculated"``);
+        * ``dependencies=""`` on every output: outputs change only in
+          ``doStep``, never on ``fmi2SetReal``, so there is no direct
+          feedthrough and a master can close a loop (structure <-> loads)
+          through this FMU without an algebraic loop;
+        * the naming convention is ``structured`` when every name is a plain
+          identifier (``fc.cl`` included), ``flat`` otherwise.
+        """
+        from xml.etree.ElementTree import SubElement
+
+        root = super().to_xml(model_options or {})
+        names = [v.name for v in self.vars.values()]
+        root.set("variableNamingConvention", "structured" if all(_structured(n) for n in names) else "flat")
+        structure = root.find("ModelStructure")
+        outputs = structure.find("Outputs")
+        if outputs is not None:
+            for unknown in outputs.findall("Unknown"):
+                unknown.set("dependencies", "")
+            initial = SubElement(structure, "InitialUnknowns")
+            for unknown in outputs.findall("Unknown"):
+                SubElement(initial, "Unknown", {"index": unknown.get("index"), "dependencies": ""})
+        return root
+
+    # -- FMI life cycle -------------------------------------------------------
+    def setup_experiment(self, start_time, stop_time=None, tolerance=None):
+        self._t_next = float(start_time)
+
+    def exit_initialization_mode(self):
+        if self._session is not None:
+            return
+        p = self.par
+        if p["blend"] not in (1, 2):
+            self._fail("bad_option", f"parameter blend must be 1 (linear) or 2 (nearest), got {p['blend']}")
+        if p["out_of_box"] not in OUT_OF_BOX:
+            self._fail("bad_option", f"parameter out_of_box must be one of {list(OUT_OF_BOX)}, got {p['out_of_box']!r}")
+        if not (math.isfinite(p["timeout"]) and p["timeout"] > 0):
+            self._fail("bad_option", f"parameter timeout must be a positive number of seconds, got {p['timeout']!r}")
+        try:
+            self._service = _client.connect(p["endpoint"], prefix=p["prefix"], timeout=p["timeout"])
+            session = self._service.open(p["rom_id"], variant=p["variant"], blend=str(p["blend"]),
+                                         out_of_box=p["out_of_box"], timeout=p["timeout"],
+                                         retry_interval=min(1.0, p["timeout"]))
+        except (_client.AeroromError, ValueError, TypeError) as e:
+            self._fail(getattr(e, "code", "bad_option"), f"cannot open ROM {p['rom_id']!r} at {p['endpoint']} "
+                                                         f"(prefix {p['prefix']!r}): {getattr(e, 'message', e)}")
+        self._session = session
+        served = (session.conditions, session.modes, session.outputs, session.dt)
+        built = (self.conditions, self.modes, self.outputs, self.dt)
+        if served != built:
+            self._fail("rom_mismatch",
+                       f"the service's ROM {p['rom_id']!r} has conditions {list(served[0])}, modes {list(served[1])}, "
+                       f"outputs {list(served[2])}, dt {served[3]!r}; this FMU was built for {list(built[0])}, "
+                       f"{list(built[1])}, {list(built[2])}, dt {built[3]!r}: rebuild it (aerorom fmu build)")
+        hash_built = self.spec["rom"].get("content_hash")
+        if hash_built and session.rom.get("content_hash") != hash_built:
+            self.log(f"ROM {p['rom_id']!r} on the service has content hash {session.rom.get('content_hash')}, "
+                     f"this FMU was built against {hash_built}: same names and dt, other numbers",
+                     Fmi2Status.warning)
+        self.log(f"session {session.id} on instance {session.instance}: ROM {session.rom_id} "
+                 f"({session.rom.get('content_hash')}), options {session.options}", Fmi2Status.ok)
+
+    def do_step(self, current_time, step_size):
+        if self._failed is not None:
+            raise FmuError("failed", f"this instance failed earlier ({self._failed}); reset or free it")
+        if self._session is None:
+            self._fail("not_initialized", "doStep before fmi2ExitInitializationMode")
+        k = self._checked_substeps(step_size)
+        if self._t_next is not None and abs(current_time - self._t_next) > STEP_TOLERANCE * self.dt:
+            self._fail("bad_time", f"doStep at t = {current_time!r} s, but the last step ended at {self._t_next!r} s: "
+                                   f"this FMU steps forward only, one communication step after the other")
+        cond = [self.u[n] for n in self.conditions]
+        q = [self.u[n] for n in self.modes]
+        timeout = self.par["timeout"]
+        try:
+            if k == 1:
+                r = self._session.step(t=current_time, q=q, conditions=cond, timeout=timeout)
+                msg = r.message
+                self.out_of_box_mask = msg["out_of_box"]
+            else:
+                run = self._session.run({"q": [q] * k, "conditions": [cond] * k,
+                                         "t": [current_time + j * self.dt for j in range(k)]}, timeout=timeout)
+                msg = {"seq": int(run.seq[-1]), "outputs": run.outputs[-1].tolist(), "fc": run.fc[-1].tolist()}
+                mask = 0
+                for m in run.out_of_box.tolist():
+                    mask |= m
+                self.out_of_box_mask = mask
+        except _client.AeroromError as e:
+            self._fail(e.code, f"served step at t = {current_time!r} s failed: {e.message}")
+        self.seq = msg["seq"]
+        for name, value in zip(self.outputs, msg["outputs"]):
+            self.y[name] = value
+        if self.with_fc:
+            for name, value in zip(self.outputs, msg["fc"]):
+                self.fc[name] = value
+        self._t_next = current_time + step_size
+        return True
+
+    def terminate(self):
+        self._close()
+
+    def __del__(self):
+        try:
+            self._close()
+        except Exception:
+            pass
+
+    # -- helpers ----------------------------------------------------------------
+    def _checked_substeps(self, step_size: float) -> int:
+        try:
+            return substeps(step_size, self.dt)
+        except FmuError as e:
+            self._fail(e.code, str(e).split("] ", 1)[1])
+
+    def _fail(self, code: str, message: str):
+        """Log ``[code] message`` at fmi2Error, close the session, raise :class:`FmuError`."""
+        self._failed = code
+        self.log(f"[{code}] {message}", Fmi2Status.error)
+        self._close()
+        raise FmuError(code, message)
+
+    def _close(self):
+        session, service = self._session, self._service
+        self._session = self._service = None
+        if session is not None:
+            try:
+                session.close()
+            except Exception:
+                pass
+        if service is not None:
+            service.close()
+
+
+def _structured(name: str) -> bool:
+    parts = name.split(".")
+    return all(p and (p[0].isalpha() or p[0] == "_") and p.isascii() and p.replace("_", "a").isalnum() for p in parts)
