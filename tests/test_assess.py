@@ -94,11 +94,10 @@ def test_default_frequencies_match_table_3_3():
 
 
 def test_chapter3_study_script_compiles():
-    import py_compile
-
     from tests.conftest import EXAMPLES
 
-    py_compile.compile(str(EXAMPLES / "chapter3_studies.py"), doraise=True)
+    path = EXAMPLES / "chapter3_studies.py"
+    compile(path.read_text(), str(path), "exec")
     for name in ("hypersonic_mode1.toml", "hypersonic_mode3.toml"):
         from aerorom_service.build.config import load_config
 

@@ -42,6 +42,8 @@ MODEL_NAME = "AeroRom"
 SLAVE_MODULE = "aerorom_fmu"
 CLIENT_COPY = "aerorom_fmu_client"
 SPEC_FILE = "aerorom_fmu.json"
+#: client modules the FMU does not need (the asyncio API)
+CLIENT_SKIP = ("aio.py",)
 VARIANTS = ("corrected", "linear", "B", "C", "D")
 OUT_OF_BOX = ("clamp", "extrapolate", "error")
 #: FMU variable names besides the ROM's own (parameters and diagnostics)
@@ -194,7 +196,8 @@ def build_fmu(spec: Mapping[str, Any], output: str | Path) -> Path:
         copy = stage / CLIENT_COPY
         copy.mkdir()
         for f in sorted(client_dir.glob("*.py")):
-            shutil.copyfile(f, copy / f.name)
+            if f.name not in CLIENT_SKIP:
+                shutil.copyfile(f, copy / f.name)
         try:
             built = FmuBuilder.build_FMU(
                 script, dest=output, project_files=[stage / SPEC_FILE, stage / "requirements.txt", copy],

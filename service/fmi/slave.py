@@ -27,8 +27,11 @@ failed FMU leaves nothing open on the service.
 
 from __future__ import annotations
 
+import atexit
+import ctypes
 import json
 import math
+import sys
 from pathlib import Path
 
 from pythonfmu import Fmi2Causality, Fmi2Slave, Fmi2Variability, Integer, Real, String
@@ -51,6 +54,39 @@ PARAMETERS = {
 OUT_OF_BOX = ("clamp", "extrapolate", "error")
 #: a step size h is accepted when |h - k dt| <= STEP_TOLERANCE * dt for a whole k >= 1
 STEP_TOLERANCE = 1e-6
+
+
+#: binaries of pythonfmu already guarded against its exit-time use-after-free (see _guard_exit)
+_GUARDED: dict[str, ctypes.CDLL] = {}
+
+
+def _guard_exit(resources: str, model_identifier: str) -> None:
+    """Work around pythonfmu 0.7's exit-time heap corruption in a Python host (Linux).
+
+    pythonfmu's binary keeps a static ``std::shared_ptr<PyState>``; at process
+    exit the C++ static destructors free it, and then the library's
+    ``__attribute__((destructor))`` assigns ``nullptr`` to the destroyed
+    pointer, writing into freed memory (glibc then aborts: "corrupted
+    double-linked list"). Emptying the pointer first, through the library's
+    own exported ``finalizePythonInterpreter()``, makes both later steps
+    no-ops. That is safe only where the host is a Python program (FMPy): the
+    library's worker thread then owns no interpreter and ends at once. Where
+    pythonfmu itself started Python (a C host: OpenModelica, Simulink), it
+    finalizes Python at exit and nothing is registered here.
+    """
+    if not sys.platform.startswith("linux") or not getattr(sys, "orig_argv", None):
+        return  # not Linux, or Python was started by pythonfmu (an embedded interpreter has no argv)
+    lib = Path(resources).parent / "binaries" / "linux64" / f"{model_identifier}.so"
+    key = str(lib)
+    if key in _GUARDED or not lib.is_file():
+        return  # already guarded, or not inside an extracted FMU (the build)
+    try:
+        handle = ctypes.CDLL(key)  # the library is loaded already: the same handle, kept for exit time
+        finalize = handle.finalizePythonInterpreter
+    except (OSError, AttributeError):
+        return
+    _GUARDED[key] = handle
+    atexit.register(finalize)
 
 
 class FmuError(RuntimeError):
@@ -108,6 +144,7 @@ class AeroRom(Fmi2Slave):
         self.outputs: tuple[str, ...] = tuple(rom["outputs"])
         self.with_fc: bool = bool(spec.get("with_fc", False))
         self.default_experiment = DefaultExperiment(start_time=0.0, step_size=self.dt)
+        _guard_exit(self.resources, self.modelName)
 
         self.par = dict(spec["parameters"])
         self.u = {n: float(spec["inputs_start"][n]) for n in self.conditions + self.modes}
@@ -300,6 +337,8 @@ class AeroRom(Fmi2Slave):
         """Log ``[code] message`` at fmi2Error, close the session, raise :class:`FmuError`."""
         self._failed = code
         self.log(f"[{code}] {message}", Fmi2Status.error)
+        # pythonfmu passes log messages on only with debug logging on: say it on stderr too
+        print(f"aerorom FMU {self.instance_name}: [{code}] {message}", file=sys.stderr, flush=True)
         self._close()
         raise FmuError(code, message)
 
