@@ -151,9 +151,8 @@ def test_offline_from_the_rom_file_gives_the_same_fmu_interface(fmu, served, ser
     _, spec = fmu
     offline = spec_from_rom_file(served_rom_file, endpoint=served.endpoint, with_fc=True)
     for key in ("rom", "parameters", "inputs_start", "with_fc"):
-        a, b = dict(offline[key]), dict(spec[key])
-        a.pop("variants", None), b.pop("variants", None)  # the catalog also lists the variants
-        assert a == b, key
+        assert offline[key] == spec[key], key
+    assert offline["source"].startswith("ROM file") and spec["source"].startswith("catalog of")
 
 
 # -- simulation -------------------------------------------------------------------------

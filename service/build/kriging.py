@@ -69,11 +69,14 @@ def _theta_rows(theta: Any, p: int, d: int, name: str) -> np.ndarray:
 def _train_one(x: np.ndarray, y: np.ndarray, j: int, options: dict) -> Any:
     from smt.surrogate_models import KRG
 
+    from threadpoolctl import threadpool_limits
+
     sm = KRG(print_global=False, **options)
     sm.set_training_values(x, y)
     log, err = io.StringIO(), io.StringIO()
     try:
-        with contextlib.redirect_stdout(log), contextlib.redirect_stderr(err):
+        # small factorizations: BLAS threads only contend (with each other and the process pool)
+        with contextlib.redirect_stdout(log), contextlib.redirect_stderr(err), threadpool_limits(1, "blas"):
             sm.train()
     except Exception as exc:
         failures = log.getvalue().count(_CHOLESKY_FAILURE)

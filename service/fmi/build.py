@@ -151,11 +151,12 @@ def spec_from_rom_file(path: str | Path, *, rom: str | None = None, endpoint: st
                        **options) -> dict:
     """Describe the FMU of the ROM in ``path`` (offline); ``rom`` is the id to open (default: the ROM's name)."""
     from aerorom_service.rom.file import load_rom
+    from aerorom_service.serve.registry import variants_of
 
     r = load_rom(path)
     entry = {"id": rom or r.name, "name": r.name, "content_hash": r.content_hash, "conditions": list(r.conditions),
              "modes": list(r.modes), "outputs": list(r.outputs), "dt": float(r.dt),
-             "box": {k: list(v) for k, v in r.box().items()}}
+             "box": {k: list(v) for k, v in r.box().items()}, "variants": variants_of(r)}
     return make_spec(entry, rom_id=rom or r.name, endpoint=endpoint, prefix=prefix,
                      source=f"ROM file {Path(path).name}", **options)
 
