@@ -467,6 +467,24 @@ class Session(_SessionBase):
         return self.service.open(self.rom_id, timeout=self.timeout, retry_interval=self.retry_interval,
                                  rpc=self.rpc, window=self.window, **self._open_options)
 
+    def resume(self) -> "Session":
+        """This session back from the snapshot of a restarted instance (``--snapshot-dir``); this object is left closed.
+
+        The new session's ``next_seq`` is the first step the snapshot has not
+        applied. With ``--snapshot-every 1`` (the default) it is one past the
+        last reply the service published, or further if the service died after
+        writing a snapshot but before publishing its reply: retry that step
+        (same inputs) and the restored reply cache answers it bit for bit.
+        With a larger ``--snapshot-every``, resend the steps from ``next_seq``
+        on with the same inputs: they give the same bits again. Raises
+        :class:`~aerorom_client.errors.UnknownSessionError` if no instance has
+        its snapshot (then ``reopen`` from rest).
+        """
+        self.closed = True  # never ask the new instance to close the session we want back
+        self.close()
+        return self.service.open(self.rom_id, timeout=self.timeout, retry_interval=self.retry_interval,
+                                 rpc=self.rpc, window=self.window, resume=self.id, **self._open_options)
+
     def close(self) -> None:
         """Close the session on the service (if it is still there) and free the local declarations."""
         if getattr(self, "_released", False):
@@ -566,11 +584,16 @@ class Service:
     # -- sessions -------------------------------------------------------------
     def open(self, rom: str, *, variant: str = "corrected", blend: str = "1", out_of_box: str = "clamp",
              fc_variance: bool = False, instance: str | None = None, timeout: float | None = None,
-             retry_interval: float = 1.0, rpc: bool = False, window: int = 32) -> Session:
-        """Open a session on ROM ``rom`` (id, name or content hash) on the least-loaded instance serving it."""
+             retry_interval: float = 1.0, rpc: bool = False, window: int = 32, resume: str | None = None) -> Session:
+        """Open a session on ROM ``rom`` (id, name or content hash) on the least-loaded instance serving it.
+
+        ``resume``: the id of a session lost with a restarted instance that keeps
+        snapshots (``--snapshot-dir``); it comes back with its state and its
+        ``next_seq`` (see :meth:`Session.resume`). The options are then the snapshot's.
+        """
         options = {"variant": variant, "blend": str(blend), "out_of_box": out_of_box, "fc_variance": fc_variance}
         t = self.timeout if timeout is None else timeout
-        reply = self._open(rom, options, instance, t)
+        reply = self._open(rom, options, instance, t, resume)
         s = Session(self, reply, options, t, retry_interval, rpc=rpc, window=window)
         self._sessions.add(s)
         return s
@@ -650,13 +673,14 @@ class Service:
         random.shuffle(ids)  # ties go anywhere, so simultaneous opens spread
         return sorted(ids, key=lambda iid: found[iid]["sessions"] / max(1, found[iid]["max_sessions"]))
 
-    def _open(self, rom: str, options: dict, instance: str | None, t: float) -> dict:
+    def _open(self, rom: str, options: dict, instance: str | None, t: float, resume: str | None = None) -> dict:
         last: AeroromError | None = None
+        retry = ("too_many_sessions", "shutting_down", "no_service") + (("unknown_session",) if resume else ())
         for iid in self._candidates(rom, instance, t):
             try:
-                return self._ctl(iid, "open", P.open_request(rom, self.client_id, options), timeout=t)
+                return self._ctl(iid, "open", P.open_request(rom, self.client_id, options, resume=resume), timeout=t)
             except AeroromError as e:
-                if e.code not in ("too_many_sessions", "shutting_down", "no_service"):
+                if e.code not in retry:
                     raise
                 last = e
         assert last is not None

@@ -53,6 +53,7 @@ __all__ = [
     "batch_reply",
     "open_request",
     "parse_open_request",
+    "parse_resume",
     "session_request",
     "parse_session_request",
     "catalog_request",
@@ -374,12 +375,31 @@ def catalog_request() -> dict:
     return {"v": PROTOCOL_VERSION}
 
 
-_OPEN_FIELDS = frozenset(("v", "rom", "client", "options"))
+_OPEN_FIELDS = frozenset(("v", "rom", "client", "options", "resume"))
 
 
-def open_request(rom: str, client: str, options: Mapping[str, Any] | None = None) -> dict:
-    """Client -> instance: open a session on ROM ``rom`` (its id, name or content hash)."""
-    return {"v": PROTOCOL_VERSION, "rom": rom, "client": client, "options": dict(options or {})}
+def open_request(rom: str, client: str, options: Mapping[str, Any] | None = None, resume: str | None = None) -> dict:
+    """Client -> instance: open a session on ROM ``rom`` (its id, name or content hash).
+
+    With ``resume``, the instance reopens session ``resume`` from its snapshot
+    (``--snapshot-dir``) instead of starting from rest; ``next_seq`` of the
+    reply says where it stands.
+    """
+    msg = {"v": PROTOCOL_VERSION, "rom": rom, "client": client, "options": dict(options or {})}
+    if resume is not None:
+        msg["resume"] = resume
+    return msg
+
+
+def parse_resume(msg: dict) -> str | None:
+    """The session id an open request asks to resume, or None; :class:`ProtocolError` if it is not an id."""
+    sid = msg.get("resume")
+    if sid is None:
+        return None
+    try:
+        return check_id("session", sid)
+    except ValueError as e:
+        raise _bad(f"field 'resume': {e}") from None
 
 
 def parse_open_request(msg: dict) -> tuple[str, str, dict]:

@@ -57,3 +57,27 @@ def test_runs_must_share_rom_and_options(hypersonic_small, riccati):
         step_many([a, b], np.zeros((2, 4)))
     with pytest.raises(ValueError, match="share"):
         step_many([a, a], np.zeros((2, 4)))
+
+
+@pytest.mark.parametrize("which", ["hypersonic_small", "riccati"])
+def test_long_batched_runs_with_zero_and_signed_modes_equal_single_steps(which, request):
+    """Many steps (past every fold of the lag buffer), modes at exactly zero, both signs; short memory
+    (the batched push) and long memory (the per-run push) alike."""
+    rom, _ = request.getfixturevalue(which)
+    rng = np.random.default_rng(7)
+    B = 5
+    alone = [Simulation(rom) for _ in range(B)]
+    together = [Simulation(rom) for _ in range(B)]
+    nc, m = alone[0]._nc, alone[0]._m
+    lo, hi = alone[0]._lo, alone[0]._hi
+    for _ in range(3 * min(together[0]._conv.length, 40) + 5):
+        X = rng.uniform(lo, hi, (B, nc + m))
+        X[:, nc:][rng.random((B, m)) < 0.3] = 0.0
+        res = step_many(together, X)
+        for b in range(B):
+            r = alone[b].step(X[b, :nc], X[b, nc:])
+            got = res.result(b, together[b].n)
+            for f in ("outputs", "y_conv", "y_lin", "fc", "y_corr", "q0", "weights"):
+                assert getattr(got, f).tobytes() == getattr(r, f).tobytes(), (f, b)
+    for a, t in zip(alone, together):
+        assert all(np.array_equal(x, y) for x, y in zip(a.state().values(), t.state().values()))

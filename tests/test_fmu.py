@@ -29,7 +29,7 @@ from aerorom_client import connect  # noqa: E402
 from aerorom_service.fmi import FmuBuildError, build_fmu, make_spec, spec_from_catalog, spec_from_rom_file  # noqa: E402
 from aerorom_service.fmi.cli import add_fmu_parser  # noqa: E402
 
-from .service_helpers import PY, ROOT, free_port, wait_until  # noqa: E402
+from .service_helpers import PY, ROOT, ServiceProcess, free_port, wait_until  # noqa: E402
 
 pytestmark = pytest.mark.slow
 FMI2_FATAL = 4
@@ -193,6 +193,27 @@ def test_a_step_of_k_dt_is_k_served_steps_with_the_inputs_held(fmu, served):
     assert res["seq"][1:].tolist() == [k * (i + 1) for i in range(N)]
     masks = [int(np.bitwise_or.reduce([r.out_of_box for r in ref[k * i:k * (i + 1)]])) for i in range(N)]
     assert res["out_of_box_mask"][1:].tolist() == masks
+
+
+def test_a_rom_without_conditions_built_offline_runs_the_same(riccati, tmp_path):
+    from aerorom_service.rom.file import save_rom
+
+    rom = riccati[0]
+    assert rom.conditions == ()
+    save_rom(rom, tmp_path / "riccati.arom")
+    with ServiceProcess([tmp_path / "riccati.arom"]) as proc:
+        spec = spec_from_rom_file(tmp_path / "riccati.arom", endpoint=proc.endpoint)
+        path = build_fmu(spec, tmp_path / "Riccati.fmu")
+        assert validate_fmu(str(path)) == []
+        k, N, dt = 2, 15, rom.dt
+        t = np.arange(N + 1) * k * dt
+        sig = signal(spec, t, seed=2)
+        res = bounded(fmpy.simulate_fmu, str(path), start_time=0.0, stop_time=N * k * dt, output_interval=k * dt,
+                      input=sig)
+        rows = [(t[i] + j * dt, [], [sig[n][i] for n in rom.modes]) for i in range(N) for j in range(k)]
+        ref = client_steps(proc.endpoint, spec, rows)
+    for name in rom.outputs:
+        assert same_bits(res[name][1:], [r.outputs[name] for r in ref[k - 1::k]]), name
 
 
 # -- errors -----------------------------------------------------------------------------------

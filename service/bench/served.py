@@ -214,6 +214,11 @@ def worker(endpoint: str, rom_id: str, n: int, steps: int, seconds: float) -> No
         rows = [[row] * len(c) for c in chunks]
         print("opened", flush=True)
         sys.stdin.readline()
+        for _ in range(2):  # untimed: the first steps touch each session's convolution buffers
+            for c, r in zip(chunks, rows):
+                service.step_many(c, r, timeout=60.0, retry_interval=30.0)
+        print("warmed", flush=True)
+        sys.stdin.readline()
         lat = []
         pc = time.perf_counter
         wall0, t0 = time.time(), pc()
@@ -221,7 +226,7 @@ def worker(endpoint: str, rom_id: str, n: int, steps: int, seconds: float) -> No
         while k < steps and pc() - t0 < seconds:
             for c, r in zip(chunks, rows):
                 ts = pc()
-                service.step_many(c, r, timeout=30.0)
+                service.step_many(c, r, timeout=60.0, retry_interval=30.0)
                 lat.append((pc() - ts) * 1e6)
             k += 1
         elapsed = pc() - t0
@@ -246,6 +251,12 @@ def throughput(service_proc: Proc, endpoint: str, rom_id: str, n: int, steps: in
         time.sleep(0.5)
         rss1 = rss_kib(pid)
         for w in workers:
+            w.send("warm")
+        for w in workers:
+            w.wait_for("warmed", 120.0)
+        time.sleep(0.3)
+        rss1w = rss_kib(pid)
+        for w in workers:
             w.send("go")
         results = [json.loads(w.wait_for('"lat_us"', seconds + 120.0)) for w in workers]
         rss2 = rss_kib(pid)
@@ -263,8 +274,9 @@ def throughput(service_proc: Proc, endpoint: str, rom_id: str, n: int, steps: in
     lat = np.concatenate([np.asarray(r["lat_us"]) for r in results])
     return {"sessions": n, "processes": k, "batch_sizes": sorted({min(256, s) for s in shares}),
             "session_steps": total, "span_s": span, "per_s": total / span, "latency": stats(lat),
-            "rss_before_kib": rss0, "rss_opened_kib": rss1, "rss_after_run_kib": rss2, "rss_closed_kib": rss3,
-            "kib_per_session": (rss1 - rss0) / n}
+            "rss_before_kib": rss0, "rss_opened_kib": rss1, "rss_warmed_kib": rss1w, "rss_after_run_kib": rss2, "rss_closed_kib": rss3,
+            "kib_per_session": (rss1 - rss0) / n,
+            "kib_per_session_stepped": (rss1w - rss0) / n}
 
 
 def soak(service_proc: Proc, endpoint: str, rom_id: str, n: int, seconds: float) -> dict:
@@ -274,6 +286,8 @@ def soak(service_proc: Proc, endpoint: str, rom_id: str, n: int, seconds: float)
               str(10 ** 9), str(seconds)], env=_env(), stdin=True)
     try:
         w.wait_for("opened", 120.0)
+        w.send("warm")
+        w.wait_for("warmed", 120.0)
         w.send("go")
         t0 = time.monotonic()
         samples = []
@@ -371,12 +385,12 @@ def _verdict(ok: bool) -> str:
 def measure(quick: bool, sessions: list[int] | None = None, rom: str | None = None) -> dict:
     from aerorom_client import connect, protocol
 
-    samples = 600 if quick else 6000
+    samples = 450 if quick else 6000
     rounds = 3 if quick else 6
     warmup = 50 if quick else 500
     sessions = sessions or ([1, 10] if quick else [1, 10, 100, 1000])
     tp_steps, tp_seconds = (50, 3.0) if quick else (2000, 8.0)
-    soak_seconds = 3.0 if quick else 150.0
+    soak_seconds = 3.0 if quick else 120.0
     data: dict = {"samples": samples, "rounds": rounds, "warmup": warmup}
     procs: list[Proc] = []
     with tempfile.TemporaryDirectory(prefix="aerorom-bench-") as tmp:
@@ -495,19 +509,24 @@ def report(data: dict, fig_dir: Path | None) -> list[str]:
               "Clients in other processes: 1 client process for 1 session, 2 for 10 and 100, 4 for 1000; each "
               "opens its share of the sessions on the recording-off service and steps them all once per time "
               "step with `Service.step_many` (one batch query per step and client, at most 256 sessions per "
-              "batch, the service's `max_batch`). Latency is that of one `step_many` call (a whole batch). "
+              "batch, the service's `max_batch`). Latency is that of one `step_many` call (a whole batch), "
+              "after two untimed warm-up steps (the first steps touch each session's convolution buffers); the "
+              "client's retry interval is raised to 30 s so that a slow batch is not re-sent. "
               "Each run is bounded by a step count and by time. Memory per session: the service's VmRSS "
-              "(/proc/PID/status) after the clients opened their sessions, minus before, over N.", "",
+              "(/proc/PID/status) after the clients opened their sessions, minus before, over N; 'stepped': the same after the two warm-up steps (the buffers are "
+              "allocated zeroed at open and become resident when first touched); RSS does not drop at close "
+              "because the allocator keeps the freed memory.", "",
               "| sessions | client processes | session-steps | s | session-steps/s | batch median us | p90 | p99 "
-              "| max | service RSS before MiB | opened | after run | closed | KiB per session |",
-              "|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+              "| max | service RSS before MiB | opened | stepped twice | after run | closed | KiB per session opened | stepped |",
+              "|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for r in data["throughput"]:
         lt = r["latency"]
         lines.append(f"| {r['sessions']} | {r['processes']} | {r['session_steps']:,} | {r['span_s']:.1f} | "
                      f"{r['per_s']:,.0f} | {lt['median']:.0f} | {lt['p90']:.0f} | {lt['p99']:.0f} | {lt['max']:.0f} | "
                      f"{r['rss_before_kib'] / 1024:.1f} | {r['rss_opened_kib'] / 1024:.1f} | "
-                     f"{r['rss_after_run_kib'] / 1024:.1f} | {r['rss_closed_kib'] / 1024:.1f} | "
-                     f"{r['kib_per_session']:.1f} |")
+                     f"{r['rss_warmed_kib'] / 1024:.1f} | {r['rss_after_run_kib'] / 1024:.1f} | "
+                     f"{r['rss_closed_kib'] / 1024:.1f} | {r['kib_per_session']:.1f} | "
+                     f"{r['kib_per_session_stepped']:.1f} |")
     lines.append("")
     if fig_dir is not None:
         lines += ["![throughput](figures/served_throughput.png)", ""]

@@ -27,10 +27,10 @@ failed FMU leaves nothing open on the service.
 
 from __future__ import annotations
 
-import atexit
 import ctypes
 import json
 import math
+import os
 import sys
 from pathlib import Path
 
@@ -56,37 +56,43 @@ OUT_OF_BOX = ("clamp", "extrapolate", "error")
 STEP_TOLERANCE = 1e-6
 
 
-#: binaries of pythonfmu already guarded against its exit-time use-after-free (see _guard_exit)
+#: pythonfmu binaries already guarded against its exit-time use-after-free (see _guard_exit)
 _GUARDED: dict[str, ctypes.CDLL] = {}
 
 
 def _guard_exit(resources: str, model_identifier: str) -> None:
-    """Work around pythonfmu 0.7's exit-time heap corruption in a Python host (Linux).
+    """Work around pythonfmu 0.7's exit-time heap corruption (Linux; any host).
 
-    pythonfmu's binary keeps a static ``std::shared_ptr<PyState>``; at process
-    exit the C++ static destructors free it, and then the library's
-    ``__attribute__((destructor))`` assigns ``nullptr`` to the destroyed
-    pointer, writing into freed memory (glibc then aborts: "corrupted
-    double-linked list"). Emptying the pointer first, through the library's
-    own exported ``finalizePythonInterpreter()``, makes both later steps
-    no-ops. That is safe only where the host is a Python program (FMPy): the
-    library's worker thread then owns no interpreter and ends at once. Where
-    pythonfmu itself started Python (a C host: OpenModelica, Simulink), it
-    finalizes Python at exit and nothing is registered here.
+    pythonfmu's binary keeps a static ``std::shared_ptr<PyState>``. At process
+    exit the C++ static destructors (run by ``exit()``) free it, and then the
+    library's ``__attribute__((destructor))`` (run later, by the dynamic
+    loader) assigns ``nullptr`` to the destroyed pointer, writing into freed
+    memory; glibc then aborts ("corrupted double-linked list") after the
+    simulation has finished. The library exports the function that empties
+    the pointer, ``finalizePythonInterpreter()``; registered here with
+    ``__cxa_atexit`` once the library is loaded, it runs before the static
+    destructor (exit handlers run last registered, first), and both later
+    steps become no-ops. In a Python host (FMPy) it only ends pythonfmu's idle
+    worker thread; in a C host (OpenModelica, Simulink) it is pythonfmu's own
+    shutdown path: the worker finalizes the interpreter it started.
     """
-    if not sys.platform.startswith("linux") or not getattr(sys, "orig_argv", None):
-        return  # not Linux, or Python was started by pythonfmu (an embedded interpreter has no argv)
+    if not sys.platform.startswith("linux"):
+        return  # on Windows pythonfmu shuts down from DllMain, in order
     lib = Path(resources).parent / "binaries" / "linux64" / f"{model_identifier}.so"
     key = str(lib)
     if key in _GUARDED or not lib.is_file():
-        return  # already guarded, or not inside an extracted FMU (the build)
+        return  # already guarded, or not inside an extracted FMU (at build time)
     try:
-        handle = ctypes.CDLL(key)  # the library is loaded already: the same handle, kept for exit time
-        finalize = handle.finalizePythonInterpreter
+        # already loaded by the host: the same library, pinned so that it can never be unloaded before exit
+        handle = ctypes.CDLL(key, mode=os.RTLD_NOW | os.RTLD_NODELETE)
+        finalize = ctypes.cast(handle.finalizePythonInterpreter, ctypes.c_void_p)
+        cxa_atexit = ctypes.CDLL(None).__cxa_atexit
     except (OSError, AttributeError):
         return
-    _GUARDED[key] = handle
-    atexit.register(finalize)
+    cxa_atexit.argtypes = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p]
+    cxa_atexit.restype = ctypes.c_int
+    if cxa_atexit(finalize, None, None) == 0:
+        _GUARDED[key] = handle
 
 
 class FmuError(RuntimeError):

@@ -433,7 +433,8 @@ def step_many(sims: Sequence[Simulation], X: np.ndarray) -> BatchResult:
         raise ValueError("step_many needs at least one run")
     first = sims[0]
     rom, opts = first.rom, first.options
-    if any(s.rom is not rom or s.options != opts for s in sims) or len({id(s) for s in sims}) != B:
+    if any(s.rom is not rom or (s.options is not opts and s.options != opts) for s in sims) \
+            or len({id(s) for s in sims}) != B:
         raise ValueError("step_many: all runs must share one ROM object and options, each run at most once")
     S, p = first._conv.channels
     nc, m = first._nc, first._m
@@ -469,13 +470,15 @@ def step_many(sims: Sequence[Simulation], X: np.ndarray) -> BatchResult:
     xe = Xo.copy() if first._extrapolate else np.clip(Xo, first._lo, first._hi)
     k = ok.size
     y_conv_s = np.empty((k, S, p))
-    ylin_s = np.empty((k, S, p))
-    for j, b in enumerate(ok):
-        sim = sims[b]
-        q = Xo[j, nc:]
-        y_conv_s[j] = sim._conv.push(q)
-        sim.n = sim._conv.n
-        sim._conv.settled(q, out=ylin_s[j])
+    Q = Xo[:, nc:]
+    if first._conv.length <= _SHORT_MEMORY and k > 1:
+        _push_many(first._conv, [sims[b] for b in ok], Q, y_conv_s.reshape(k, -1))
+    else:
+        for j, b in enumerate(ok):  # each run's own convolution state: O(L) per row
+            conv = sims[b]._conv
+            y_conv_s[j] = conv.push(Q[j])
+            sims[b].n = conv.n
+    ylin_s = _settled_many(first._conv, Q).reshape(k, S, p)
     W = np.empty((k, S))
     if first._mach_idx is None:
         mach = None
@@ -514,6 +517,77 @@ def step_many(sims: Sequence[Simulation], X: np.ndarray) -> BatchResult:
     rows[ok] = np.stack([outputs, y_conv, y_lin, fc, y_corr, q0], axis=1)
     weights[ok] = W
     return BatchResult(rows, weights, masks, errors)
+
+
+_SHORT_MEMORY = 16  # memory lengths up to this: the convolution push is batched across runs
+
+
+def _push_many(conv0, sims: Sequence[Simulation], Q: np.ndarray, y: np.ndarray) -> None:
+    """``SignedConvolution.push`` of row ``j`` of ``Q`` into ``sims[j]``'s state, for all rows at once.
+
+    For short memories a push is a few tiny numpy calls per mode, so its cost
+    is call overhead: here the rows' lag windows are gathered into one
+    ``(k, L, C)`` array, updated with the very operations of ``push`` (for each
+    mode in turn, ``window + g * |u_i|`` with g+ for u > 0, g- for u < 0) and
+    scattered back (same bits as pushing each alone). ``y`` ``(k, C)``
+    receives ``y[n]`` of each row.
+    """
+    L, m = conv0.length, conv0.n_modes
+    convs = [s._conv for s in sims]
+    win = np.stack([c._acc[c._w : c._w + L] for c in convs]).reshape(len(convs), L, -1)
+    gp = conv0._g_plus.reshape(m, L, -1)
+    gm = conv0._g_minus.reshape(m, L, -1)
+    for i in range(m):
+        u = Q[:, i]
+        pos = np.flatnonzero(u > 0.0)
+        if pos.size:
+            win[pos] += u[pos, None, None] * gp[i]
+        neg = np.flatnonzero(u < 0.0)
+        if neg.size:
+            win[neg] += (-u[neg])[:, None, None] * gm[i]
+    y[:] = win[:, 0]
+    shape = (L, *conv0.channels)
+    for j, (c, sim) in enumerate(zip(convs, sims)):
+        w = c._w
+        acc = c._acc
+        acc[w : w + L] = win[j].reshape(shape)
+        c.n += 1
+        sim.n = c.n
+        if w + 1 == L:
+            acc[:L] = acc[L:]
+            acc[L:] = 0.0
+            c._w = 0
+        else:
+            c._w = w + 1
+
+
+def _settled_many(conv, Q: np.ndarray) -> np.ndarray:
+    """``SignedConvolution.settled`` for every row of ``Q`` ``(k, m)`` at once: ``(k, channels...)`` flattened.
+
+    The same IEEE operations in the same order as the scalar form (for each
+    mode in turn, ``acc + |u_i| * H_i[inf]`` with H+ for u > 0, H- for u < 0,
+    nothing for u == 0), so each row gets the bits ``settled`` gives it alone.
+    """
+    H = getattr(conv, "_settled_arrays", None)
+    if H is None:
+        H = (np.array(conv._settled_plus_list, dtype=np.float64).reshape(conv.n_modes, -1),
+             np.array(conv._settled_minus_list, dtype=np.float64).reshape(conv.n_modes, -1))
+        conv._settled_arrays = H
+    Hp, Hm = H
+    acc = np.zeros((Q.shape[0], Hp.shape[1]))
+    for i in range(conv.n_modes):
+        u = Q[:, i]
+        pos = np.flatnonzero(u > 0.0)
+        if pos.size == Q.shape[0]:
+            acc += u[:, None] * Hp[i]
+        elif pos.size:
+            acc[pos] += u[pos, None] * Hp[i]
+        neg = np.flatnonzero(u < 0.0)
+        if neg.size == Q.shape[0]:
+            acc += (-u)[:, None] * Hm[i]
+        elif neg.size:
+            acc[neg] += (-u[neg])[:, None] * Hm[i]
+    return acc
 
 
 def _q0_many(sim: Simulation, mach, out: np.ndarray) -> None:

@@ -89,6 +89,11 @@ def declare_serve_options(opts: Options) -> Options:
       desc="incoming step messages buffered before Zenoh applies back-pressure (never dropped)")
     d("max_batch", 256, types=int, check=_positive, check_desc="must be > 0",
       desc="queued step requests evaluated together at most (sessions of one ROM and options; 1: no batching)")
+    d("snapshot_dir", None, types=str,
+      desc="folder of per-session snapshots (msgpack): written before each reply is published and at shutdown; "
+           "a restarted instance with the same folder resumes a session on open(resume=SID)")
+    d("snapshot_every", 1, types=int, check=_positive, check_desc="must be > 0",
+      desc="write a session's snapshot every this many applied steps (1: every step, resume is exact)")
     d("record", None, types=str,
       desc="write an MCAP log of every session, step and event to this folder (docs/telemetry.md); "
            "off unless given (`--record` alone: recordings/)")
@@ -129,7 +134,7 @@ class ServeConfig:
         for key in ("roms",):
             if key in data and isinstance(data[key], list):
                 data[key] = [str((base / p) if not Path(p).is_absolute() else p) for p in data[key]]
-        for key in ("zenoh_config", "record"):
+        for key in ("zenoh_config", "record", "snapshot_dir"):
             if isinstance(data.get(key), str) and not Path(data[key]).is_absolute():
                 data[key] = str(base / data[key])
         if isinstance(data.get("rerun"), list):  # .rrd files relative to the file's folder too

@@ -130,7 +130,12 @@ class Registry:
             files = [ensure_default_rom()]
         roms = []
         for f in files:
-            rom = load_rom(f)
+            try:
+                rom = load_rom(f)
+            except RomError:
+                raise
+            except Exception as e:  # e.g. zlib.error from a corrupt deflate stream: still a refused file, said clearly
+                raise RomError(f"{f}: not a readable aerorom ROM file ({type(e).__name__}: {e})") from None
             log.info("loaded ROM %s from %s (%s)", rom.name, f, rom.content_hash)
             roms.append((rom, str(f)))
         return cls(roms)

@@ -54,7 +54,7 @@ from .registry import Registry
 from ..telemetry.interface import session_info
 from .session import ServedSession, step_batch
 
-__all__ = ["Service", "RecordingError"]
+__all__ = ["Service", "RecordingError", "SnapshotError"]
 
 log = logging.getLogger("aerorom.serve")
 
@@ -63,6 +63,10 @@ _ENCODING = zenoh.Encoding(P.ENCODING)
 
 class RecordingError(OptionError):
     """``--record`` / ``--rerun`` asked for a log that cannot be written (``aerorom serve`` exits with 2)."""
+
+
+class SnapshotError(OptionError):
+    """``--snapshot-dir`` names a folder that cannot be written (``aerorom serve`` exits with 2)."""
 
 
 class Service:
@@ -84,10 +88,12 @@ class Service:
         self._threads: list[threading.Thread] = []
         self._z: zenoh.Session | None = None
         self.recorder = None  # telemetry.Recorders, when recording
+        self._snap_dir: Path | None = None  # --snapshot-dir, checked writable at start()
 
     # -- lifecycle ----------------------------------------------------------------
     def start(self) -> "Service":
         cfg, keys, iid = self.config, self.keys, self.iid
+        self._snap_dir = self._check_snapshot_dir()
         self._z = z = zenoh.open(cfg.zenoh())
         try:
             self.recorder = self._make_recorders()
@@ -112,6 +118,84 @@ class Service:
         log.info("instance %s up: prefix %r, %d ROM(s): %s", iid, cfg.prefix, len(self.registry),
                  ", ".join(e.id for e in self.registry.entries()))
         return self
+
+    def _check_snapshot_dir(self) -> Path | None:
+        if not self.config.snapshot_dir:
+            return None
+        folder = Path(self.config.snapshot_dir)
+        try:
+            folder.mkdir(parents=True, exist_ok=True)
+            probe = folder / f".probe-{self.iid}"
+            probe.write_bytes(b"")
+            probe.unlink()
+        except OSError as e:
+            raise SnapshotError(f"cannot write session snapshots to folder {folder}: {e.strerror or e}") from None
+        return folder
+
+    # -- snapshots (docs/reliability.md, "Restart and resume") --------------------------
+    def _persist(self, sess: ServedSession, force: bool = False) -> None:
+        """Write ``sess``'s snapshot if due (call with its lock held, before its reply is published)."""
+        if self._snap_dir is None or sess.closed:
+            return
+        if sess.steps_applied == sess.snapshot_at and not force:
+            return
+        if not force and sess.steps_applied - sess.snapshot_at < self.config.snapshot_every:
+            return
+        path = self._snap_dir / f"{sess.sid}.snap"
+        tmp = path.with_name(f".{sess.sid}.tmp")
+        try:
+            tmp.write_bytes(sess.snapshot())
+            os.replace(tmp, path)  # atomic: a kill -9 leaves the previous snapshot or this one, never half
+            sess.snapshot_at = sess.steps_applied
+        except OSError as e:  # policy: keep serving; a resume then starts from the previous snapshot
+            log.error("session %s: cannot write its snapshot %s: %s", sess.sid, path, e.strerror or e)
+
+    def _drop_snapshot(self, sid: str) -> None:
+        if self._snap_dir is not None:
+            try:
+                (self._snap_dir / f"{sid}.snap").unlink()
+            except OSError:
+                pass
+
+    def _resume(self, sid: str, client: str) -> ServedSession:
+        """A session rebuilt from its snapshot; ProtocolError when there is none or it does not fit."""
+        if self._snap_dir is None:
+            raise P.ProtocolError(P.ErrorCode.UNKNOWN_SESSION.value,
+                                  f"instance {self.iid} keeps no snapshots (no --snapshot-dir): cannot resume {sid!r}",
+                                  session=sid)
+        if sid in self._sessions:
+            raise P.ProtocolError(P.ErrorCode.BAD_OPTION.value, f"session {sid!r} is already open on instance {self.iid}",
+                                  session=sid)
+        path = self._snap_dir / f"{sid}.snap"  # sid is checked: 1-64 of [A-Za-z0-9_-], no path tricks
+        try:
+            data = path.read_bytes()
+        except OSError:
+            raise P.ProtocolError(P.ErrorCode.UNKNOWN_SESSION.value,
+                                  f"no snapshot of session {sid!r} on instance {self.iid}", session=sid) from None
+        try:
+            snap = P.decode(data, 1 << 30)
+            if snap.get("kind") != "aerorom-session-snapshot" or snap.get("session") != sid:
+                raise ValueError("not a snapshot of this session")
+            options = snap.get("options")
+            if type(options) is not dict or set(options) != set(P.OPEN_OPTIONS):
+                raise ValueError("snapshot options are malformed")
+            rom_hash = snap.get("rom_hash")
+            entry = self.registry.find(rom_hash) if type(rom_hash) is str else None
+            if entry is None or entry.rom.content_hash != rom_hash:
+                raise P.ProtocolError(P.ErrorCode.UNKNOWN_ROM.value,
+                                      f"session {sid!r} ran on ROM {rom_hash!r}, which instance {self.iid} does not serve",
+                                      session=sid)
+            sess = ServedSession(sid, client, entry, options, self.config.reply_cache, self.config.max_message_bytes)
+            sess.restore(snap)
+        except P.ProtocolError as e:
+            if e.code == P.ErrorCode.UNKNOWN_ROM.value:
+                raise
+            raise P.ProtocolError(P.ErrorCode.UNKNOWN_SESSION.value,
+                                  f"the snapshot of session {sid!r} is unreadable ({e.message})", session=sid) from None
+        except ValueError as e:
+            raise P.ProtocolError(P.ErrorCode.UNKNOWN_SESSION.value,
+                                  f"the snapshot of session {sid!r} is unusable ({e})", session=sid) from None
+        return sess
 
     def _make_recorders(self):
         """The recorders of ``--record`` and ``--rerun`` (None without either); RecordingError if they cannot write."""
@@ -177,6 +261,9 @@ class Service:
         with self._lock:
             sessions = list(self._sessions.values())
         log.info("instance %s shutting down: closing %d session(s)", self.iid, len(sessions))
+        for s in sessions:  # a restarted instance with the same --snapshot-dir resumes them
+            with s.lock:
+                self._persist(s, force=True)
         for s in sessions:
             self._close(s, "shutdown", "the service instance is shutting down")
         try:
@@ -234,7 +321,9 @@ class Service:
                 if sess is not None:
                     with sess.lock:
                         if not sess.closed:
-                            sess.publisher.put(sess.handle_step(sample.payload.to_bytes()))
+                            reply = sess.handle_step(sample.payload.to_bytes())
+                            self._persist(sess)
+                            sess.publisher.put(reply)
                             continue
                 self._answer_unknown(key)
                 continue
@@ -263,6 +352,8 @@ class Service:
             out: list = [None] * len(items)
             for k, reply in zip(live, step_batch([items[k] for k in live])):
                 out[k] = reply
+            for sess in sessions:
+                self._persist(sess)
             if publish:
                 for (sess, _), reply in zip(items, out):
                     if reply is None:
@@ -323,6 +414,7 @@ class Service:
                     with sess.lock:
                         if not sess.closed:
                             reply = sess.handle_step(data)
+                            self._persist(sess)
                 if reply is None:
                     reply = self._unknown_session(key)
                 query.reply(query.key_expr, reply, encoding=_ENCODING)
@@ -403,6 +495,7 @@ class Service:
 
     def _op_open(self, msg: dict) -> dict:
         rom_key, client, options = P.parse_open_request(msg)
+        resume = P.parse_resume(msg)
         if self._stopping.is_set():
             raise P.ProtocolError(P.ErrorCode.SHUTTING_DOWN.value, f"instance {self.iid} is shutting down")
         entry = self.registry.find(rom_key)
@@ -413,8 +506,13 @@ class Service:
         if len(self._sessions) >= self.config.max_sessions:
             raise P.ProtocolError(P.ErrorCode.TOO_MANY_SESSIONS.value,
                                   f"instance {self.iid} holds its maximum of {self.config.max_sessions} sessions")
-        sid = secrets.token_hex(6)
-        sess = ServedSession(sid, client, entry, options, self.config.reply_cache, self.config.max_message_bytes)
+        if resume is not None:
+            sess = self._resume(resume, client)
+            sid, entry, options = sess.sid, sess.entry, sess.options
+            log.info("resuming session %s from its snapshot at next seq %d", sid, sess.next_seq)
+        else:
+            sid = secrets.token_hex(6)
+            sess = ServedSession(sid, client, entry, options, self.config.reply_cache, self.config.max_message_bytes)
         iid, keys = self.iid, self.keys
         sess.publisher = self._z.declare_publisher(
             keys.session_out(iid, sid), encoding=_ENCODING,
@@ -450,6 +548,7 @@ class Service:
         sess = self._find_session(msg)
         with sess.lock:
             sess.reset()
+            self._persist(sess, force=True)
             if sess.recorder is not None:
                 sess.recorder.event(sess.sid, "reset", {"next_seq": 1})
         return {"v": P.PROTOCOL_VERSION, "session": sess.sid, "next_seq": sess.next_seq}
@@ -473,4 +572,6 @@ class Service:
                 sess.token.undeclare()
             except zenoh.ZError:
                 log.warning("session %s: Zenoh refused the undeclaration (closing?)", sess.sid)
+        if reason != "shutdown":  # a shutdown keeps it, for a resume after the restart
+            self._drop_snapshot(sess.sid)
         log.info("closed session %s (%s) after %d step(s)", sess.sid, reason, sess.steps_applied)

@@ -38,7 +38,10 @@ from ..online import evaluator as _evaluator
 from ..online.evaluator import InputError, OutOfBoxError, Simulation, SimulationOptions, step_many
 from .registry import RomEntry
 
-__all__ = ["ServedSession", "make_simulation", "step_batch"]
+__all__ = ["ServedSession", "make_simulation", "step_batch", "SNAPSHOT_KIND"]
+
+#: the ``kind`` of a session snapshot file (``--snapshot-dir``)
+SNAPSHOT_KIND = "aerorom-session-snapshot"
 
 _perf = time.perf_counter
 #: row index of each field in ``BatchResult.rows`` (the evaluator's field order)
@@ -79,6 +82,7 @@ class ServedSession:
         self.closed = False
         self.last_active = time.monotonic()
         self.steps_applied = 0
+        self.snapshot_at = 0  # steps_applied when the last snapshot was written
         # set by the service: the Zenoh publisher of the out key and the session's liveliness token
         self.publisher = None
         self.token = None
@@ -178,6 +182,41 @@ class ServedSession:
         self.next_seq = 1
         self._cache.clear()
         self.last_active = time.monotonic()
+
+    # -- snapshots (docs/reliability.md, "Restart and resume") ---------------------------
+    def snapshot(self) -> bytes:
+        """The session's state as msgpack bytes (no pickle): ROM hash, options, next seq, state, reply cache."""
+        st = self.sim.state()
+        lags = np.ascontiguousarray(st["lags"], dtype="<f8")
+        return P.encode({
+            "v": P.PROTOCOL_VERSION, "kind": SNAPSHOT_KIND, "session": self.sid, "client": self.client,
+            "rom_hash": self.entry.rom.content_hash, "rom_id": self.entry.id, "options": dict(self.options),
+            "next_seq": self.next_seq, "steps_applied": self.steps_applied, "n": int(st["n"]),
+            "lags": lags.tobytes(), "lags_shape": list(lags.shape),
+            "cache": [[k, a, b] for k, (a, b) in self._cache.items()],
+        })
+
+    def restore(self, snap: dict) -> None:
+        """Load a decoded :meth:`snapshot` (checked: :class:`ValueError` if it does not fit this session)."""
+        shape = snap.get("lags_shape")
+        lags, n, nxt = snap.get("lags"), snap.get("n"), snap.get("next_seq")
+        if (type(shape) is not list or not all(type(x) is int and x >= 0 for x in shape) or type(lags) is not bytes
+                or type(n) is not int or n < 0 or type(nxt) is not int or nxt < 1):
+            raise ValueError("snapshot fields of the wrong type")
+        if int(np.prod(shape)) * 8 != len(lags):
+            raise ValueError(f"snapshot state of {len(lags)} bytes does not match its shape {shape}")
+        arr = np.frombuffer(lags, dtype="<f8").reshape(shape)
+        self.sim.load_state({"lags": arr, "n": np.int64(n)})  # checks the shape against this ROM
+        cache = {}
+        for e in snap.get("cache", []):
+            if (type(e) is not list or len(e) != 3 or type(e[0]) is not int or type(e[1]) is not bytes
+                    or type(e[2]) is not bytes):
+                raise ValueError("snapshot reply cache is malformed")
+            cache[e[0]] = (e[1], e[2])
+        self._cache = cache
+        self.next_seq = nxt
+        self.steps_applied = int(snap.get("steps_applied", 0)) if type(snap.get("steps_applied")) is int else 0
+        self.snapshot_at = self.steps_applied
 
     def describe(self, iid: str, keys: P.Keys) -> dict:
         entry = self.entry.describe()
