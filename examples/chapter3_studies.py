@@ -162,6 +162,9 @@ def main(work: Path, quick: bool = False, repeats: int = 20, compose_only: bool 
     if not compose_only:
         run_all(work, quick, repeats)
     saved = json.loads((work / "studies.json").read_text())
+    import re
+
+    saved["commands"] = {k: re.sub(r"--out \S+", f"--out {_rel(work)}/{k}", v) for k, v in saved["commands"].items()}
     res = {name: json.loads((work / name / "results.json").read_text()) for name in STUDIES}
     FIG.mkdir(parents=True, exist_ok=True)
     ms_freq = {float(ms): res[f"stepmach{ms}_frequency"] for ms in (5, 6, 7, 8)}
@@ -189,7 +192,7 @@ def main(work: Path, quick: bool = False, repeats: int = 20, compose_only: bool 
                                   "mode3_frequency")}
     text = compose(saved["counts"], res["multimode"], res["multimode_adaptive"], res["multimode_vs_simplified"], sweeps,
                    ms_amp, ms_freq, figs, saved["commands"], work, saved["quick"],
-                   saved["seconds"] + time.perf_counter() - t_all)
+                   saved["seconds"])
     DOC.parent.mkdir(parents=True, exist_ok=True)
     DOC.write_text(text)
     print(f"wrote {DOC.relative_to(ROOT)} ({time.perf_counter() - t_all:.0f} s)")
@@ -241,7 +244,8 @@ def _sweep_rows(res: dict, outputs=("cl", "cd", "cm"), variants=None) -> list[st
     rows = [f"| {head} | " + " | ".join(cols) + " |", "|---:|" + "---:|" * len(cols)]
     idx = {o: res["rom"]["outputs"].index(o) for o in outputs}
     for val, c in zip(vals, res["cases"]):
-        rows.append(f"| {val:g} | " + " | ".join(f2(c["l1"][v][idx[o]]) for o in outputs for v in variants) + " |")
+        key = f"{val:g}" if head == "amplitude" else f"{val:.3f}"
+        rows.append(f"| {key} | " + " | ".join(f2(c["l1"][v][idx[o]]) for o in outputs for v in variants) + " |")
     return rows
 
 
@@ -329,10 +333,15 @@ def compose(counts, multi, multi_ad, multi_simp, sweeps, ms_amp, ms_freq, figs, 
              f"{'yes' if stat(multi, 'B', 'cd') < stat(multi, 'C', 'cd') else 'no'} (cd: B "
              f"{f2(stat(multi, 'B', 'cd'))}, C {f2(stat(multi, 'C', 'cd'))}) | "
              f"{'yes' if stat(multi_ad, 'B', 'cd') < stat(multi_ad, 'C', 'cd') else 'no'} |")
-    L += ["", "In the seed B beat its CFD ROM because the CFD ROM lost 15 points to failed runs; ours loses none, so "
-          "C (the full-order samples) is the better one, and A (no kriging) is within a few hundredths of B: the "
-          "kriging surfaces reproduce the oracle almost exactly, and what separates B from C is the simplified "
-          "model's own error (third- against full-order piston theory).", ""]
+    gap_ab = max(abs(stat(multi, "A", o) - stat(multi, "B", o)) for o in ("cl", "cd", "cm"))
+    L += ["", f"In the seed B beat its CFD ROM because the CFD ROM lost 15 points to failed runs; ours loses none, "
+          f"so with the 105-point ROM C (full-order samples) is the better one, and A (no kriging) differs from B "
+          f"by at most {gap_ab:.2f} points of mean L1: the kriging surfaces reproduce the oracle almost exactly, "
+          "and what separates B from C is the simplified model's own error (third- against full-order piston "
+          f"theory). With the {ad.get('n_points', '?')}-point adaptive ROM the kriging error shows: cd "
+          f"{f2(stat(multi_ad, 'C', 'cd'))} (C) against {f2(stat(multi, 'C', 'cd'))} with 105 points, still "
+          "under the seed's 3%; the stopping rule (eq. 2.22) bounds the kriging MSE relative to sigma^2, not "
+          "the ROM error, and the sample-count curve below is the better guide.", ""]
     L += [f"Worst and median drag and lift cases (figs. 3.15, 3.17):", "",
           f"![cd histories]({figs['hist_cd']})", "", f"![cl histories]({figs['hist_cl']})", ""]
     L += ["The worst/median case parameters and errors (tables 3.5-3.6 in the seed) are in the report folder "
@@ -343,9 +352,12 @@ def compose(counts, multi, multi_ad, multi_simp, sweeps, ms_amp, ms_freq, figs, 
     for o in ("cd", "cl"):
         for v in multi_simp["variants"]:
             L.append(f"| {o} | {v} | {f2(stat(multi_simp, v, o))} | {f2(stat(multi, v, o))} |")
-    L += ["", "The a-priori estimate (B against the simplified model) predicts the a-posteriori error of B against "
-          "the full-order model within a factor the table shows; it says nothing about the simplified model's "
-          "own error, as the seed warns.", ""]
+    ratio = {o: stat(multi_simp, "B", o) / stat(multi, "B", o) for o in ("cd", "cl")}
+    L += ["", "The a-priori estimate (ROM B against the simplified model, no full-order test runs) against the "
+          "a-posteriori error of B against the full-order model: ratio "
+          + ", ".join(f"{o} {r:.2f}" for o, r in ratio.items())
+          + ". It estimates the kriging and memory errors well; it cannot see the simplified model's own error, "
+          "which is why C against the simplified model looks worse than C against the full-order model.", ""]
     L += ["### f_c surfaces and the number of points (figs. 3.4, 5.4)", "",
           f"![f_c surfaces]({figs['surfaces']})", "",
           "Error against the number of sampling points, ROMs rebuilt from the first n points "
@@ -369,16 +381,16 @@ def compose(counts, multi, multi_ad, multi_simp, sweeps, ms_amp, ms_freq, figs, 
           "(in two live dimensions eq. 2.22 holds at once).", ""]
     for key, title, seedtxt in (
         ("mode1_amplitude", "Mode 1 amplitude test (table 3.1: Mach 8, 125.7 rad/s, k 0.04, amplitudes 1-100)",
-         "seed fig. 3.5: corrected about 1% for every coefficient; uncorrected drag about 40% at 100"),
+         "fig. 3.5: corrected about 1% for every coefficient; uncorrected drag about 40% at 100"),
         ("mode3_amplitude", "Mode 3 amplitude test (table 3.1: Mach 8, 251.4 rad/s, k 0.08, amplitudes 1-40)",
-         "seed fig. 3.7: the same trends as mode 1"),
+         "fig. 3.7: the same trends as mode 1"),
         ("mode1_frequency", "Mode 1 frequency test (table 3.2: Mach 8, amplitude 40, k up to 0.7)",
-         "seed fig. 3.8: errors grow with k, all under 5%"),
+         "fig. 3.8: errors grow with k, all under 5%"),
         ("mode3_frequency", "Mode 3 frequency test (table 3.2: Mach 8, amplitude 10, k up to 0.7)",
-         "seed fig. 3.8: errors grow with k, all under 5%"),
+         "fig. 3.8: errors grow with k, all under 5%"),
     ):
         res = sweeps[key]
-        L += [f"### {title}", "", f"`{commands[key]}`", "", f"Seed: {seedtxt}.", ""]
+        L += [f"### {title}", "", f"`{commands[key]}`", "", f"Seed ({seedtxt}).", ""]
         L += _sweep_rows(res) + [""]
         L += [f"![{key}]({figs[{'mode1_amplitude': 'm1_amp', 'mode3_amplitude': 'm3_amp', 'mode1_frequency': 'm1_freq', 'mode3_frequency': 'm3_freq'}[key]]})", ""]
         L.append("Largest L1 over the sweep: " + "; ".join(
@@ -432,6 +444,41 @@ def compose(counts, multi, multi_ad, multi_simp, sweeps, ms_amp, ms_freq, figs, 
              for i in range(len(ks)))
     L += [f"Largest change of the lift L1 between Ms = 6 and Ms = 8 over the frequencies: {f2(d6)} points "
           "(seed: about 4).", ""]
+    m1, m1f = sweeps["mode1_amplitude"], sweeps["mode1_frequency"]
+    kd = m1["rom"]["outputs"].index("cd")
+    L += ["## Closing notes: our numbers against the seed's, point by point", ""]
+    L += [f"1. **Sampling points**: {c['mean']:.0f} +- {c['std']:.0f} against 98 +- 13. The loop is automatic, "
+          "deterministic per seed, takes seconds, and stops on a rule checked with freshly fitted theta; the seed "
+          "stopped by hand in MATLAB.",
+          f"2. **Multi-mode drag** (fig. 3.14): C {f2(stat(multi, 'C', 'cd'))}%, B {f2(stat(multi, 'B', 'cd'))}%, "
+          f"A {f2(stat(multi, 'A', 'cd'))}%, all under the seed's 3%; linear {f2(stat(multi, 'D', 'cd'))}% "
+          "(seed: 'very large'). Matches.",
+          f"3. **Multi-mode lift** (fig. 3.16): C {f2(stat(multi, 'C', 'cl'))}%, B {f2(stat(multi, 'B', 'cl'))}%, "
+          f"under the seed's 2%; linear {f2(stat(multi, 'D', 'cl'))}%, smaller than for drag as in the seed. Matches.",
+          "4. **B against C**: the seed found B slightly better (C lost points to CFD failures); we find C better by "
+          "the simplified model's own error. Expected difference, explained.",
+          f"5. **Single-mode amplitude** (fig. 3.5): C about 1% or less for cl and cm everywhere, cd "
+          f"{f2(m1['cases'][0]['l1']['C'][kd])}% at amplitude 1 falling to about 1% from amplitude 20 on; linear cd "
+          f"{f2(m1['cases'][-1]['l1']['D'][kd])}% at 100 (seed about 40%). Matches except cd at the smallest "
+          "amplitudes: f_c has a kink at q = 0 (y_lin is sign-aware) that one squared-exponential surface smooths "
+          "over; the seed fitted separate positive and negative surfaces for exactly this. More points make it "
+          "worse, not better (measured once, `--set sampling.n_lhs=60`: 61% at amplitude 1), so the fix is sign regions, not sampling.",
+          "6. **Variant A/B baseline**: with the full-order Q0 subtracted from the simplified model's steady values "
+          "(what the builder does for B), A and B are offset by Q0_simplified - Q0_fom and fail at small amplitude "
+          "(cl 16-20% at amplitude 1); the simplified model's own Q0 removes it (0.04%). Not in the seed (its "
+          "ROM B would have had the same issue only if piston theory and CFD disagreed on Q0).",
+          f"7. **Frequency** (fig. 3.8): errors grow with k as in the seed; cl and cm stay far under 5%, but cd "
+          f"reaches {f2(m1f['cases'][-1]['l1']['C'][kd])}% at k = 0.7 for mode 1 (seed: under 5% everywhere). "
+          "The steady f_c multiplies an unsteady y_conv (method.md sec. 8); the seed's proposed unsteady term is "
+          "the open improvement.",
+          f"8. **Step Mach** (figs. 3.10-3.12): the trends match (errors grow as Ms leaves 8, Ms = 5 worst, the "
+          f"correction removes the steady part of the error), but our sensitivity is larger: lift L1 at k = 0.7 "
+          f"{f2(ms_freq[5.0]['cases'][-1]['l1']['C'][idx['cl']])}% with Ms = 5 and a change of {f2(d6)} points "
+          "between Ms = 6 and 8 (seed: about 4). In piston theory the unsteady (surface-velocity) pressure scales "
+          "as 1/M against the steady slope term, so a step response from Mach 5 carries 8/5 of the Mach-8 unsteady "
+          "share, and f_c (steady) cannot correct that; the seed's Euler results depend less on Ms. Drag is "
+          "smallest with Ms = 8 here, not 7.",
+          ""]
     L += ["## Reproduce", "", "```", "python examples/chapter3_studies.py      # everything above", "```", "",
           "Each report folder (`report.md`, `results.json`, figures) is written under "
           f"`{_rel(work)}/` by the command shown with its table; `aerorom assess` is "

@@ -62,7 +62,7 @@ def main(endpoint: str, rom: str | None, steps: int, multiple: int, fmu: str | N
         elapsed = time.perf_counter() - t0
     shown = [n for n in outputs if not n.startswith("fc.")][:3] + [n for n in outputs if n.startswith("fc.")][:1]
     print(f"simulated {len(res) - 1} communication steps of {multiple} x dt with FMPy {fmpy.__version__} "
-          f"in {elapsed:.2f} s ({elapsed / max(1, len(res) - 1) * 1e3:.2f} ms per step); served steps: {res['seq'][-1]}")
+          f"in {elapsed:.2f} s (with connecting and opening the session); served steps: {res['seq'][-1]}")
     print("  outputs at t answer the inputs set at t - h (one served step per dt, inputs held over the step)")
     header = f"  {'t [s]':>10} " + " ".join(f"{n:>8}" for n in inputs) + " " + " ".join(f"{n:>12}" for n in shown)
     print(header)

@@ -171,10 +171,12 @@ def build_parser() -> argparse.ArgumentParser:
     t.set_defaults(func=_cmd_truth)
 
     # subcommands whose code lives beside the service (telemetry) or the builder (assessment)
+    from .fmi.cli import add_fmu_parser
     from .serve import add_serve_parser
     from .telemetry.cli import add_recover_parser, add_replay_parser
 
     add_serve_parser(sub)
+    add_fmu_parser(sub)
     add_replay_parser(sub)
     add_recover_parser(sub)
     return p

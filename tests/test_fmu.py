@@ -242,6 +242,35 @@ def test_a_service_that_is_down_is_an_fmi_error_within_the_timeout_not_a_hang(fm
     assert "[no_service]" in capsys.readouterr().err  # said on stderr too, for hosts that log nothing
 
 
+def test_a_service_that_dies_mid_run_is_an_fmi_error_at_the_next_step(fmu, served_rom_file, tmp_path, capsys):
+    from fmpy.fmi2 import FMU2Slave
+
+    path, spec = fmu
+    dt = spec["rom"]["dt"]
+    md = read_model_description(str(path))
+    vr = {v.name: v.valueReference for v in md.modelVariables}
+    unzipped = fmpy.extract(str(path), unzipdir=tmp_path / "unzipped")
+    slave = FMU2Slave(guid=md.guid, unzipDirectory=unzipped, modelIdentifier="AeroRom", instanceName="dies")
+    with ServiceProcess([served_rom_file]) as proc:
+        slave.instantiate()
+        slave.setString([vr["endpoint"]], [proc.endpoint])
+        slave.setReal([vr["timeout"]], [3.0])
+        slave.setupExperiment(startTime=0.0)
+        slave.enterInitializationMode()
+        slave.exitInitializationMode()
+        slave.setReal([vr["mach"], vr["q1"]], [7.0, 1.0])
+        for k in range(5):
+            slave.doStep(k * dt, dt)
+        assert slave.getInteger([vr["seq"]]) == [5]
+        proc.proc.kill()  # no shutdown message, no closed event: the process is gone
+        proc.proc.wait(timeout=30)
+        with pytest.raises(FMICallException) as e:
+            bounded(slave.doStep, 5 * dt, dt)
+    assert e.value.function == "fmi2DoStep" and e.value.status == FMI2_FATAL
+    err = capsys.readouterr().err
+    assert "[session_lost]" in err or "[timeout]" in err, err
+
+
 def test_a_rom_with_other_names_than_the_fmus_is_refused_at_initialization(served, tmp_path):
     with connect(served.endpoint) as service:
         entry = dict(service.catalog()[0])

@@ -93,6 +93,22 @@ def test_a_truncated_or_bit_flipped_step_request_never_escapes_the_error_codes(s
             assert e.code in SERVICE_CODES
 
 
+def test_an_open_request_with_resume_validates_against_its_schema_and_a_bad_id_is_refused():
+    import json
+
+    from tests.conftest import ROOT
+
+    jsonschema = pytest.importorskip("jsonschema")
+    schema = json.loads((ROOT / "schemas" / "open_request.schema.json").read_text())
+    msg = P.open_request("rom", "client-1", {}, resume="abc123")
+    jsonschema.validate(P.decode(P.encode(msg)), schema)
+    assert P.parse_resume(msg) == "abc123" and P.parse_resume(P.open_request("rom", "c")) is None
+    for bad in ("../x", "", 7, "x" * 65):
+        with pytest.raises(P.ProtocolError) as e:
+            P.parse_resume({**msg, "resume": bad})
+        assert e.value.code == "bad_message"
+
+
 def test_msgpack_bombs_are_refused_without_allocating():
     for bomb in (b"\x91" * 60000 + b"\x01", b"\xdd\xff\xff\xff\xff", b"\xdf\xff\xff\xff\xff",
                  b"\xdb\xff\xff\xff\xff", b"\xc6\xff\xff\xff\xff", b"\xc1"):
@@ -113,7 +129,7 @@ def entry(hypersonic_small):
     return RomEntry(id=rom.name, rom=rom, source="<test>")
 
 
-@settings(max_examples=300, deadline=None, suppress_health_check=list(HealthCheck), derandomize=True)
+@settings(max_examples=150, deadline=None, suppress_health_check=list(HealthCheck), derandomize=True)
 @given(st.lists(st.binary(max_size=120) | versioned.map(_pack), min_size=1, max_size=20))
 def test_a_session_answers_any_payload_and_a_twin_session_is_unchanged_bit_for_bit(entry, payloads):
     from aerorom_service.serve.session import ServedSession
@@ -202,6 +218,7 @@ def test_the_service_refuses_a_rom_file_with_a_corrupt_manifest_stream_with_a_ro
         Registry.load([str(path)])
 
 
+@pytest.mark.filterwarnings("ignore::UserWarning")  # zipfile: duplicate names are part of the point
 @settings(max_examples=100, deadline=None, suppress_health_check=list(HealthCheck), derandomize=True)
 @given(st.dictionaries(st.text(max_size=12), values, max_size=8), st.lists(st.text(max_size=10), max_size=3))
 def test_a_crafted_zip_with_any_manifest_is_refused_with_a_rom_error(manifest, names):

@@ -104,7 +104,8 @@ def make_spec(entry: Mapping[str, Any], *, rom_id: str, endpoint: str, prefix: s
         "box": box,
         "variants": list(entry.get("variants", [])),
     }
-    if rom["variants"] and variant not in rom["variants"] and {"C": "corrected", "D": "linear"}.get(variant) not in rom["variants"]:
+    canonical = {"C": "corrected", "D": "linear"}.get(variant, variant)
+    if rom["variants"] and canonical not in rom["variants"]:
         raise FmuBuildError(f"ROM {rom_id!r} offers variants {rom['variants']}, not {variant!r}")
     parameters = {"endpoint": str(endpoint), "prefix": prefix, "rom_id": rom_id, "variant": variant,
                   "blend": blend, "out_of_box": out_of_box, "timeout": float(timeout)}

@@ -485,8 +485,11 @@ def step_many(sims: Sequence[Simulation], X: np.ndarray) -> BatchResult:
         W[:] = 1.0
     else:
         mach = xe[:, first._mach_idx]
-        for j in range(k):
-            W[j] = first._blend.weights(float(mach[j]))
+        if S == 1:  # MachBlend.weights is [1.0] for a single step-response Mach
+            W[:] = 1.0
+        else:
+            for j in range(k):
+                W[j] = first._blend.weights(float(mach[j]))
     out = rows[ok]
     outputs, y_conv, y_lin, fc, y_corr, q0 = (out[:, f] for f in range(len(_FIELDS)))
     _q0_many(first, mach, q0)
