@@ -344,8 +344,29 @@ def compose(counts, multi, multi_ad, multi_simp, sweeps, ms_amp, ms_freq, figs, 
           "the ROM error, and the sample-count curve below is the better guide.", ""]
     L += [f"Worst and median drag and lift cases (figs. 3.15, 3.17):", "",
           f"![cd histories]({figs['hist_cd']})", "", f"![cl histories]({figs['hist_cl']})", ""]
-    L += ["The worst/median case parameters and errors (tables 3.5-3.6 in the seed) are in the report folder "
-          f"(`{_rel(work)}/multimode/report.md`).", ""]
+    L += ["The case with the largest L1 and the one closest to the mean (by our C, the seed's ROM A), as in the "
+          "seed's tables 3.5 (drag) and 3.6 (lift); L1/Linf in percent, our names with the seed's in brackets:", ""]
+    seed_rows = {"cd": (("max", "5.52/18.4", "3.52/11.4", "24.5/64.4"), ("mean", "2.86/11.3", "2.96/12.7", "18.6/77.7")),
+                 "cl": (("max", "3.57/7.21", "3.44/7.19", "5.72/13.1"), ("mean", "1.83/3.67", "1.26/2.55", "4.41/12.2"))}
+    L += ["| output | case | M | d1 | d2 | d3 | w1 | w2 | w3 | C [A] | B [B] | D [C] | A | seed A / B / C |",
+          "|---|---|---:|---:|---:|---:|---:|---:|---:|---|---|---|---|---|"]
+    for o in ("cd", "cl"):
+        k = multi["rom"]["outputs"].index(o)
+        l1 = np.array([cs["l1"]["C"][k] for cs in multi["cases"]])
+        picks = (("max", int(np.argmax(l1))), ("mean", int(np.argmin(np.abs(l1 - l1.mean())))))
+        for (label, i), srow in zip(picks, seed_rows[o]):
+            cs = multi["cases"][i]
+            e = {v: f"{f2(cs['l1'][v][k])}/{f2(cs['linf'][v][k])}" for v in multi["variants"]}
+            L.append(f"| {o} | {label} | {cs['conditions'][0]:.2f} | " + " | ".join(f"{d:.1f}" for d in cs["peaks"])
+                     + " | " + " | ".join(f"{w:.0f}" for w in cs["omegas"])
+                     + f" | {e.get('C', '-')} | {e.get('B', '-')} | {e.get('D', '-')} | {e.get('A', '-')} | "
+                     f"{srow[1]} / {srow[2]} / {srow[3]} |")
+    kd_ = multi["rom"]["outputs"].index("cd")
+    worst = max(multi["cases"], key=lambda cs: cs["l1"]["C"][kd_])
+    L += ["", f"Our worst drag case is at Mach {worst['conditions'][0]:.2f} with frequencies up to "
+          f"{max(worst['omegas']):.0f} rad/s; the seed's (test 1) at Mach 8.75 with frequencies up to 855 rad/s: "
+          "in both the highest frequencies drive the worst error (a steady f_c, sec. 3.2.1). The report folder "
+          f"(`{_rel(work)}/multimode/report.md`) has the median cases and all histories.", ""]
     L += ["### Against the simplified model (sec. 2.6.2's a-priori estimate)", "",
           f"`{commands['multimode_vs_simplified']}`", "",
           "| output | ROM | mean L1 vs simplified | mean L1 vs full-order |", "|---|---|---:|---:|"]
