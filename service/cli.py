@@ -63,7 +63,8 @@ def _rom_summary(rom) -> dict:
                 "points": [[int(s.x_train.shape[0]) for s in row] for row in c.surfaces]}
             for k, c in rom.corrections.items()
         },
-        "variants": ["linear"] + [v for v, key in (("corrected", "fom"), ("B", "simplified")) if key in rom.corrections],
+        "variants": ["linear"] + [v for v, key in (("corrected", "fom"), ("B", "simplified")) if key in rom.corrections]
+        + (["A"] if _simplified_settings(rom) else []),
     }
 
 
@@ -90,16 +91,32 @@ def _cmd_info(args) -> int:
     return 0
 
 
+def _simplified_settings(rom) -> dict | None:
+    """The simplified model recorded in a ROM's provenance (for variant A), if any."""
+    simplified = (rom.provenance.get("campaign") or {}).get("simplified")
+    return simplified.get("settings") if isinstance(simplified, dict) else None
+
+
 def _cmd_simulate(args) -> int:
     from .online.evaluator import Simulation, SimulationOptions
     from .rom.file import load_rom
+    from .rom.model import RomError
     from .timeseries import read_inputs, write_outputs
 
     rom = load_rom(args.rom)
     opts = SimulationOptions(variant=args.variant, blend=args.blend, out_of_box=args.out_of_box)
     hist = read_inputs(args.inputs, rom.conditions, rom.modes, rom.dt)
+    fc_source = None
+    if args.variant == "A":
+        simplified = _simplified_settings(rom)
+        if simplified is None:
+            raise RomError(f"{args.rom}: variant A evaluates the simplified model at every step, "
+                           "but this ROM records none (its config had no [simplified] section)")
+        from .build.direct import DirectCorrection
+
+        fc_source = DirectCorrection(rom, simplified)
     t0 = time.perf_counter()
-    res = Simulation(rom, opts).run(hist.conditions, hist.q)
+    res = Simulation(rom, opts, fc_source=fc_source).run(hist.conditions, hist.q)
     elapsed = time.perf_counter() - t0
     write_outputs(args.output, hist.t, rom.outputs, res.outputs,
                   {"fc": res.fc, "yconv": res.y_conv, "out_of_box": res.out_of_box})
@@ -154,8 +171,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("rom", help="ROM file (.arom)")
     s.add_argument("--inputs", required=True, help="input CSV: t, conditions, modes")
     s.add_argument("-o", "--output", required=True, help="output CSV: t, outputs, diagnostics")
-    s.add_argument("--variant", default="corrected", choices=["corrected", "linear", "B", "C", "D"],
-                   help="corrected (f_c from full-order samples), linear (y_conv only), B (simplified-model samples)")
+    s.add_argument("--variant", default="corrected", choices=["corrected", "linear", "A", "B", "C", "D"],
+                   help="corrected = C (f_c from full-order samples), linear = D (y_conv only), B (simplified-model "
+                   "samples), A (the simplified model evaluated at every step)")
     s.add_argument("--blend", default="1", choices=["1", "2"], help="Mach blending: 1 linear, 2 nearest (seed sec. 5.4)")
     s.add_argument("--out-of-box", default="clamp", choices=["clamp", "extrapolate", "error"],
                    help="policy when an input leaves the sampled box")
@@ -171,6 +189,7 @@ def build_parser() -> argparse.ArgumentParser:
     t.set_defaults(func=_cmd_truth)
 
     # subcommands whose code lives beside the service (telemetry) or the builder (assessment)
+    from .assess.cli import add_assess_parser
     from .fmi.cli import add_fmu_parser
     from .serve import add_serve_parser
     from .telemetry.cli import add_recover_parser, add_replay_parser
@@ -179,6 +198,7 @@ def build_parser() -> argparse.ArgumentParser:
     add_fmu_parser(sub)
     add_replay_parser(sub)
     add_recover_parser(sub)
+    add_assess_parser(sub)
     return p
 
 

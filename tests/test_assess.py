@@ -18,10 +18,17 @@ PNG = b"\x89PNG\r\n\x1a\n"
 
 
 def run_cli(argv: list[str]) -> int:
+    """``aerorom ARGV`` (the subcommand as wired into the main CLI)."""
+    from aerorom_service.cli import main
+
+    return main(argv)
+
+
+def test_assess_parser_stands_alone():
     parser = argparse.ArgumentParser(prog="aerorom")
     add_assess_parser(parser.add_subparsers(dest="command", required=True))
-    args = parser.parse_args(argv)
-    return args.func(args)
+    args = parser.parse_args(["assess", "x.toml", "--out", "d", "--variants", "A,C", "--omega", "100,900"])
+    assert args.variants == ["A", "C"] and args.omega == [100.0, 900.0] and args.func.__name__ == "cmd_assess"
 
 
 def test_report_of_a_config_from_the_command_line(tmp_path, run_cache):

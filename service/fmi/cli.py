@@ -16,7 +16,7 @@ def add_fmu_parser(subparsers) -> argparse.ArgumentParser:
         "fmu", help="FMI 2.0 co-simulation FMUs that drive the service (Simulink, OpenModelica, FMPy)",
         description="FMI 2.0 co-simulation FMUs that wrap the aerorom client (docs/fmi.md).",
     )
-    fsub = f.add_subparsers(dest="fmu_command", required=True, metavar="FMU_COMMAND")
+    fsub = f.add_subparsers(dest="fmu_command", required=True, metavar="FMU_COMMAND", help="build: make an FMU")
     b = fsub.add_parser(
         "build", help="build an FMU for one served ROM",
         description="Build an FMI 2.0 co-simulation FMU (pythonfmu) whose inputs are the ROM's conditions and "

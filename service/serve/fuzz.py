@@ -359,15 +359,12 @@ def run(rom_path: str | Path, messages: int, seed: int = 0, pubsub_fraction: flo
             else:
                 kind, payload, allowed = fz.step_message()
                 step_kind = True
-                if rr < 0.15 + pubsub_fraction:
-                    kind_t = "pubsub"
+                if rr < 0.15 + pubsub_fraction:  # published on in, read back on out
                     pub.put(payload)
                     sample = _recv(inbox, 10.0)
                     got = [] if sample is None else [P.decode(sample, 1 << 30)]
-                else:
-                    kind_t = "query"
+                else:  # a query on the step key
                     got = query(session["keys"]["step"], payload)
-                kind = f"{kind}"
             report.messages += 1
             report.by_kind[kind] += 1
             if len(got) != 1:
@@ -386,11 +383,8 @@ def run(rom_path: str | Path, messages: int, seed: int = 0, pubsub_fraction: flo
                                          f" allowed {sorted(allowed)}")
             if answer not in SERVICE_CODES and answer not in (OK, "batch"):
                 report.mismatches.append(f"#{i} {kind}: undocumented answer {reply!r:.200}")
-            if step_kind:
-                if answer == OK and kind == "replayed_same":
-                    pass
-                else:
-                    fz.note_reply(kind, payload, reply)
+            if step_kind and kind != "replayed_same":  # a cached reply does not move the session
+                fz.note_reply(kind, payload, reply)
             if progress and (i + 1) % 10000 == 0:
                 print(f"{i + 1} messages, {time.monotonic() - t0:.0f} s, {len(report.mismatches)} mismatches",
                       file=sys.stderr, flush=True)
