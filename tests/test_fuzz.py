@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import io
 import zipfile
-import zlib
 
 import msgpack
 import pytest
@@ -186,15 +185,11 @@ def test_a_mangled_rom_file_is_refused_with_a_rom_error_or_loads_identically(rom
     except RomError as e:
         assert str(e)
         return
-    except zlib.error:  # KNOWN BUG (reported): a corrupt deflate stream of manifest.json escapes as zlib.error;
-        return          # see test_a_corrupt_manifest_stream_is_a_rom_error (xfail) and the registry's wrapper
     from aerorom_service.rom.file import content_hash
 
     assert rom.content_hash == content_hash(rom)  # a file that loads is self-consistent
 
 
-@pytest.mark.xfail(strict=True, raises=zlib.error,
-                   reason="service/rom/file.py reads manifest.json without catching zlib.error (reported to the lead)")
 def test_a_corrupt_manifest_stream_is_a_rom_error(rom_file_bytes):
     from aerorom_service.rom.file import rom_from_bytes
     from aerorom_service.rom.model import RomError

@@ -87,8 +87,6 @@ def test_an_npy_header_declaring_a_huge_shape_is_refused(good):
         rom_from_bytes(data, "npy-bomb.arom")
 
 
-@pytest.mark.xfail(strict=True, raises=MemoryError,
-                   reason="service/rom/file.py does not compare an npy header's shape with the entry size (reported)")
 def test_an_npy_header_declaring_a_huge_shape_is_a_rom_error(good):
     hdr = io.BytesIO()
     np.lib.format.write_array_header_1_0(hdr, {"descr": "<f8", "fortran_order": False, "shape": (2 ** 40,)})

@@ -19,6 +19,7 @@ import hashlib
 import io
 import json
 import zipfile
+import zlib
 from pathlib import Path
 from typing import Any
 
@@ -158,7 +159,7 @@ def rom_from_bytes(data: bytes, source: str = "<bytes>") -> ReducedOrderModel:
         raise fail("no manifest.json; not an aerorom ROM file")
     try:
         manifest = json.loads(_read(zf, MANIFEST, 64 << 20))
-    except (ValueError, zipfile.BadZipFile, OSError, EOFError) as e:
+    except (ValueError, zipfile.BadZipFile, OSError, EOFError, zlib.error) as e:
         raise fail(f"manifest.json is unreadable ({e})") from None
     if not isinstance(manifest, dict) or manifest.get("format") != FORMAT:
         raise fail(f"not an aerorom ROM file (format is {manifest.get('format') if isinstance(manifest, dict) else None!r}, expected {FORMAT!r})")
@@ -182,10 +183,10 @@ def rom_from_bytes(data: bytes, source: str = "<bytes>") -> ReducedOrderModel:
             raise fail(f"manifest entry of array '{name}' is malformed")
         try:
             raw = _read(zf, entry, MAX_TOTAL_BYTES)
-            a = np.lib.format.read_array(io.BytesIO(raw), allow_pickle=False)
+            a = _read_npy(raw)
         except ValueError as e:
             raise fail(f"array '{name}' cannot be read ({e})") from None
-        except (zipfile.BadZipFile, OSError, EOFError, zlib_error()) as e:
+        except (zipfile.BadZipFile, OSError, EOFError, zlib.error) as e:
             raise fail(f"array '{name}' is corrupt ({e})") from None
         if a.dtype.kind not in "fiub" and a.dtype.kind != "U":
             raise fail(f"array '{name}' has unsupported dtype {a.dtype}")
@@ -241,10 +242,23 @@ def rom_from_bytes(data: bytes, source: str = "<bytes>") -> ReducedOrderModel:
     return rom
 
 
-def zlib_error():
-    import zlib
-
-    return zlib.error
+def _read_npy(raw: bytes) -> np.ndarray:
+    """An ``.npy`` entry, refusing pickles and headers that declare more data than the entry holds."""
+    f = io.BytesIO(raw)
+    version = np.lib.format.read_magic(f)
+    if version == (1, 0):
+        shape, fortran, dtype = np.lib.format.read_array_header_1_0(f)
+    elif version in ((2, 0), (3, 0)):
+        shape, fortran, dtype = np.lib.format.read_array_header_2_0(f)
+    else:
+        raise ValueError(f"unsupported .npy version {version}")
+    if dtype.hasobject:
+        raise ValueError("object arrays are not allowed (they would need pickle)")
+    need = int(np.prod(shape, dtype=np.int64)) * dtype.itemsize if shape else dtype.itemsize
+    if need != len(raw) - f.tell():
+        raise ValueError(f"its header declares {shape} of {dtype} ({need} bytes), the entry holds {len(raw) - f.tell()}")
+    f.seek(0)
+    return np.lib.format.read_array(f, allow_pickle=False)
 
 
 def _read(zf: zipfile.ZipFile, name: str, limit: int) -> bytes:
