@@ -76,22 +76,11 @@ def test_a_consistent_file_with_an_inverted_box_is_refused(good):
         rom_from_bytes(forged(good, box_lo=np.asarray(good.box_hi) + 1.0), "box.arom")
 
 
-def test_an_npy_header_declaring_a_huge_shape_is_refused(good):
-    hdr = io.BytesIO()
-    np.lib.format.write_array_header_1_0(hdr, {"descr": "<f8", "fortran_order": False, "shape": (2 ** 40,)})
-    bomb = hdr.getvalue() + b"\x00" * 64
-    data = rezip(rom_bytes(good), lambda n, r: bomb if n == "arrays/delta.npy" else r)
-    # KNOWN BUG (reported): rom_from_bytes lets numpy try to allocate the declared 8 TiB (MemoryError, not
-    # RomError); a declared size that fits in memory would be allocated. The service's registry wraps it.
-    with pytest.raises((RomError, MemoryError)):
-        rom_from_bytes(data, "npy-bomb.arom")
-
-
 def test_an_npy_header_declaring_a_huge_shape_is_a_rom_error(good):
     hdr = io.BytesIO()
     np.lib.format.write_array_header_1_0(hdr, {"descr": "<f8", "fortran_order": False, "shape": (2 ** 40,)})
     data = rezip(rom_bytes(good), lambda n, r: hdr.getvalue() + b"\x00" * 64 if n == "arrays/delta.npy" else r)
-    with pytest.raises(RomError):
+    with pytest.raises(RomError, match="header declares"):
         rom_from_bytes(data, "npy-bomb.arom")
 
 
