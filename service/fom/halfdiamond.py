@@ -100,6 +100,8 @@ class HalfDiamondPiston(FullOrderModel):
     """
 
     kind = "piston-halfdiamond"
+    mach_range = (1.0, float("inf"))
+    mach_range_reason = "finite and > 1 (piston theory is supersonic)"
 
     # -- setup ------------------------------------------------------------------
     def _declare_options(self, options: Options) -> None:
@@ -250,37 +252,3 @@ class HalfDiamondPiston(FullOrderModel):
             )
         return out
 
-    # -- input checks -----------------------------------------------------------
-    def _check_q(self, q: Any, ndim: int) -> np.ndarray:
-        arr = np.asarray(q, dtype=float)
-        m = len(_MODES)
-        expected = "(N, 3)" if ndim == 2 else "(3,)"
-        if arr.ndim != ndim or arr.shape[-1] != m:
-            raise ValueError(
-                f"piston-halfdiamond: modal inputs must have shape {expected} for modes {_MODES}, got shape {arr.shape}"
-            )
-        if not np.all(np.isfinite(arr)):
-            raise ValueError("piston-halfdiamond: modal inputs must be finite (found NaN or inf)")
-        return arr
-
-    def _check_mach(self, conditions: Mapping[str, Any], n: int | None) -> np.ndarray:
-        """Mach as an ``(N,)`` array (a scalar is broadcast); ``n=None`` for a single state."""
-        if not isinstance(conditions, Mapping) or set(conditions) != {"mach"}:
-            got = sorted(conditions) if isinstance(conditions, Mapping) else type(conditions).__name__
-            raise ValueError(f"piston-halfdiamond: conditions must be a mapping with exactly the key 'mach', got {got}")
-        mach = np.asarray(conditions["mach"], dtype=float)
-        if n is None:
-            if mach.size != 1:
-                raise ValueError(f"piston-halfdiamond: steady() needs one Mach number, got shape {mach.shape}")
-            mach = mach.reshape(1)
-        elif mach.ndim == 0:
-            mach = np.full(n, float(mach))
-        elif mach.shape != (n,):
-            raise ValueError(
-                f"piston-halfdiamond: conditions['mach'] must be a scalar or have shape ({n},) like the modal "
-                f"inputs, got shape {mach.shape}"
-            )
-        if not np.all(np.isfinite(mach)) or np.any(mach <= 1.0):
-            bad = mach[~(np.isfinite(mach) & (mach > 1.0))][0]
-            raise ValueError(f"piston-halfdiamond: Mach must be finite and > 1 (piston theory is supersonic), got {bad!r}")
-        return mach

@@ -92,6 +92,47 @@ class FullOrderModel(ABC):
         """A number of steps after which a step response has settled (hint for the builder)."""
         return 2000
 
+    # -- input checks shared by the plugins ----------------------------------
+    #: the Mach range ``lo < M <= hi`` a model accepts, and why (for the error message)
+    mach_range: tuple[float, float] = (0.0, float("inf"))
+    mach_range_reason: str = ""
+
+    def _check_q(self, q: Any, ndim: int) -> np.ndarray:
+        """Modal inputs as a float array of shape ``(N, m)`` (``ndim=2``) or ``(m,)``, finite."""
+        m = len(self.info.modes)
+        arr = np.asarray(q, dtype=float)
+        expected = f"(N, {m})" if ndim == 2 else f"({m},)"
+        if arr.ndim != ndim or arr.shape[-1] != m:
+            raise ValueError(
+                f"{self.kind}: modal inputs must have shape {expected} for modes {self.info.modes}, got shape {arr.shape}"
+            )
+        if not np.all(np.isfinite(arr)):
+            raise ValueError(f"{self.kind}: modal inputs must be finite (found NaN or inf)")
+        return arr
+
+    def _check_mach(self, conditions: Mapping[str, Any], n: int | None) -> np.ndarray:
+        """Mach as an ``(N,)`` array (a scalar is broadcast); ``n=None`` for a single state; within ``mach_range``."""
+        if not isinstance(conditions, Mapping) or set(conditions) != {"mach"}:
+            got = sorted(conditions) if isinstance(conditions, Mapping) else type(conditions).__name__
+            raise ValueError(f"{self.kind}: conditions must be a mapping with exactly the key 'mach', got {got}")
+        mach = np.asarray(conditions["mach"], dtype=float)
+        if n is None:
+            if mach.size != 1:
+                raise ValueError(f"{self.kind}: steady() needs one Mach number, got shape {mach.shape}")
+            mach = mach.reshape(1)
+        elif mach.ndim == 0:
+            mach = np.full(n, float(mach))
+        elif mach.shape != (n,):
+            raise ValueError(
+                f"{self.kind}: conditions['mach'] must be a scalar or have shape ({n},) like the modal inputs, "
+                f"got shape {mach.shape}"
+            )
+        lo, hi = self.mach_range
+        ok = np.isfinite(mach) & (mach > lo) & (mach <= hi)
+        if not np.all(ok):
+            raise ValueError(f"{self.kind}: Mach must be {self.mach_range_reason}, got {mach[~ok][0]!r}")
+        return mach
+
     # -- provenance ---------------------------------------------------------
     def provenance(self) -> dict[str, Any]:
         """Everything that determines this model's results (goes in ROM files and cache keys)."""

@@ -178,6 +178,8 @@ class AgardWing(FullOrderModel):
     """
 
     kind = "agard-wing"
+    mach_range = (0.1, 5.0)
+    mach_range_reason = "within (0.1, 5] (the model is calibrated for 0.3-3)"
 
     # -- setup ------------------------------------------------------------------
     def _declare_options(self, options: Options) -> None:
@@ -501,36 +503,3 @@ class AgardWing(FullOrderModel):
         cl, cd, cm = self.section_coefficients(m, np.full((1, self.y.size), float(alpha)))
         return cl[0], cd[0], cm[0]
 
-    # -- input checks -----------------------------------------------------------
-    def _check_q(self, q: Any, ndim: int) -> np.ndarray:
-        arr = np.asarray(q, dtype=float)
-        expected = "(N, 3)" if ndim == 2 else "(3,)"
-        if arr.ndim != ndim or arr.shape[-1] != len(_MODES):
-            raise ValueError(f"{self.kind}: modal inputs must have shape {expected} for modes {_MODES}, got shape {arr.shape}")
-        if not np.all(np.isfinite(arr)):
-            raise ValueError(f"{self.kind}: modal inputs must be finite (found NaN or inf)")
-        return arr
-
-    def _check_mach(self, conditions: Mapping[str, Any], n: int | None) -> np.ndarray:
-        """Mach as an ``(N,)`` array (a scalar is broadcast); ``n=None`` for a single state."""
-        if not isinstance(conditions, Mapping) or set(conditions) != {"mach"}:
-            got = sorted(conditions) if isinstance(conditions, Mapping) else type(conditions).__name__
-            raise ValueError(f"{self.kind}: conditions must be a mapping with exactly the key 'mach', got {got}")
-        mach = np.asarray(conditions["mach"], dtype=float)
-        if n is None:
-            if mach.size != 1:
-                raise ValueError(f"{self.kind}: steady() needs one Mach number, got shape {mach.shape}")
-            mach = mach.reshape(1)
-        elif mach.ndim == 0:
-            mach = np.full(n, float(mach))
-        elif mach.shape != (n,):
-            raise ValueError(
-                f"{self.kind}: conditions['mach'] must be a scalar or have shape ({n},) like the modal inputs, "
-                f"got shape {mach.shape}"
-            )
-        ok = np.isfinite(mach) & (mach >= 0.1) & (mach <= 5.0)
-        if not np.all(ok):
-            raise ValueError(
-                f"{self.kind}: Mach must be within [0.1, 5] (the model is calibrated for 0.3-3), got {mach[~ok][0]!r}"
-            )
-        return mach
