@@ -16,11 +16,8 @@ samples), ``"D"``/``"linear"`` (``y_conv`` alone).
 
 from __future__ import annotations
 
-import hashlib
-import json
 import os
 import time
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
@@ -29,7 +26,6 @@ import numpy as np
 
 from .build.sampling import latin_hypercube
 from .campaign.runner import RunSpec, run_all, sinusoid_inputs
-from .fom import create_model
 from .metrics import l1_error, linf_error
 from .online.evaluator import Simulation, SimulationOptions
 from .progress import Progress
@@ -65,14 +61,8 @@ class SinusoidCase:
         return tuple(a + o if p else a for a, o, p in zip(self.amplitudes, off, ph))
 
     def inputs(self, dt: float) -> np.ndarray:
-        """Modal inputs ``(n_steps, m)``; for plain cases exactly the runner's ``sinusoid_inputs``."""
-        if self.plain:
-            return sinusoid_inputs(self.amplitudes, self.omegas, self.n_steps, dt)
-        m = len(self.amplitudes)
-        t = (np.arange(self.n_steps) + 1.0) * dt
-        off = np.asarray(self.offsets or [0.0] * m)
-        ph = np.asarray(self.phases or [0.0] * m)
-        return off[None, :] + np.asarray(self.amplitudes)[None, :] * np.sin(np.outer(t, self.omegas) + ph[None, :])
+        """Modal inputs ``(n_steps, m)``, exactly the runner's ``sinusoid_inputs``."""
+        return sinusoid_inputs(self.amplitudes, self.omegas, self.n_steps, dt, self.offsets, self.phases)
 
 
 def one_sided(lo: float, hi: float) -> bool:
@@ -131,21 +121,6 @@ def make_case(
     )
 
 
-def _signal_key(model_key: Mapping[str, Any], case: SinusoidCase) -> str:
-    blob = json.dumps({"validation": 1, "model": model_key, "case": case.__dict__}, sort_keys=True, default=str)
-    return hashlib.sha256(blob.encode()).hexdigest()
-
-
-def _simulate_cases(settings: Mapping[str, Any], cases: Sequence[SinusoidCase]) -> list[np.ndarray]:
-    model = create_model(dict(settings))
-    info = model.info
-    out = []
-    for c in cases:
-        cond = {n: np.full(c.n_steps, v) for n, v in zip(info.conditions, c.conditions)}
-        out.append(model.simulate(cond, c.inputs(info.dt)))
-    return out
-
-
 def truth_runs(
     settings: Mapping[str, Any],
     conditions: Sequence[str],
@@ -156,50 +131,10 @@ def truth_runs(
     label: str = "truth runs",
     progress: bool | None = None,
 ) -> list[np.ndarray]:
-    """The model's histories for every case: plain sinusoids through the runner (cached, parallel);
-    offset/phased ones (one-sided boxes) here, cached the same way under their own keys."""
-    plain = [k for k, c in enumerate(cases) if c.plain]
-    other = [k for k, c in enumerate(cases) if not c.plain]
-    out: list[np.ndarray | None] = [None] * len(cases)
-    if plain:
-        specs = [RunSpec("sinusoid", conditions=tuple(zip(conditions, cases[k].conditions)),
-                         amplitudes=cases[k].amplitudes, omegas=cases[k].omegas, n_steps=cases[k].n_steps)
-                 for k in plain]
-        for k, v in zip(plain, run_all(settings, specs, workers=workers, cache_dir=cache_dir, label=label,
-                                       progress=progress)):
-            out[k] = v
-    if other:
-        model_key = create_model(dict(settings)).provenance()
-        cache = Path(cache_dir) if cache_dir is not None else None
-        todo = []
-        for k in other:
-            path = cache / f"v-{_signal_key(model_key, cases[k])}.npy" if cache is not None else None
-            if path is not None and path.exists():
-                try:
-                    out[k] = np.load(path, allow_pickle=False)
-                    continue
-                except (ValueError, OSError):
-                    path.unlink(missing_ok=True)
-            todo.append(k)
-        with Progress(len(todo), label, enabled=progress) as bar:
-            if workers > 1 and len(todo) > 1:
-                batches = [todo[i :: workers] for i in range(workers)]
-                with ProcessPoolExecutor(max_workers=workers) as pool:
-                    futs = [(b, pool.submit(_simulate_cases, dict(settings), [cases[k] for k in b])) for b in batches]
-                    results = [(k, v) for b, f in futs for k, v in zip(b, f.result())]
-            else:
-                results = [(k, _simulate_cases(settings, [cases[k]])[0]) for k in todo]
-            for k, v in results:
-                out[k] = v
-                if cache is not None:
-                    cache.mkdir(parents=True, exist_ok=True)
-                    path = cache / f"v-{_signal_key(model_key, cases[k])}.npy"
-                    tmp = path.with_name(path.name + f".{os.getpid()}.tmp")
-                    with open(tmp, "wb") as f:
-                        np.save(f, v, allow_pickle=False)
-                    tmp.replace(path)
-                bar.advance()
-    return out  # type: ignore[return-value]
+    """The model's histories for every case, through the cached, parallel runner."""
+    specs = [RunSpec("sinusoid", conditions=tuple(zip(conditions, c.conditions)), amplitudes=c.amplitudes,
+                     omegas=c.omegas, offsets=c.offsets, phases=c.phases, n_steps=c.n_steps) for c in cases]
+    return run_all(settings, specs, workers=workers, cache_dir=cache_dir, label=label, progress=progress)
 
 
 @dataclass

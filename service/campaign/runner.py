@@ -42,7 +42,8 @@ class RunSpec:
       ``method="steady"`` asks the model's steady solve (falls back to ramp-and-hold
       when the model has none); ``"ramp"`` always ramps smoothly to ``q`` over
       ``ramp_steps`` and holds (seed fig. 2.8);
-    * ``"sinusoid"``: ``q_i = a_i sin(omega_i t)``, ``t = (n + 1) dt``, for ``n_steps`` rows; returns ``(n_steps, p)``.
+    * ``"sinusoid"``: ``q_i = offset_i + a_i sin(omega_i t + phase_i)``, ``t = (n + 1) dt``, for ``n_steps``
+      rows (no offsets or phases: the plain sinusoid of table 3.3); returns ``(n_steps, p)``.
     """
 
     kind: str
@@ -52,13 +53,16 @@ class RunSpec:
     q: tuple[float, ...] = ()
     amplitudes: tuple[float, ...] = ()
     omegas: tuple[float, ...] = ()
+    offsets: tuple[float, ...] = ()
+    phases: tuple[float, ...] = ()
     n_steps: int = 0
     method: str = "steady"
     ramp_steps: int = 200
     settle_tol: float = 1e-9
 
     def key(self, model: Mapping[str, Any]) -> str:
-        blob = json.dumps({"runner": RUNNER_VERSION, "model": model, "spec": self.__dict__}, sort_keys=True, default=str)
+        spec = {k: v for k, v in self.__dict__.items() if not (k in ("offsets", "phases") and not v)}
+        blob = json.dumps({"runner": RUNNER_VERSION, "model": model, "spec": spec}, sort_keys=True, default=str)
         return hashlib.sha256(blob.encode()).hexdigest()
 
 
@@ -69,9 +73,16 @@ def default_cache_dir() -> Path:
     return Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "aerorom" / "runs"
 
 
-def sinusoid_inputs(amplitudes: Sequence[float], omegas: Sequence[float], n_steps: int, dt: float) -> np.ndarray:
+def sinusoid_inputs(amplitudes: Sequence[float], omegas: Sequence[float], n_steps: int, dt: float,
+                    offsets: Sequence[float] = (), phases: Sequence[float] = ()) -> np.ndarray:
+    """``q_i = offset_i + a_i sin(omega_i t + phase_i)`` at ``t = (n + 1) dt``, shape ``(n_steps, m)``."""
     t = (np.arange(n_steps) + 1.0) * dt
-    return np.asarray(amplitudes)[None, :] * np.sin(np.outer(t, np.asarray(omegas)))
+    if not any(offsets) and not any(phases):
+        return np.asarray(amplitudes)[None, :] * np.sin(np.outer(t, np.asarray(omegas)))
+    m = len(amplitudes)
+    off = np.asarray(offsets or [0.0] * m)
+    ph = np.asarray(phases or [0.0] * m)
+    return off[None, :] + np.asarray(amplitudes)[None, :] * np.sin(np.outer(t, omegas) + ph[None, :])
 
 
 def ramp_hold_inputs(q: np.ndarray, ramp_steps: int, hold_steps: int) -> np.ndarray:
@@ -91,7 +102,7 @@ def execute(model: FullOrderModel, spec: RunSpec) -> np.ndarray:
         q[:, spec.mode] = spec.sign
         return model.simulate({k: np.full(spec.n_steps, v) for k, v in cond.items()}, q)
     if spec.kind == "sinusoid":
-        q = sinusoid_inputs(spec.amplitudes, spec.omegas, spec.n_steps, info.dt)
+        q = sinusoid_inputs(spec.amplitudes, spec.omegas, spec.n_steps, info.dt, spec.offsets, spec.phases)
         return model.simulate({k: np.full(spec.n_steps, v) for k, v in cond.items()}, q)
     if spec.kind == "steady":
         qv = np.asarray(spec.q, dtype=np.float64)
