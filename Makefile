@@ -5,7 +5,7 @@ BIN     := $(VENV)/bin
 STAMP   := $(VENV)/.installed
 export RERUN_ANALYTICS ?= 0
 
-.PHONY: env demo test bench clean
+.PHONY: env demo test bench fuzz clean
 
 $(STAMP): pyproject.toml
 	$(PY) -m venv $(VENV)
@@ -25,6 +25,9 @@ test: $(STAMP)
 
 bench: $(STAMP)
 	$(BIN)/python -m aerorom_service.bench --out docs/benchmarks.md
+
+fuzz: $(STAMP)
+	$(BIN)/python -m aerorom_service.serve.fuzz --messages 100000 --seed 1
 
 clean:
 	rm -rf $(VENV) .cache .pytest_cache .hypothesis
