@@ -8,9 +8,7 @@ from __future__ import annotations
 
 import json
 import os
-import queue
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -21,51 +19,16 @@ import zenoh
 
 from aerorom_client import protocol as P
 from aerorom_client.config import zenoh_config
+from aerorom_service.serve.process import LineReader as _Reader
+from aerorom_service.serve.process import free_port
 
 ROOT = Path(__file__).resolve().parents[1]
 PY = sys.executable
 START_TIMEOUT = 60.0
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def endpoint(port: int) -> str:
     return f"tcp/127.0.0.1:{port}"
-
-
-class _Reader:
-    """Collects a process's stdout lines in a thread, so waits can be bounded."""
-
-    def __init__(self, stream):
-        self.lines: list[str] = []
-        self._q: queue.Queue = queue.Queue()
-        self._t = threading.Thread(target=self._run, args=(stream,), daemon=True)
-        self._t.start()
-
-    def _run(self, stream) -> None:
-        for line in stream:
-            self.lines.append(line)
-            self._q.put(line)
-        self._q.put(None)
-
-    def wait_for(self, text: str, timeout: float) -> str:
-        deadline = time.monotonic() + timeout
-        while True:
-            left = deadline - time.monotonic()
-            if left <= 0:
-                raise TimeoutError(f"no line containing {text!r} within {timeout} s; got {self.lines!r}")
-            try:
-                line = self._q.get(timeout=left)
-            except queue.Empty:
-                continue
-            if line is None:
-                raise RuntimeError(f"process ended before printing {text!r}; output: {''.join(self.lines)}")
-            if text in line:
-                return line
 
 
 class ServiceProcess:

@@ -22,8 +22,6 @@ from __future__ import annotations
 
 import json
 import os
-import queue
-import socket
 import subprocess
 import sys
 import tempfile
@@ -33,16 +31,13 @@ from pathlib import Path
 
 import numpy as np
 
+from ..serve.process import LineReader, free_port
+
 PREFIX = "benchsrv"
 START_TIMEOUT = 60.0
 
 
 # -- helpers -----------------------------------------------------------------
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def stats(us) -> dict:
@@ -65,30 +60,9 @@ class Proc:
     def __init__(self, cmd: list[str], env: dict | None = None, stdin: bool = False):
         self.p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stdin=subprocess.PIPE if stdin else subprocess.DEVNULL,
                                   text=True, env=env)
-        self.lines: list[str] = []
-        self._q: queue.Queue = queue.Queue()
-        threading.Thread(target=self._read, daemon=True).start()
-
-    def _read(self) -> None:
-        for line in self.p.stdout:
-            self.lines.append(line)
-            self._q.put(line)
-        self._q.put(None)
-
-    def wait_for(self, text: str, timeout: float) -> str:
-        deadline = time.monotonic() + timeout
-        while True:
-            left = deadline - time.monotonic()
-            if left <= 0:
-                raise TimeoutError(f"no line with {text!r} within {timeout} s: {self.lines!r}")
-            try:
-                line = self._q.get(timeout=left)
-            except queue.Empty:
-                continue
-            if line is None:
-                raise RuntimeError(f"process ended before {text!r}: {''.join(self.lines)}")
-            if text in line:
-                return line
+        self.out = LineReader(self.p.stdout)
+        self.lines = self.out.lines
+        self.wait_for = self.out.wait_for
 
     def send(self, text: str) -> None:
         self.p.stdin.write(text + "\n")
