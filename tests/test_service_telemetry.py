@@ -97,7 +97,7 @@ def recorded(served_rom_file, tmp_path_factory):
         sids = (a.id, b.id)
     finally:
         code = proc.stop()  # SIGTERM
-    proc.out._t.join(timeout=10)  # the last lines of its stdout (what it recorded)
+    proc.out.join(timeout=10)  # the last lines of its stdout (what it recorded)
     assert code == 0, proc.log()
     logs = sorted((tmp / "logs").glob("*.mcap"))
     assert len(logs) == 1, logs

@@ -24,13 +24,18 @@ class LineReader:
     def __init__(self, stream):
         self.lines: list[str] = []
         self._q: queue.Queue = queue.Queue()
-        threading.Thread(target=self._run, args=(stream,), daemon=True).start()
+        self._t = threading.Thread(target=self._run, args=(stream,), daemon=True)
+        self._t.start()
 
     def _run(self, stream) -> None:
         for line in stream:
             self.lines.append(line)
             self._q.put(line)
         self._q.put(None)
+
+    def join(self, timeout: float) -> None:
+        """Wait (at most ``timeout`` s) until the stream has ended and every line is in ``lines``."""
+        self._t.join(timeout=timeout)
 
     def wait_for(self, text: str, timeout: float) -> str:
         """The first line containing ``text``; ``TimeoutError`` after ``timeout`` s, ``RuntimeError`` if the stream ends."""
