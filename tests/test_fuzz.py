@@ -214,7 +214,8 @@ def test_the_service_refuses_a_rom_file_with_a_corrupt_manifest_stream_with_a_ro
 
 @pytest.mark.filterwarnings("ignore::UserWarning")  # zipfile: duplicate names are part of the point
 @settings(max_examples=100, deadline=None, suppress_health_check=list(HealthCheck), derandomize=True)
-@given(st.dictionaries(st.text(max_size=12), values, max_size=8), st.lists(st.text(max_size=10), max_size=3))
+@given(st.dictionaries(st.text(max_size=12), values, max_size=8),
+       st.lists(st.text(st.characters(blacklist_characters="\x00"), max_size=10), max_size=3))  # zipfile cannot write NUL names
 def test_a_crafted_zip_with_any_manifest_is_refused_with_a_rom_error(manifest, names):
     import json
 
