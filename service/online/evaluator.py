@@ -35,6 +35,7 @@ __all__ = [
     "OutOfBoxError",
     "VARIANTS",
     "BatchResult",
+    "FIELDS",
     "step_many",
     "OUT_OF_BOX_POLICIES",
 ]
@@ -42,7 +43,9 @@ __all__ = [
 #: variant name -> correction set key (``None``: linear ROM, ``f_c = 1``); seed tables 3.4, 4.5
 VARIANTS = {"corrected": "fom", "C": "fom", "B": "simplified", "linear": None, "D": None, "A": "direct"}
 OUT_OF_BOX_POLICIES = ("clamp", "extrapolate", "error")
-_FIELDS = ("outputs", "y_conv", "y_lin", "fc", "y_corr", "q0")
+#: the per-output fields of a step, in the row order of ``BatchResult.rows``
+FIELDS = ("outputs", "y_conv", "y_lin", "fc", "y_corr", "q0")
+_FIELDS = FIELDS
 _ZERO_INDEX = np.zeros(1, dtype=np.int64)
 
 

@@ -34,8 +34,7 @@ import numpy as np
 
 from aerorom_client import protocol as P
 
-from ..online import evaluator as _evaluator
-from ..online.evaluator import InputError, OutOfBoxError, Simulation, SimulationOptions, step_many
+from ..online.evaluator import FIELDS, InputError, OutOfBoxError, Simulation, SimulationOptions, step_many
 from .registry import RomEntry
 
 __all__ = ["ServedSession", "make_simulation", "step_batch", "SNAPSHOT_KIND"]
@@ -45,7 +44,7 @@ SNAPSHOT_KIND = "aerorom-session-snapshot"
 
 _perf = time.perf_counter
 #: row index of each field in ``BatchResult.rows`` (the evaluator's field order)
-_ROW = {f: k for k, f in enumerate(getattr(_evaluator, "_FIELDS", ("outputs", "y_conv", "y_lin", "fc", "y_corr", "q0")))}
+_ROW = {f: k for k, f in enumerate(FIELDS)}
 
 
 def make_simulation(entry: RomEntry, options: dict) -> Simulation:
