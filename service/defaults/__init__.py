@@ -2,7 +2,8 @@
 
 Its configuration ships inside the package (``hypersonic_halfdiamond.toml``;
 ``examples/hypersonic_halfdiamond.toml`` links to it). The built file is kept
-in ``$AEROROM_HOME/roms`` (default ``~/.cache/aerorom/roms``) under a name
+in ``$AEROROM_HOME/roms`` (default ``~/.cache/aerorom/roms``; ``$AEROROM_DEFAULT_ROM``
+overrides the path) under a name
 that carries the configuration's hash, so a changed configuration or a new
 aerorom version never serves a stale ROM.
 """
@@ -26,6 +27,10 @@ def aerorom_home() -> Path:
 
 
 def default_rom_path() -> Path:
+    """``$AEROROM_DEFAULT_ROM`` if set, else a file in ``$AEROROM_HOME/roms`` named after the config's hash."""
+    env = os.environ.get("AEROROM_DEFAULT_ROM")
+    if env:
+        return Path(env)
     from .. import __version__
 
     digest = hashlib.sha256(DEFAULT_CONFIG.read_bytes() + __version__.encode()).hexdigest()[:12]
@@ -44,5 +49,6 @@ def ensure_default_rom(progress: bool | None = None, quiet: bool = False) -> Pat
     if not quiet:
         print(f"building the default ROM (seed chapter 3) -> {path}", flush=True)
     rom, _ = build_from_config(load_config(DEFAULT_CONFIG), progress=progress)
+    path.parent.mkdir(parents=True, exist_ok=True)
     save_rom(rom, path)
     return path

@@ -432,7 +432,7 @@ def main(argv=None) -> int:
     ap.add_argument("--json", default=None, help="write the report as JSON here too")
     a = ap.parse_args(argv)
     if a.rom is None:
-        from .registry import ensure_default_rom
+        from ..defaults import ensure_default_rom
 
         a.rom = str(ensure_default_rom())
     report = run(a.rom, a.messages, seed=a.seed, log_path=a.log, progress=True)

@@ -10,56 +10,21 @@ A ROM is found by id, name (when unambiguous) or content hash.
 from __future__ import annotations
 
 import logging
-import os
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterable
 
 from aerorom_client.protocol import finite_or_none
 
+from ..defaults import default_rom_path, ensure_default_rom
 from ..rom.file import load_rom
 from ..rom.model import ReducedOrderModel, RomError
 
-__all__ = ["RomEntry", "Registry", "default_rom_path", "ensure_default_rom", "ROM_SUFFIX"]
+__all__ = ["RomEntry", "Registry", "ROM_SUFFIX"]
 
 log = logging.getLogger("aerorom.serve")
 
 ROM_SUFFIX = ".arom"
-
-
-def default_rom_path() -> Path:
-    """Where the embedded default ROM lives: ``$AEROROM_DEFAULT_ROM``, else :func:`aerorom_service.defaults.default_rom_path`.
-
-    The latter is the file ``make demo`` and ``aerorom`` build on first use
-    (``$AEROROM_HOME/roms``, default ``~/.cache/aerorom/roms``), so the
-    service never builds a second copy.
-    """
-    env = os.environ.get("AEROROM_DEFAULT_ROM")
-    if env:
-        return Path(env)
-    from ..defaults import default_rom_path as packaged
-
-    return packaged()
-
-
-def ensure_default_rom() -> Path:
-    """The default ROM's file, built from the packaged chapter-3 configuration first if absent."""
-    from ..defaults import DEFAULT_CONFIG
-
-    path = default_rom_path()
-    if path.is_file():
-        return path
-    if not DEFAULT_CONFIG.is_file():
-        raise RomError(f"no ROM given, the default ROM {path} is absent and its config {DEFAULT_CONFIG} is missing")
-    log.info("building the default ROM %s from %s (first use; takes a while)", path, DEFAULT_CONFIG)
-    from ..build.builder import build_from_config
-    from ..build.config import load_config
-    from ..rom.file import save_rom
-
-    rom, _ = build_from_config(load_config(DEFAULT_CONFIG, []), progress=False)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    save_rom(rom, path)
-    return path
 
 
 def variants_of(rom: ReducedOrderModel) -> list[str]:
@@ -127,7 +92,9 @@ class Registry:
             else:
                 raise RomError(f"ROM path {p} is neither a file nor a folder")
         if not files:
-            files = [ensure_default_rom()]
+            if not default_rom_path().is_file():
+                log.info("building the default ROM %s (first use; takes a while)", default_rom_path())
+            files = [ensure_default_rom(progress=False, quiet=True)]
         roms = []
         for f in files:
             try:

@@ -107,7 +107,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.rom:
         rom = load_rom(args.rom)
     else:
-        from ..serve.registry import ensure_default_rom
+        from ..defaults import ensure_default_rom
 
         rom = load_rom(ensure_default_rom())
     print(f"{args.steps} steps, one every {args.period_us:g} us; microseconds")

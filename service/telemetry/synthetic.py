@@ -183,7 +183,7 @@ def main(argv=None) -> int:
     if args.rom:
         rom = load_rom(args.rom)
     else:
-        from ..serve.registry import ensure_default_rom
+        from ..defaults import ensure_default_rom
 
         rom = load_rom(ensure_default_rom())
     mcap_path, rrd_path = record_demo(rom, args.out, n=args.steps, encoding=args.encoding)
