@@ -46,6 +46,8 @@ def _cmd_build(args) -> int:
 
 
 def _rom_summary(rom) -> dict:
+    from .serve.registry import variants_of
+
     return {
         "name": rom.name,
         "content_hash": rom.content_hash,
@@ -63,8 +65,7 @@ def _rom_summary(rom) -> dict:
                 "points": [[int(s.x_train.shape[0]) for s in row] for row in c.surfaces]}
             for k, c in rom.corrections.items()
         },
-        "variants": ["linear"] + [v for v, key in (("corrected", "fom"), ("B", "simplified")) if key in rom.corrections]
-        + (["A"] if _simplified_settings(rom) else []),
+        "variants": variants_of(rom) + (["A"] if _simplified_settings(rom) else []),  # A: offline only
     }
 
 
