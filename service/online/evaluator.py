@@ -45,7 +45,6 @@ VARIANTS = {"corrected": "fom", "C": "fom", "B": "simplified", "linear": None, "
 OUT_OF_BOX_POLICIES = ("clamp", "extrapolate", "error")
 #: the per-output fields of a step, in the row order of ``BatchResult.rows``
 FIELDS = ("outputs", "y_conv", "y_lin", "fc", "y_corr", "q0")
-_FIELDS = FIELDS
 _ZERO_INDEX = np.zeros(1, dtype=np.int64)
 
 
@@ -203,12 +202,12 @@ class Simulation:
         x[: self._nc] = self._conditions_row(conditions)
         x[self._nc :] = self._modes_row(q)
         mask = self._check_one(x)
-        rows = np.empty((len(_FIELDS), self._p))
+        rows = np.empty((len(FIELDS), self._p))
         weights = np.empty(self._conv.channels[0])
         var = np.empty(self._p) if self.options.fc_variance else None
         self._advance(x, rows, weights, var, mask)
         return StepResult(n=self.n, weights=weights, out_of_box=mask, fc_variance=var,
-                          **{f: rows[k] for k, f in enumerate(_FIELDS)})
+                          **{f: rows[k] for k, f in enumerate(FIELDS)})
 
     def run(self, conditions, q) -> RunResult:
         """Advance ``N`` steps: ``conditions`` ``(N, n_conditions)`` or a mapping of ``(N,)`` arrays, ``q`` ``(N, m)``.
@@ -229,13 +228,13 @@ class Simulation:
         X[:, self._nc :] = qa
         masks = self._check(X, where="row {i}: ")
         S, p = self._conv.channels
-        rows = np.empty((N, len(_FIELDS), p))
+        rows = np.empty((N, len(FIELDS), p))
         weights = np.empty((N, S))
         var = np.empty((N, p)) if self.options.fc_variance else None
         for i in range(N):
             self._advance(X[i], rows[i], weights[i], None if var is None else var[i], int(masks[i]))
         names = {"outputs": self.rom.outputs, "modes": self.rom.modes, "conditions": self.rom.conditions}
-        fields = {f: np.ascontiguousarray(rows[:, k]) for k, f in enumerate(_FIELDS)}
+        fields = {f: np.ascontiguousarray(rows[:, k]) for k, f in enumerate(FIELDS)}
         return RunResult(weights=weights, out_of_box=masks, fc_variance=var, names=names, **fields)
 
     # -- internals ----------------------------------------------------------
@@ -409,7 +408,7 @@ class Simulation:
 
 @dataclass
 class BatchResult:
-    """One step of several runs: row ``b`` belongs to ``sims[b]`` (``rows[b]`` holds ``_FIELDS`` x p)."""
+    """One step of several runs: row ``b`` belongs to ``sims[b]`` (``rows[b]`` holds ``FIELDS`` x p)."""
 
     rows: np.ndarray  # (B, 6, p): outputs, y_conv, y_lin, fc, y_corr, q0
     weights: np.ndarray  # (B, S)
@@ -418,7 +417,7 @@ class BatchResult:
 
     def result(self, b: int, n: int) -> StepResult:
         return StepResult(n=n, weights=self.weights[b], out_of_box=int(self.out_of_box[b]),
-                          **{f: self.rows[b, k] for k, f in enumerate(_FIELDS)})
+                          **{f: self.rows[b, k] for k, f in enumerate(FIELDS)})
 
 
 def step_many(sims: Sequence[Simulation], X: np.ndarray) -> BatchResult:
@@ -444,7 +443,7 @@ def step_many(sims: Sequence[Simulation], X: np.ndarray) -> BatchResult:
     X = np.ascontiguousarray(X, dtype=np.float64)
     if X.shape != (B, nc + m):
         raise InputError(f"step_many: inputs must have shape ({B}, {nc + m}), got {X.shape}")
-    rows = np.zeros((B, len(_FIELDS), p))
+    rows = np.zeros((B, len(FIELDS), p))
     weights = np.zeros((B, S))
     errors: list = [None] * B
     if first._fc_source is not None or opts.fc_variance:
@@ -494,7 +493,7 @@ def step_many(sims: Sequence[Simulation], X: np.ndarray) -> BatchResult:
             for j in range(k):
                 W[j] = first._blend.weights(float(mach[j]))
     out = rows[ok]
-    outputs, y_conv, y_lin, fc, y_corr, q0 = (out[:, f] for f in range(len(_FIELDS)))
+    outputs, y_conv, y_lin, fc, y_corr, q0 = (out[:, f] for f in range(len(FIELDS)))
     _q0_many(first, mach, q0)
     region = _regions_many(first, mach, k)
     single = (W[:, 0] == 1.0) | (W[:, -1] == 1.0) if S > 1 else np.ones(k, dtype=bool)
