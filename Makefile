@@ -5,7 +5,7 @@ BIN     := $(VENV)/bin
 STAMP   := $(VENV)/.installed
 export RERUN_ANALYTICS ?= 0
 
-.PHONY: env demo test bench fuzz clean
+.PHONY: env demo test bench fuzz openfoam openfoam-study clean
 
 $(STAMP): pyproject.toml
 	$(PY) -m venv $(VENV)
@@ -28,6 +28,18 @@ bench: $(STAMP)
 
 fuzz: $(STAMP)
 	$(BIN)/python -m aerorom_service.serve.fuzz --messages 100000 --seed 1
+
+# Debian's OpenFOAM (only the CFD full-order model needs it; about 20 s, ~510 MB); a no-op when present
+openfoam:
+	@command -v rhoCentralFoam >/dev/null 2>&1 || { command -v apt-get >/dev/null 2>&1 && \
+	  (DEBIAN_FRONTEND=noninteractive apt-get install -y -q openfoam >/dev/null || \
+	   { apt-get update -q >/dev/null && DEBIAN_FRONTEND=noninteractive apt-get install -y -q openfoam >/dev/null; }) ; } || \
+	  { echo "make openfoam: could not install Debian's openfoam package (apt-get missing or failed)"; exit 1; }
+	@echo "OpenFOAM: $$(dpkg-query -W -f='$${Version}' openfoam 2>/dev/null)"
+
+# seed chapter 3 on OpenFOAM: mesh check, campaign (stored in examples/campaigns), validation -> docs/studies/openfoam.md
+openfoam-study: $(STAMP) openfoam
+	$(BIN)/python examples/openfoam_study.py
 
 clean:
 	rm -rf $(VENV) .cache .pytest_cache .hypothesis

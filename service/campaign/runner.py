@@ -98,9 +98,7 @@ def execute(model: FullOrderModel, spec: RunSpec) -> np.ndarray:
     m = len(info.modes)
     cond = dict(spec.conditions)
     if spec.kind == "step":
-        q = np.zeros((spec.n_steps, m))
-        q[:, spec.mode] = spec.sign
-        return model.simulate({k: np.full(spec.n_steps, v) for k, v in cond.items()}, q)
+        return model.step_response(cond, spec.mode, spec.sign, spec.n_steps)
     if spec.kind == "sinusoid":
         q = sinusoid_inputs(spec.amplitudes, spec.omegas, spec.n_steps, info.dt, spec.offsets, spec.phases)
         return model.simulate({k: np.full(spec.n_steps, v) for k, v in cond.items()}, q)

@@ -8,6 +8,7 @@ from typing import Any, Mapping
 
 from .halfdiamond import HalfDiamondPiston
 from .interface import FullOrderModel, ModelInfo
+from .openfoam import OpenFoamHalfDiamond
 from .riccati import RiccatiCircuit
 from .segments import MethodOfSegments
 from .wing import AgardWing
@@ -22,6 +23,7 @@ __all__ = [
     "RiccatiCircuit",
     "AgardWing",
     "MethodOfSegments",
+    "OpenFoamHalfDiamond",
 ]
 
 #: registry key (``fom.model`` in configs) -> plugin class
@@ -66,3 +68,4 @@ register_model(HalfDiamondPiston)
 register_model(RiccatiCircuit)
 register_model(AgardWing)
 register_model(MethodOfSegments)
+register_model(OpenFoamHalfDiamond)

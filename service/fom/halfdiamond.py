@@ -19,7 +19,7 @@ from ..options import Options
 from .atmosphere import standard_atmosphere
 from .interface import FullOrderModel, ModelInfo
 
-__all__ = ["HalfDiamondPiston", "piston_gauge_pressure"]
+__all__ = ["HalfDiamondPiston", "piston_gauge_pressure", "section_loads", "mode_shapes"]
 
 _MODES = ("q1", "q2", "q3")
 _OUTPUTS = ("cl", "cd", "cm", "gaf1", "gaf2", "gaf3")
@@ -57,6 +57,31 @@ def _power(base: np.ndarray, exponent: float) -> np.ndarray:
         if n:
             square = square * square
     return result
+
+
+def section_loads(x: np.ndarray, dx: float, z_u: np.ndarray, dz_u: np.ndarray, z_l: np.ndarray, dz_l: np.ndarray,
+                  p_u: np.ndarray, p_l: np.ndarray, q_inf_c: np.ndarray, chord: float, x_ref: float,
+                  phi: np.ndarray) -> np.ndarray:
+    """``(cl, cd, cm, gaf_1..k)`` per row from gauge surface pressures ``(N, P)`` at panel midpoints ``x``.
+
+    Forces per unit span from the x-projected normals of the deformed surfaces (docs/models.md):
+    upper ``dF = (p z_u', -p) dx`` at ``(x, z_u)``, lower ``dF = (-p z_l', p) dx`` at ``(x, z_l)``;
+    ``cm`` nose-up about ``x_ref`` (fraction of chord); ``gaf_k = int (p_l - p_u) phi_k dx / (q c)``.
+    ``q_inf_c`` is ``q_inf * chord`` per row.
+    """
+    fx_u, fx_l = p_u * dz_u, -p_l * dz_l
+    dp = p_l - p_u
+    Fx = (fx_u + fx_l).sum(axis=1) * dx
+    Fz = dp.sum(axis=1) * dx
+    arm = x - x_ref * chord
+    My = (-(dp @ arm) + (z_u * fx_u + z_l * fx_l).sum(axis=1)) * dx  # nose-up positive
+    out = np.empty((dp.shape[0], 3 + len(phi)))
+    out[:, 0] = Fz / q_inf_c
+    out[:, 1] = Fx / q_inf_c
+    out[:, 2] = My / (q_inf_c * chord)
+    q_inf_c = np.asarray(q_inf_c, dtype=np.float64)
+    out[:, 3:] = (dp @ phi.T) * (dx / q_inf_c.reshape(-1, 1))
+    return out
 
 
 #: clamped-free beam eigenvalues beta_k c and the ratios sigma_k of the mode formula
@@ -228,23 +253,11 @@ class HalfDiamondPiston(FullOrderModel):
 
     def _loads(self, mach: np.ndarray, q: np.ndarray, qdot: np.ndarray) -> np.ndarray:
         o = self.options
-        c, dx = o["chord"], self.dx
+        c = o["chord"]
         with np.errstate(over="ignore", invalid="ignore"):
             z_u, dz_u, z_l, dz_l, p_u, p_l = self._surface(mach, q, qdot)
-            # forces per unit span from the x-projected normals (docs/models.md):
-            # upper dF = (p z_u', -p) dx at (x, z_u), lower dF = (-p z_l', p) dx at (x, z_l)
-            fx_u, fx_l = p_u * dz_u, -p_l * dz_l
-            dp = p_l - p_u  # the z force per unit length
-            Fx = (fx_u + fx_l).sum(axis=1) * dx
-            Fz = dp.sum(axis=1) * dx
-            arm = self.x - o["x_ref"] * c
-            My = (-(dp @ arm) + (z_u * fx_u + z_l * fx_l).sum(axis=1)) * dx  # nose-up positive
             q_inf_c = 0.5 * self.gamma * self.p_inf * mach**2 * c
-            out = np.empty((len(mach), len(_OUTPUTS)))
-            out[:, 0] = Fz / q_inf_c
-            out[:, 1] = Fx / q_inf_c
-            out[:, 2] = My / (q_inf_c * c)
-            out[:, 3:] = (dp @ self.phi.T) * (dx / q_inf_c[:, None])
+            out = section_loads(self.x, self.dx, z_u, dz_u, z_l, dz_l, p_u, p_l, q_inf_c, c, o["x_ref"], self.phi)
         if not np.all(np.isfinite(out)):
             raise ValueError(
                 "piston-halfdiamond: the loads overflowed (non-finite); the modal inputs or Mach numbers are far "

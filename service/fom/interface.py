@@ -88,6 +88,16 @@ class FullOrderModel(ABC):
         """Settled outputs ``(n_outputs,)`` with the modal state ``q`` held; ``None`` if unsupported."""
         return None
 
+    def step_response(self, conditions: Mapping[str, float], mode: int, sign: float, n_steps: int) -> np.ndarray:
+        """The response ``(n_steps, n_outputs)`` to ``q[:, mode] = sign`` from rest (full values, eq. 2.5).
+
+        The default runs the step through :meth:`simulate`; a model whose solver
+        cannot take a sharp step (CFD) may ramp it and deconvolve instead.
+        """
+        q = np.zeros((n_steps, len(self.info.modes)))
+        q[:, mode] = sign
+        return self.simulate({k: np.full(n_steps, v) for k, v in conditions.items()}, q)
+
     def settle_steps(self, conditions: Mapping[str, float]) -> int:
         """A number of steps after which a step response has settled (hint for the builder)."""
         return 2000

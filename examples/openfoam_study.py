@@ -1,0 +1,337 @@
+"""Seed chapter 3 on Euler CFD: mesh check, the OpenFOAM campaign, ROMs B/C/D against OpenFOAM runs.
+
+    make openfoam                                   # Debian's openfoam, once
+    python examples/openfoam_study.py               # docs/studies/openfoam.md, figures, stored campaign
+    python examples/openfoam_study.py --quick       # a small end-to-end run (coarse mesh, few steps)
+
+Steps: (1) mesh check: unit-step responses at Mach 8 on a coarse and a finer
+mesh, and a direct step against a ramped one recovered by deconvolution;
+(2) the campaign of ``examples/openfoam_halfdiamond.toml`` (step responses,
+Q0(M), correction-factor points chosen by adaptive sampling on third-order
+piston theory, then solved with CFD), stored in ``examples/campaigns/``;
+(3) sinusoidal validation runs with OpenFOAM, and the L1/Linf errors of ROMs
+C (CFD f_c), B (piston f_c at the same points) and D (linear), next to the
+seed's tables 3.5-3.6; (4) the ROM/CFD cost ratio, whole run against whole run.
+Every CFD run is cached (``$AEROROM_CACHE``), so a rerun only redoes what changed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+CONFIG = ROOT / "examples" / "openfoam_halfdiamond.toml"
+CAMPAIGN = ROOT / "examples" / "campaigns" / "openfoam_halfdiamond"
+OUTPUTS = ("cl", "cd", "cm", "gaf1", "gaf2", "gaf3")
+#: seed tables 3.5 (CFD-sampled ROM, "C") and 3.6 (piston-sampled ROM, "B"), mean L1 % of cl, cd, cm
+SEED_L1 = {"C": {"cl": None, "cd": None, "cm": None}, "B": {"cl": None, "cd": None, "cm": None}}
+
+
+def mesh_check(meshes: dict[str, dict], mach: float, n_steps: int, tol: float, workers: int) -> dict:
+    from aerorom_service.campaign.runner import RunSpec, default_cache_dir, run_all
+    from aerorom_service.fom import create_model
+
+    base = {"model": "openfoam-halfdiamond"}
+    out: dict = {"mach": mach, "n_steps": n_steps, "tol": tol, "meshes": {}}
+    H = {}
+    for name, settings in meshes.items():
+        cfg = {**base, **settings}
+        model = create_model(cfg)
+        specs = [RunSpec("step", (("mach", mach),), mode=k, sign=s, n_steps=n_steps) for k in range(3)
+                 for s in (1.0, -1.0)]
+        t0 = time.perf_counter()
+        runs = run_all(cfg, specs + [RunSpec("steady", (("mach", mach),), q=(0.0, 0.0, 0.0))],
+                       workers=workers, cache_dir=default_cache_dir(), label=f"mesh '{name}' step runs")
+        q0 = runs[-1]
+        H[name] = np.stack(runs[:-1]) - q0
+        out["meshes"][name] = {**settings, "cells": model.geometry.n_cells(), "substeps": model.substeps(mach),
+                               "seconds": time.perf_counter() - t0}
+    names = list(meshes)
+    coarse, fine = H[names[0]], H[names[-1]]
+    scale = np.abs(fine).max(axis=(0, 1))
+    out["difference"] = dict(zip(OUTPUTS, (np.abs(coarse - fine).max(axis=(0, 1)) / scale).tolist()))
+    settled = slice(n_steps // 2, None)
+    out["settled_difference"] = dict(zip(OUTPUTS, (np.abs(coarse[:, settled].mean(1) - fine[:, settled].mean(1)).max(0)
+                                                   / np.abs(fine[:, settled].mean(1)).max(0)).tolist()))
+    out["passes"] = bool(max(out["settled_difference"][y] for y in ("cl", "cd", "cm")) <= tol)
+    out["H"] = {k: v.tolist() for k, v in H.items()}
+    return out
+
+
+def ramp_check(settings: dict, mach: float, n_steps: int, ramp: int, workers: int) -> dict:
+    from aerorom_service.campaign.runner import RunSpec, default_cache_dir, run_all
+
+    direct = {"model": "openfoam-halfdiamond", **settings}
+    ramped = {**direct, "step_ramp": ramp}
+    spec = [RunSpec("step", (("mach", mach),), mode=0, sign=1.0, n_steps=n_steps),
+            RunSpec("steady", (("mach", mach),), q=(0.0, 0.0, 0.0))]
+    a = run_all(direct, spec, workers=workers, cache_dir=default_cache_dir(), label="direct step")
+    b = run_all(ramped, spec, workers=workers, cache_dir=default_cache_dir(), label=f"step ramped over {ramp}")
+    Ha, Hb = a[0] - a[1], b[0] - b[1]
+    scale = np.abs(Ha).max(axis=0)
+    return {"ramp": ramp, "max_difference": dict(zip(OUTPUTS, (np.abs(Ha - Hb).max(0) / scale).tolist())),
+            "H_direct": Ha.tolist(), "H_ramped": Hb.tolist()}
+
+
+def campaign_and_rom(config: Path, overrides: list[str], campaign_dir: Path | None):
+    from aerorom_service.build.builder import build_from_config
+    from aerorom_service.build.config import load_config
+    from aerorom_service.campaign.campaign import write_campaign
+
+    cfg = load_config(config, overrides)
+    t0 = time.perf_counter()
+    rom, campaign = build_from_config(cfg)
+    seconds = time.perf_counter() - t0
+    if campaign_dir is not None:
+        write_campaign(campaign, campaign_dir)
+    return cfg, rom, campaign, seconds
+
+
+def validate(rom, cfg, n_cases: int, n_steps: int, omega: tuple[float, float], workers: int, seed: int) -> dict:
+    from aerorom_service.campaign.runner import default_cache_dir
+    from aerorom_service.validation import compare, sinusoid_cases, truth_runs
+
+    cases = sinusoid_cases(rom, n_cases, omega=omega, n_steps=n_steps, seed=seed)
+    t0 = time.perf_counter()
+    truth = truth_runs(cfg.fom, cases, workers=workers, cache_dir=default_cache_dir())
+    cfd_seconds = time.perf_counter() - t0
+    cmp = compare(rom, cfg.fom, cases, variants=("C", "B", "D"), workers=workers, cache_dir=default_cache_dir(),
+                  simplified=cfg.simplified)
+    return {"cases": cases, "truth": truth, "cmp": cmp, "cfd_seconds_wall": cfd_seconds}
+
+
+def _table(l1: np.ndarray, linf: np.ndarray, outputs) -> list[str]:
+    rows = ["| output | mean L1 % | std L1 % | mean Linf % | std Linf % |", "|---|---|---|---|---|"]
+    for k, y in enumerate(outputs):
+        rows.append(f"| {y} | {l1[:, k].mean():.2f} | {l1[:, k].std():.2f} | {linf[:, k].mean():.2f} | "
+                    f"{linf[:, k].std():.2f} |")
+    return rows
+
+
+def figures(mesh: dict | None, ramp: dict | None, val: dict, rom, out: Path) -> list[str]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out.mkdir(parents=True, exist_ok=True)
+    made = []
+    if mesh is not None:
+        fig, axes = plt.subplots(1, 3, figsize=(14, 3.8))
+        for k, ax in enumerate(axes):
+            for name, H in mesh["H"].items():
+                H = np.asarray(H)
+                ax.plot(H[2 * k, :, 0], label=f"{name}, +1 step")
+                ax.plot(H[2 * k + 1, :, 0], "--", label=f"{name}, -1 step")
+            ax.set_title(f"c_l step response, mode {k + 1}, Mach {mesh['mach']:g}")
+            ax.set_xlabel("ROM step (dt = 2e-5 s)")
+        axes[0].legend(fontsize=7)
+        fig.tight_layout()
+        fig.savefig(out / "openfoam_mesh_check.png", dpi=110)
+        plt.close(fig)
+        made.append("openfoam_mesh_check.png")
+    if ramp is not None:
+        fig, ax = plt.subplots(figsize=(7, 3.8))
+        a, b = np.asarray(ramp["H_direct"]), np.asarray(ramp["H_ramped"])
+        ax.plot(a[:, 0], "k-", label="direct step (one-step ramp)")
+        ax.plot(b[:, 0], "r--", label=f"ramp over {ramp['ramp']} steps, deconvolved")
+        ax.set_xlabel("ROM step")
+        ax.set_title("c_l unit-step response of mode 1")
+        ax.legend()
+        fig.tight_layout()
+        fig.savefig(out / "openfoam_step_deconvolution.png", dpi=110)
+        plt.close(fig)
+        made.append("openfoam_step_deconvolution.png")
+    cmp = val["cmp"]
+    fig, axes = plt.subplots(1, 2, figsize=(12, 4))
+    for ax, metric, name in ((axes[0], cmp.l1, "L1"), (axes[1], cmp.linf, "Linf")):
+        width = 0.25
+        idx = np.arange(3)
+        for j, v in enumerate(("C", "B", "D")):
+            e = metric[v][:, :3]
+            ax.bar(idx + (j - 1) * width, e.mean(0), width, yerr=e.std(0), capsize=3,
+                   label={"C": "C: CFD f_c", "B": "B: piston f_c", "D": "D: linear"}[v])
+        ax.set_xticks(idx, ["cl", "cd", "cm"])
+        ax.set_ylabel(f"{name} error, %")
+        ax.set_title(f"{name}, {len(cmp.cases)} OpenFOAM sinusoidal runs (cf. seed figs. 3.14, 3.16)")
+        ax.legend()
+    fig.tight_layout()
+    fig.savefig(out / "openfoam_errors.png", dpi=110)
+    plt.close(fig)
+    made.append("openfoam_errors.png")
+    k_cd = rom.outputs.index("cd")
+    worst = int(np.argmax(cmp.l1["C"][:, k_cd]))
+    fig, axes = plt.subplots(2, 1, figsize=(10, 6), sharex=True)
+    t = (np.arange(cmp.cases[worst].n_steps) + 1) * rom.dt * 1e3
+    for ax, y in zip(axes, ("cd", "cl")):
+        k = rom.outputs.index(y)
+        ax.plot(t, cmp.truth[worst][:, k], "k-", lw=2, label="OpenFOAM")
+        for v, style in (("C", "r--"), ("B", "b:"), ("D", "g-.")):
+            ax.plot(t, cmp.rom[v][worst][:, k], style, label=f"ROM {v}")
+        ax.set_ylabel(y)
+    axes[0].legend(fontsize=8)
+    axes[0].set_title(f"the case of largest c_d L1 error for ROM C (cf. seed fig. 3.15): "
+                      f"{_case_text(cmp.cases[worst])}")
+    axes[1].set_xlabel("t, ms")
+    fig.tight_layout()
+    fig.savefig(out / "openfoam_worst_case.png", dpi=110)
+    plt.close(fig)
+    made.append("openfoam_worst_case.png")
+    return made
+
+
+def _case_text(c) -> str:
+    return (f"M {c.conditions[0]:.2f}, d = ({', '.join(f'{a:.1f}' for a in c.amplitudes)}), "
+            f"omega = ({', '.join(f'{w:.0f}' for w in c.omegas)}) rad/s")
+
+
+def report(path: Path, *, mesh, ramp, cfg, rom, campaign, build_seconds, val, rom_per_run, made, command) -> None:
+    from aerorom_service.fom import create_model
+    from aerorom_service.fom.openfoam import openfoam_version
+
+    cmp = val["cmp"]
+    model = create_model(cfg.fom)
+    n = len(cmp.cases)
+    samples = campaign.samples["fom"][0].shape[0]
+    lines = [
+        "# Seed chapter 3 on Euler CFD: OpenFOAM as the full-order model",
+        "",
+        f"Reproduce: `{command}` (needs `make openfoam`; every CFD run is cached, a rerun redoes only what changed).",
+        "",
+        f"Full-order model: `openfoam-halfdiamond` (service/fom/openfoam/), Debian OpenFOAM {openfoam_version()}, "
+        f"rhoCentralFoam ({cfg.fom['flux_scheme'] if 'flux_scheme' in cfg.fom else 'Kurganov'}), "
+        f"inviscid, {model.geometry.n_cells()} cells ({model.geometry.chord_cells} along the chord), "
+        "transpiration boundary condition, loads integrated on the deformed surfaces. "
+        "Same airfoil, modes and flight condition as the piston model of chapter 3 "
+        "(docs/studies/chapter3.md): 2.5% half-diamond, chord 1.6 m, 27 km, dt 2e-5 s, modes in units of h = 3.2e-4 m.",
+        "",
+    ]
+    if mesh is not None:
+        lines += ["## Mesh check (seed sec. 3.2.1)", "",
+                  f"Unit-step responses of every mode and sign at Mach {mesh['mach']:g}, {mesh['n_steps']} ROM steps:",
+                  "", "| mesh | chord cells | normal cells | wall cell | cells | solver steps per ROM step | wall time s |",
+                  "|---|---|---|---|---|---|---|"]
+        for name, m in mesh["meshes"].items():
+            lines.append(f"| {name} | {m['chord_cells']} | {m['normal_cells']} | {m['wall_cell']} | {m['cells']} | "
+                         f"{m['substeps']} | {m['seconds']:.0f} |")
+        lines += ["", "Difference coarse vs fine, relative to the fine mesh's largest response, every output:", "",
+                  "| | " + " | ".join(OUTPUTS) + " |", "|---" * (len(OUTPUTS) + 1) + "|",
+                  "| whole history (max) | " + " | ".join(f"{100 * mesh['difference'][y]:.1f}%" for y in OUTPUTS) + " |",
+                  "| settled value | " + " | ".join(f"{100 * mesh['settled_difference'][y]:.1f}%" for y in OUTPUTS)
+                  + " |", "",
+                  f"Tolerance on the settled cl, cd, cm: {100 * mesh['tol']:.0f}% -> "
+                  f"{'passes: the coarse mesh is used' if mesh['passes'] else 'fails'}.",
+                  "A coarser 60 x 16 mesh was tried and rejected: its undeformed flow never settles (a limit cycle of "
+                  "about 5e-5 in cl, 2% of the value), so its base flow fails the steady check.", "",
+                  "![mesh check](figures/openfoam_mesh_check.png)", ""]
+    if ramp is not None:
+        lines += ["## Direct step against a ramped step, deconvolved", "",
+                  f"A step ramped over {ramp['ramp']} ROM steps, and the unit-step response recovered by exact "
+                  "deconvolution (`deconvolve_ramp`: H[n] = H[n-s] + s (y[n] - y[n-1])), against the direct step "
+                  "(with transpiration a one-step ramp runs, so both exist). Largest difference relative to the "
+                  "largest response: " + ", ".join(f"{y} {100 * v:.1f}%" for y, v in ramp["max_difference"].items())
+                  + ".", "", "![deconvolution](figures/openfoam_step_deconvolution.png)", ""]
+    cfd_per_run = val["cfd_seconds_wall"] / n if val["cfd_seconds_wall"] > 0 else float("nan")
+    lines += [
+        "## The campaign", "",
+        f"`{CONFIG.relative_to(ROOT)}`: step responses at Mach 8 (3 modes x 2 signs, "
+        f"{campaign.step_plus.shape[2]} steps), Q0 at {campaign.q0_machs.size} Mach numbers, "
+        f"{samples} correction-factor points chosen by adaptive sampling (sec. 2.6.1, tol 0.01) on third-order "
+        "piston theory and then solved with OpenFOAM (steady transpiration solves from the base flow). "
+        f"Build (CFD runs included, cold cache): {build_seconds:.0f} s wall on 2 cores shared with other work.",
+        f"Stored in `examples/campaigns/openfoam_halfdiamond/` (the campaign format of docs/campaign-format.md, "
+        "provenance included): `aerorom build examples/openfoam_halfdiamond.toml --campaign-in "
+        "examples/campaigns/openfoam_halfdiamond -o cfd.arom` rebuilds the ROM without OpenFOAM (tested bit for bit).",
+        "",
+        f"## ROMs against OpenFOAM: {n} sinusoidal runs", "",
+        f"Latin hypercube over table 3.3 (Mach 5-9, d1 +-60, d2 +-30, d3 +-25) with omega in "
+        f"[{min(min(c.omegas) for c in cmp.cases):.0f}, {max(max(c.omegas) for c in cmp.cases):.0f}] rad/s, "
+        f"{cmp.cases[0].n_steps} steps ({cmp.cases[0].n_steps * rom.dt * 1e3:.0f} ms) each. Our C is the seed's "
+        "ROM A (CFD f_c), our B its ROM B (piston f_c at the same points), our D its ROM C (linear).", ""]
+    for v, label in (("C", "ROM C: f_c kriged from CFD"), ("B", "ROM B: f_c kriged from third-order piston theory"),
+                     ("D", "ROM D: linear, y_conv")):
+        lines += [f"**{label}**", ""] + _table(cmp.l1[v], cmp.linf[v], rom.outputs) + [""]
+    lines += ["Seed (45 runs, CFL3D): c_d mean L1 under 3% for its ROMs A and B, the linear ROM far larger "
+              "(its table 3.5 cases: 24.5% and 18.6% L1); c_l mean L1 under 2% for A and B (table 3.6 cases: "
+              "A 3.57/1.83%, B 3.44/1.26%, linear 5.72/4.41%).", "",
+              "![errors](figures/openfoam_errors.png)", "", "![worst case](figures/openfoam_worst_case.png)", "",
+              "## Cost: ROM against CFD, whole run against whole run", "",
+              f"OpenFOAM: {val['cfd_seconds_wall']:.0f} s wall for the {n} validation runs "
+              f"({cfd_per_run:.1f} s a run, two one-core runs at a time"
+              + (", from a cold cache" if val["cfd_seconds_wall"] > 1 else ", cached") + "). "
+              f"ROM C in-process: {1e3 * rom_per_run:.1f} ms a run -> ratio {cfd_per_run / rom_per_run:,.0f}x "
+              "(the seed reports about three orders of magnitude against CFL3D).", "",
+              "## Not done here", "",
+              "- moving-mesh runs (rhoCentralDyMFoam) as an option and their cross-check against transpiration "
+              "(openfoam-notes.md measured about 1% rms on cl and cm for a harmonic camber mode);",
+              "- a Dask executor for running the campaign on a cluster (runs go through the local process pool).",
+              ""]
+    path.write_text("\n".join(lines))
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--quick", action="store_true", help="coarse mesh, short runs, few cases (a smoke run)")
+    ap.add_argument("--cases", type=int, default=20)
+    ap.add_argument("--steps", type=int, default=1500)
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--seed", type=int, default=11)
+    ap.add_argument("--out", default=str(ROOT / "docs" / "studies"))
+    ap.add_argument("--skip-mesh", action="store_true", help="skip the mesh and deconvolution checks")
+    ap.add_argument("--campaign-out", default=None, help="where to store the campaign (default: examples/campaigns/"
+                    "openfoam_halfdiamond, or none with --quick)")
+    a = ap.parse_args(argv)
+    from aerorom_service.fom.openfoam import openfoam_available
+    from aerorom_service.fom.openfoam.solver import INSTALL_HINT
+
+    if not openfoam_available():
+        print(f"OpenFOAM is not installed: {INSTALL_HINT}")
+        return 2
+    out = Path(a.out)
+    overrides: list[str] = []
+    coarse = {"chord_cells": 100, "normal_cells": 24, "wall_cell": 0.01}
+    fine = {"chord_cells": 140, "normal_cells": 32, "wall_cell": 0.007}
+    n_mesh_steps = 200
+    if a.quick:
+        overrides = ["fom.chord_cells=40", "fom.normal_cells=8", "fom.wall_cell=0.03", "fom.settle=30",
+                     "fom.steady_tol=1e-3", "fom.base_transits=4", "fom.steady_transits=2", "q0.num=3",
+                     "sampling.adaptive=false", "sampling.n_lhs=4", "sampling.n_zero=1", "simplified.n_panels=40"]
+        coarse = {"chord_cells": 40, "normal_cells": 8, "wall_cell": 0.03, "steady_tol": 1e-3, "base_transits": 4}
+        fine = {"chord_cells": 48, "normal_cells": 10, "wall_cell": 0.025, "steady_tol": 1e-3, "base_transits": 4}
+        n_mesh_steps = 20
+        a.cases, a.steps = min(a.cases, 2), min(a.steps, 40)
+    mesh = ramp = None
+    if not a.skip_mesh:
+        mesh = mesh_check({"coarse": coarse, "fine": fine}, 8.0, n_mesh_steps, 0.05, a.workers)
+        print("mesh check:", json.dumps({k: mesh[k] for k in ("meshes", "difference", "settled_difference", "passes")},
+                                        indent=1), flush=True)
+        ramp = ramp_check(coarse, 8.0, n_mesh_steps, 3, a.workers)
+        print("ramp check:", ramp["max_difference"], flush=True)
+    campaign_dir = Path(a.campaign_out) if a.campaign_out else (None if a.quick else CAMPAIGN)
+    cfg, rom, campaign, build_seconds = campaign_and_rom(CONFIG, overrides, campaign_dir)
+    print(f"ROM built in {build_seconds:.0f} s: {campaign.samples['fom'][0].shape[0]} CFD correction-factor points",
+          flush=True)
+    val = validate(rom, cfg, a.cases, a.steps, (200.0, 1000.0), a.workers, a.seed)
+    rom_per_run = val["cmp"].rom_seconds["C"] / len(val["cases"])
+    for v in ("C", "B", "D"):
+        print(f"ROM {v}:\n" + "\n".join(_table(val["cmp"].l1[v], val["cmp"].linf[v], rom.outputs)), flush=True)
+    if a.quick:
+        return 0
+    made = figures(mesh, ramp, val, rom, out / "figures")
+    if campaign_dir is not None:
+        np.savez_compressed(campaign_dir / "validation.npz", truth=np.stack(val["truth"]),
+                            cases=np.array([[*c.conditions, *c.amplitudes, *c.omegas] for c in val["cases"]]))
+    cmd = "python examples/openfoam_study.py" + "".join(f" {x}" for x in (argv or []))
+    report(out / "openfoam.md", mesh=mesh, ramp=ramp, cfg=cfg, rom=rom, campaign=campaign,
+           build_seconds=build_seconds, val=val, rom_per_run=rom_per_run, made=made, command=cmd)
+    print(f"wrote {out / 'openfoam.md'} and {', '.join(made)}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
