@@ -5,7 +5,7 @@ BIN     := $(VENV)/bin
 STAMP   := $(VENV)/.installed
 export RERUN_ANALYTICS ?= 0
 
-.PHONY: env demo test bench fuzz openfoam openfoam-study clean
+.PHONY: env demo test bench fuzz soak openfoam openfoam-study clean
 
 $(STAMP): pyproject.toml
 	$(PY) -m venv $(VENV)
@@ -28,6 +28,10 @@ bench: $(STAMP)
 
 fuzz: $(STAMP)
 	$(BIN)/python -m aerorom_service.serve.fuzz --messages 100000 --seed 1
+
+# 100 sessions x 100,000 steps against one recording service (docs/reliability.md#soak); ~20-30 min on 2 cores
+soak: $(STAMP)
+	$(BIN)/python -m aerorom_service.serve.soak --sessions 100 --steps 100000 --json recordings/soak.json --figure docs/figures/soak_rss.png
 
 # Debian's OpenFOAM (only the CFD full-order model needs it; about 20 s, ~510 MB); a no-op when present
 openfoam:

@@ -52,13 +52,20 @@ def mesh_check(meshes: dict[str, dict], mach: float, n_steps: int, tol: float, w
         out["meshes"][name] = {**settings, "cells": model.geometry.n_cells(), "substeps": model.substeps(mach),
                                "seconds": time.perf_counter() - t0}
     names = list(meshes)
-    coarse, fine = H[names[0]], H[names[-1]]
-    scale = np.abs(fine).max(axis=(0, 1))
-    out["difference"] = dict(zip(OUTPUTS, (np.abs(coarse - fine).max(axis=(0, 1)) / scale).tolist()))
     settled = slice(n_steps // 2, None)
-    out["settled_difference"] = dict(zip(OUTPUTS, (np.abs(coarse[:, settled].mean(1) - fine[:, settled].mean(1)).max(0)
-                                                   / np.abs(fine[:, settled].mean(1)).max(0)).tolist()))
-    out["passes"] = bool(max(out["settled_difference"][y] for y in ("cl", "cd", "cm")) <= tol)
+    out["pairs"] = []
+    for a, b in zip(names[:-1], names[1:]):  # each mesh against the next finer one
+        coarse, fine = H[a], H[b]
+        scale = np.abs(fine).max(axis=(0, 1))
+        ref = np.abs(fine[:, settled].mean(1)).max(0)
+        pair = {"coarse": a, "fine": b,
+                "difference": dict(zip(OUTPUTS, (np.abs(coarse - fine).max(axis=(0, 1)) / scale).tolist())),
+                "settled_difference": dict(zip(OUTPUTS, (np.abs(coarse[:, settled].mean(1) - fine[:, settled].mean(1))
+                                                         .max(0) / ref).tolist()))}
+        pair["passes"] = bool(max(pair["settled_difference"][y] for y in ("cl", "cd", "cm")) <= tol)
+        out["pairs"].append(pair)
+    passing = [p["coarse"] for p in out["pairs"] if p["passes"]]
+    out["chosen"] = passing[0] if passing else names[-1]
     out["H"] = {k: v.tolist() for k, v in H.items()}
     return out
 
@@ -103,6 +110,41 @@ def validate(rom, cfg, n_cases: int, n_steps: int, omega: tuple[float, float], w
     cmp = compare(rom, cfg.fom, cases, variants=("C", "B", "D"), workers=workers, cache_dir=default_cache_dir(),
                   simplified=cfg.simplified)
     return {"cases": cases, "truth": truth, "cmp": cmp, "cfd_seconds_wall": cfd_seconds}
+
+
+def store_validation(folder: Path, rom, val: dict) -> None:
+    """The OpenFOAM validation runs and the ROM's hash beside the campaign, so tests need no OpenFOAM."""
+    from aerorom_service.rom.file import save_rom
+
+    cases, cmp = val["cases"], val["cmp"]
+    m = len(rom.modes)
+    np.savez_compressed(
+        folder / "validation.npz", truth=np.stack(val["truth"]),
+        conditions=np.array([c.conditions for c in cases]), amplitudes=np.array([c.amplitudes for c in cases]),
+        omegas=np.array([c.omegas for c in cases]),
+        offsets=np.array([c.offsets or (0.0,) * m for c in cases]),
+        phases=np.array([c.phases or (0.0,) * m for c in cases]))
+    (folder / "validation.json").write_text(json.dumps({
+        "outputs": list(rom.outputs), "n_cases": len(cases), "n_steps": cases[0].n_steps,
+        "mean_l1": {v: cmp.l1[v].mean(0).tolist() for v in cmp.l1},
+        "mean_linf": {v: cmp.linf[v].mean(0).tolist() for v in cmp.linf}}, indent=1))
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as tmp:  # the ROM as `aerorom build CONFIG --campaign-in` makes it, from the repo root
+        (folder / "rom_hash.txt").write_text(save_rom(rom_from_stored_campaign(folder), Path(tmp) / "rom.arom") + "\n")
+
+
+def rom_from_stored_campaign(folder: Path = CAMPAIGN):
+    """``aerorom build examples/openfoam_halfdiamond.toml --campaign-in examples/campaigns/openfoam_halfdiamond``."""
+    from aerorom_service.build.builder import build_rom
+    from aerorom_service.build.config import load_config
+    from aerorom_service.campaign.campaign import read_campaign
+
+    cfg = load_config(CONFIG)
+    return build_rom(read_campaign(folder), delta=cfg["rom"]["delta"], kriging=cfg["kriging"].as_dict(),
+                     settle_tol=cfg["step_response"]["settle_tol"], seed=cfg["sampling"]["seed"],
+                     name=cfg["rom"]["name"], workers=cfg["build"]["workers"],
+                     provenance={"config": cfg.as_dict(), "campaign_source": "examples/campaigns/openfoam_halfdiamond"})
 
 
 def _table(l1: np.ndarray, linf: np.ndarray, outputs) -> list[str]:
@@ -219,14 +261,18 @@ def report(path: Path, *, mesh, ramp, cfg, rom, campaign, build_seconds, val, ro
         for name, m in mesh["meshes"].items():
             lines.append(f"| {name} | {m['chord_cells']} | {m['normal_cells']} | {m['wall_cell']} | {m['cells']} | "
                          f"{m['substeps']} | {m['seconds']:.0f} |")
-        lines += ["", "Difference coarse vs fine, relative to the fine mesh's largest response, every output:", "",
-                  "| | " + " | ".join(OUTPUTS) + " |", "|---" * (len(OUTPUTS) + 1) + "|",
-                  "| whole history (max) | " + " | ".join(f"{100 * mesh['difference'][y]:.1f}%" for y in OUTPUTS) + " |",
-                  "| settled value | " + " | ".join(f"{100 * mesh['settled_difference'][y]:.1f}%" for y in OUTPUTS)
-                  + " |", "",
-                  f"Tolerance on the settled cl, cd, cm: {100 * mesh['tol']:.0f}% -> "
-                  f"{'passes: the coarse mesh is used' if mesh['passes'] else 'fails'}.",
-                  "A coarser 60 x 16 mesh was tried and rejected: its undeformed flow never settles (a limit cycle of "
+        lines += ["", "Each mesh against the next finer one, relative to the finer mesh's largest response (whole "
+                  "history) and to its largest settled value (settled: mean of the second half), every mode and sign:",
+                  "", "| meshes | | " + " | ".join(OUTPUTS) + " | passes |", "|---" * (len(OUTPUTS) + 3) + "|"]
+        for p in mesh["pairs"]:
+            lines.append(f"| {p['coarse']} vs {p['fine']} | whole history | "
+                         + " | ".join(f"{100 * p['difference'][y]:.1f}%" for y in OUTPUTS) + " | |")
+            lines.append(f"| | settled | " + " | ".join(f"{100 * p['settled_difference'][y]:.1f}%" for y in OUTPUTS)
+                         + f" | {'yes' if p['passes'] else 'no'} |")
+        lines += ["", f"Criterion: settled cl, cd, cm within {100 * mesh['tol']:.0f}% of the next finer mesh. "
+                  f"Chosen (the cheapest that passes, else the finest): **{mesh['chosen']}**; the campaign below uses "
+                  f"{cfg.fom['chord_cells']} chord cells.",
+                  "A 60 x 16 mesh was tried first and rejected: its undeformed flow never settles (a limit cycle of "
                   "about 5e-5 in cl, 2% of the value), so its base flow fails the steady check.", "",
                   "![mesh check](figures/openfoam_mesh_check.png)", ""]
     if ramp is not None:
@@ -278,7 +324,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--quick", action="store_true", help="coarse mesh, short runs, few cases (a smoke run)")
     ap.add_argument("--cases", type=int, default=20)
-    ap.add_argument("--steps", type=int, default=1500)
+    ap.add_argument("--steps", type=int, default=1000)
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--seed", type=int, default=11)
     ap.add_argument("--out", default=str(ROOT / "docs" / "studies"))
@@ -294,29 +340,31 @@ def main(argv=None) -> int:
         return 2
     out = Path(a.out)
     overrides: list[str] = []
-    coarse = {"chord_cells": 100, "normal_cells": 24, "wall_cell": 0.01}
-    fine = {"chord_cells": 140, "normal_cells": 32, "wall_cell": 0.007}
+    meshes = {"coarse": {"chord_cells": 100, "normal_cells": 24, "wall_cell": 0.01},
+              "medium": {"chord_cells": 140, "normal_cells": 32, "wall_cell": 0.007},
+              "fine": {"chord_cells": 200, "normal_cells": 44, "wall_cell": 0.005}}
     n_mesh_steps = 200
     if a.quick:
         overrides = ["fom.chord_cells=40", "fom.normal_cells=8", "fom.wall_cell=0.03", "fom.settle=30",
                      "fom.steady_tol=1e-3", "fom.base_transits=4", "fom.steady_transits=2", "q0.num=3",
                      "sampling.adaptive=false", "sampling.n_lhs=4", "sampling.n_zero=1", "simplified.n_panels=40"]
-        coarse = {"chord_cells": 40, "normal_cells": 8, "wall_cell": 0.03, "steady_tol": 1e-3, "base_transits": 4}
-        fine = {"chord_cells": 48, "normal_cells": 10, "wall_cell": 0.025, "steady_tol": 1e-3, "base_transits": 4}
+        meshes = {"coarse": {"chord_cells": 40, "normal_cells": 8, "wall_cell": 0.03, "steady_tol": 1e-3,
+                             "base_transits": 4},
+                  "fine": {"chord_cells": 48, "normal_cells": 10, "wall_cell": 0.025, "steady_tol": 1e-3,
+                           "base_transits": 4}}
         n_mesh_steps = 20
         a.cases, a.steps = min(a.cases, 2), min(a.steps, 40)
     mesh = ramp = None
     if not a.skip_mesh:
-        mesh = mesh_check({"coarse": coarse, "fine": fine}, 8.0, n_mesh_steps, 0.05, a.workers)
-        print("mesh check:", json.dumps({k: mesh[k] for k in ("meshes", "difference", "settled_difference", "passes")},
-                                        indent=1), flush=True)
-        ramp = ramp_check(coarse, 8.0, n_mesh_steps, 3, a.workers)
+        mesh = mesh_check(meshes, 8.0, n_mesh_steps, 0.05, a.workers)
+        print("mesh check:", json.dumps({k: mesh[k] for k in ("meshes", "pairs", "chosen")}, indent=1), flush=True)
+        ramp = ramp_check(next(iter(meshes.values())), 8.0, n_mesh_steps, 3, a.workers)
         print("ramp check:", ramp["max_difference"], flush=True)
     campaign_dir = Path(a.campaign_out) if a.campaign_out else (None if a.quick else CAMPAIGN)
     cfg, rom, campaign, build_seconds = campaign_and_rom(CONFIG, overrides, campaign_dir)
     print(f"ROM built in {build_seconds:.0f} s: {campaign.samples['fom'][0].shape[0]} CFD correction-factor points",
           flush=True)
-    val = validate(rom, cfg, a.cases, a.steps, (200.0, 1000.0), a.workers, a.seed)
+    val = validate(rom, cfg, a.cases, a.steps, (320.0, 1000.0), a.workers, a.seed)
     rom_per_run = val["cmp"].rom_seconds["C"] / len(val["cases"])
     for v in ("C", "B", "D"):
         print(f"ROM {v}:\n" + "\n".join(_table(val["cmp"].l1[v], val["cmp"].linf[v], rom.outputs)), flush=True)
@@ -324,8 +372,7 @@ def main(argv=None) -> int:
         return 0
     made = figures(mesh, ramp, val, rom, out / "figures")
     if campaign_dir is not None:
-        np.savez_compressed(campaign_dir / "validation.npz", truth=np.stack(val["truth"]),
-                            cases=np.array([[*c.conditions, *c.amplitudes, *c.omegas] for c in val["cases"]]))
+        store_validation(campaign_dir, rom, val)
     cmd = "python examples/openfoam_study.py" + "".join(f" {x}" for x in (argv or []))
     report(out / "openfoam.md", mesh=mesh, ramp=ramp, cfg=cfg, rom=rom, campaign=campaign,
            build_seconds=build_seconds, val=val, rom_per_run=rom_per_run, made=made, command=cmd)

@@ -22,6 +22,8 @@ def _cmd_build(args) -> int:
     cfg = load_config(args.config, args.set or [])
     if args.workers:
         cfg["build"]["workers"] = args.workers
+    if args.executor:
+        cfg["build"]["executor"] = args.executor
     t0 = time.perf_counter()
     if args.campaign_in:
         from .build.builder import build_rom
@@ -158,6 +160,9 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("-o", "--output", required=True, help="ROM file to write (.arom)")
     b.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a config value, e.g. fom.alpha=0.5")
     b.add_argument("--workers", type=int, default=0, help="parallel full-order runs (overrides build.workers)")
+    b.add_argument("--executor", metavar="ADDRESS", default="",
+                   help="run the full-order runs on the Dask cluster at ADDRESS (tcp://HOST:PORT) instead of a local "
+                   "process pool (overrides build.executor)")
     b.add_argument("--campaign-out", metavar="DIR", help="also write the full-order campaign as CSV files")
     b.add_argument("--campaign-in", metavar="DIR", help="build from a campaign folder (your own CFD) instead of running the model")
     b.add_argument("-q", "--quiet", action="store_true", help="no progress bar or summary")

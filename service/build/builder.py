@@ -178,7 +178,7 @@ def run_campaign(cfg: BuildConfig, *, progress: bool | None = None, sources: tup
     cache = None
     if b["cache"]:
         cache = b["cache_dir"] or default_cache_dir()
-    kw = dict(workers=b["workers"], cache_dir=cache, progress=progress)
+    kw = dict(workers=b["workers"], cache_dir=cache, progress=progress, executor=b["executor"])
     specs = plan["step"] + plan["q0"]
     adaptive = None
     if cfg["sampling"]["adaptive"]:
@@ -363,4 +363,6 @@ def build_from_config(cfg: BuildConfig, *, progress: bool | None = None) -> tupl
         name=cfg["rom"]["name"],
         provenance={"config": cfg.as_dict(), "config_sha256": cfg_hash, "config_source": cfg.source},
     )
-    return rom, campaign
+    from .unsteady import attach_unsteady
+
+    return attach_unsteady(rom, cfg, progress=progress), campaign

@@ -18,6 +18,7 @@ from typing import Any, Mapping, Sequence
 
 from ..fom import create_model
 from ..options import OptionError, Options
+from .unsteady import declare_options as _declare_unsteady
 
 __all__ = ["BuildConfig", "load_config", "parse_override", "ConfigError", "SECTIONS"]
 
@@ -97,9 +98,15 @@ def _declare_sections() -> dict[str, Options]:
     build = Options("[build]")
     build.declare("workers", 1, types=int, check=_positive, check_desc="must be > 0",
                   desc="Parallel full-order runs (process pool).")
+    build.declare("executor", "", types=str,
+                  desc="Where full-order runs go: empty for a local process pool of 'workers'; a Dask scheduler "
+                  "address (tcp://127.0.0.1:8786, needs the 'cluster' extra) to run them on that cluster.")
     build.declare("cache", True, types=bool, desc="Cache full-order runs on disk.")
     build.declare("cache_dir", "", types=str, desc="Cache folder; empty: $AEROROM_CACHE or ~/.cache/aerorom/runs.")
-    return {"rom": rom, "step_response": step, "q0": q0, "sampling": sampling, "kriging": kriging, "build": build}
+    unsteady = Options("[unsteady]")
+    _declare_unsteady(unsteady)
+    return {"rom": rom, "step_response": step, "q0": q0, "sampling": sampling, "kriging": kriging, "build": build,
+            "unsteady": unsteady}
 
 
 SECTIONS = tuple(_declare_sections()) + ("fom", "simplified", "box")
@@ -224,6 +231,8 @@ def load_config(source: str | Path | Mapping[str, Any], overrides: Sequence[str]
                               f"({list(info.outputs)})")
         if smp["n_lhs"] + smp["n_zero"] < 2:
             raise ConfigError(f"{where}: [sampling] adaptive sampling needs n_lhs + n_zero >= 2 initial points")
+    if cfg["unsteady"]["scheme"] == "augmented" and not cfg["unsteady"]["omega"]:
+        raise ConfigError(f"{where}: [unsteady] scheme 'augmented' needs omega = [lo, hi] (rad/s) for its training runs")
     return cfg
 
 

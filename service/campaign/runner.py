@@ -12,10 +12,11 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures import Executor, ProcessPoolExecutor, as_completed
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterable, Mapping, Sequence
+from typing import Any, Iterable, Iterator, Mapping, Sequence
 
 import numpy as np
 
@@ -23,7 +24,7 @@ from ..fom import create_model
 from ..fom.interface import FullOrderModel
 from ..progress import Progress
 
-__all__ = ["RunSpec", "RunError", "run_all", "execute", "default_cache_dir", "sinusoid_inputs", "ramp_hold_inputs"]
+__all__ = ["RunSpec", "RunError", "run_all", "dask_executor", "execute", "default_cache_dir", "sinusoid_inputs", "ramp_hold_inputs"]
 
 RUNNER_VERSION = 1
 
@@ -123,6 +124,29 @@ def execute(model: FullOrderModel, spec: RunSpec) -> np.ndarray:
     raise ValueError(f"unknown run kind {spec.kind!r}")
 
 
+@contextmanager
+def dask_executor(address: str) -> Iterator[Executor]:
+    """A ``concurrent.futures`` executor on the Dask cluster whose scheduler is at ``address``.
+
+    Needs the ``cluster`` extra (``pip install 'aerorom[cluster]'``). Only the
+    model settings and run specifications travel; results come back as arrays.
+    """
+    try:
+        from distributed import Client
+    except ImportError as exc:
+        raise RunError(f"executor {address!r} needs Dask's distributed package: pip install 'aerorom[cluster]'") from exc
+    if "://" not in address:
+        raise RunError(f"executor must be a Dask scheduler address such as tcp://127.0.0.1:8786, got {address!r}")
+    try:
+        client = Client(address, timeout=5, set_as_default=False)
+    except (OSError, TimeoutError) as exc:
+        raise RunError(f"cannot reach the Dask scheduler at {address}: {exc}") from exc
+    try:
+        yield client.get_executor(pure=False)
+    finally:
+        client.close()
+
+
 def _worker(args: tuple[dict[str, Any], list[RunSpec]]) -> list[np.ndarray]:
     settings, specs = args
     model = create_model(settings)
@@ -137,8 +161,15 @@ def run_all(
     cache_dir: str | Path | None = None,
     label: str = "full-order runs",
     progress: bool | None = None,
+    executor: str = "",
 ) -> list[np.ndarray]:
-    """Results of ``specs`` on the model ``settings``, from the cache where present, else run (in parallel)."""
+    """Results of ``specs`` on the model ``settings``, from the cache where present, else run (in parallel).
+
+    ``executor``: ``""`` runs them in a local process pool of ``workers``; a Dask
+    scheduler address (``tcp://127.0.0.1:8786``) sends them to that cluster
+    (:func:`dask_executor`), ``workers`` then being the batches in flight per worker.
+    Results are cached as they arrive, so an interrupted campaign resumes.
+    """
     model = create_model(settings)
     model_key = model.provenance()
     cache = Path(cache_dir) if cache_dir is not None else None
@@ -167,17 +198,22 @@ def run_all(
 
     with Progress(len(specs), label, enabled=progress) as bar:
         bar.advance(len(specs) - len(todo))
-        if workers <= 1 or len(todo) <= 1:
+        if not executor and (workers <= 1 or len(todo) <= 1):
             for k in todo:
                 store(k, execute(model, specs[k]))
                 bar.advance()
-        else:
-            chunk = max(1, min(16, len(todo) // (4 * workers)))
+        elif todo:
+            chunk = max(1, min(16, len(todo) // (4 * max(workers, 1))))
             batches = [todo[i : i + chunk] for i in range(0, len(todo), chunk)]
-            with ProcessPoolExecutor(max_workers=workers) as pool:
-                futures = [(b, pool.submit(_worker, (dict(settings), [specs[k] for k in b]))) for b in batches]
-                for batch, fut in futures:
-                    for k, value in zip(batch, fut.result()):
-                        store(k, value)
-                    bar.advance(len(batch))
+            with (dask_executor(executor) if executor else ProcessPoolExecutor(max_workers=workers)) as pool:
+                futures = {pool.submit(_worker, (dict(settings), [specs[k] for k in b])): b for b in batches}
+                try:
+                    for fut in as_completed(futures):  # store each batch as it lands: nothing done is lost
+                        for k, value in zip(futures[fut], fut.result()):
+                            store(k, value)
+                        bar.advance(len(futures[fut]))
+                except BaseException:
+                    for fut in futures:
+                        fut.cancel()
+                    raise
     return results  # type: ignore[return-value]

@@ -1,0 +1,70 @@
+"""The stored OpenFOAM campaign (examples/campaigns/openfoam_halfdiamond) rebuilds the CFD ROM without OpenFOAM."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+CAMPAIGN = ROOT / "examples" / "campaigns" / "openfoam_halfdiamond"
+CONFIG = ROOT / "examples" / "openfoam_halfdiamond.toml"
+
+pytestmark = pytest.mark.skipif(not (CAMPAIGN / "campaign.json").exists(), reason="no stored campaign")
+
+
+@pytest.fixture(scope="module")
+def cfd_rom():
+    from aerorom_service.build.builder import build_rom
+    from aerorom_service.build.config import load_config
+    from aerorom_service.campaign.campaign import read_campaign
+
+    cfg = load_config(CONFIG)
+    campaign = read_campaign(CAMPAIGN)
+
+    def build():
+        return build_rom(campaign, delta=cfg["rom"]["delta"], kriging=cfg["kriging"].as_dict(),
+                         settle_tol=cfg["step_response"]["settle_tol"], seed=cfg["sampling"]["seed"],
+                         name=cfg["rom"]["name"], workers=cfg["build"]["workers"],
+                         provenance={"config": cfg.as_dict(), "campaign_source": "examples/campaigns/openfoam_halfdiamond"})
+
+    return build, campaign
+
+
+def test_the_campaign_records_its_provenance(cfd_rom):
+    _, campaign = cfd_rom
+    prov = json.loads((CAMPAIGN / "campaign.json").read_text())["provenance"]
+    text = json.dumps(prov)
+    assert "openfoam-halfdiamond" in text and "rhoCentralFoam" in text and "chord_cells" in text
+    assert campaign.samples["fom"][0].shape[0] >= 20
+
+
+def test_the_stored_campaign_rebuilds_the_same_rom_bit_for_bit(cfd_rom, tmp_path):
+    from aerorom_service.rom.file import save_rom
+
+    build, _ = cfd_rom
+    a, b = save_rom(build(), tmp_path / "a.arom"), save_rom(build(), tmp_path / "b.arom")
+    assert (tmp_path / "a.arom").read_bytes() == (tmp_path / "b.arom").read_bytes()
+    assert a == b == (CAMPAIGN / "rom_hash.txt").read_text().strip()
+
+
+def test_the_cfd_rom_matches_the_stored_openfoam_validation_runs(cfd_rom):
+    """ROM C against the stored OpenFOAM sinusoidal runs: the errors the study reports, recomputed."""
+    from aerorom_service.validation import SinusoidCase, errors, simulate_cases
+
+    build, _ = cfd_rom
+    rom = build()
+    data = np.load(CAMPAIGN / "validation.npz", allow_pickle=False)
+    truth = data["truth"]
+    n = truth.shape[1]
+    cases = [SinusoidCase(tuple(c), tuple(a), tuple(w), n, tuple(o) if any(o) else (), tuple(p) if any(p) else ())
+             for c, a, w, o, p in zip(*(data[k].tolist() for k in ("conditions", "amplitudes", "omegas", "offsets",
+                                                                   "phases")))]
+    l1_c, _ = errors(simulate_cases(rom, cases, variant="C"), list(truth))
+    l1_d, _ = errors(simulate_cases(rom, cases, variant="D"), list(truth))
+    k_cd = rom.outputs.index("cd")
+    stored = json.loads((CAMPAIGN / "validation.json").read_text())
+    np.testing.assert_allclose(l1_c.mean(0), stored["mean_l1"]["C"], rtol=1e-9)
+    assert l1_c[:, k_cd].mean() < 0.5 * l1_d[:, k_cd].mean()  # the correction matters for drag (seed fig. 3.14)
