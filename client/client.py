@@ -519,12 +519,13 @@ class Service:
     """A connection to the aerorom service instances under one key prefix."""
 
     def __init__(self, z: zenoh.Session, prefix: str = P.DEFAULT_PREFIX, timeout: float = 10.0,
-                 owns_session: bool = True):
+                 owns_session: bool = True, identity: str | None = None):
         self.zenoh = z
         self.prefix = prefix
         self.keys = P.Keys(prefix)
         self.timeout = timeout
-        self.client_id = uuid.uuid4().hex[:16]
+        # with an identity (its certificate's common name), "IDENTITY-<hex>": docs/deployment.md, ACL
+        self.client_id = uuid.uuid4().hex[:16] if identity is None else f"{P.check_identity(identity)}-{uuid.uuid4().hex[:16]}"
         self._owns = owns_session
         self._token = z.liveliness().declare_token(self.keys.alive_client(self.client_id))
         self._watchdog = _Watchdog(z)
@@ -675,7 +676,7 @@ class Service:
 
     def _open(self, rom: str, options: dict, instance: str | None, t: float, resume: str | None = None) -> dict:
         last: AeroromError | None = None
-        retry = ("too_many_sessions", "shutting_down", "no_service") + (("unknown_session",) if resume else ())
+        retry = ("too_many_sessions", "shutting_down", "not_recording", "no_service") + (("unknown_session",) if resume else ())
         for iid in self._candidates(rom, instance, t):
             try:
                 return self._ctl(iid, "open", P.open_request(rom, self.client_id, options, resume=resume), timeout=t)
@@ -724,7 +725,7 @@ class Service:
 
 def connect(endpoint: str | Iterable[str] | None = P.DEFAULT_ENDPOINT, *, prefix: str = P.DEFAULT_PREFIX,
             mode: str = "client", config: zenoh.Config | str | None = None, timeout: float = 10.0,
-            wait: bool = True) -> Service:
+            wait: bool = True, tls: dict | None = None, identity: str | None = None) -> Service:
     """Connect to the aerorom service reachable at ``endpoint`` (a Zenoh endpoint or several).
 
     ``mode`` is the Zenoh mode of this client (``client``: connect only;
@@ -734,11 +735,20 @@ def connect(endpoint: str | Iterable[str] | None = P.DEFAULT_ENDPOINT, *, prefix
     once an instance answers (or raises
     :class:`~aerorom_client.errors.NoServiceError` after ``timeout`` seconds).
     Zenoh reconnects the link by itself when the service's side comes back.
+    ``tls``: ``{"root_ca", "certificate", "private_key"}`` PEM files for
+    ``tls/`` endpoints (mTLS with a certificate). ``identity``: this client's
+    name in its client id and, on an instance with ``--session-ids owner``,
+    in its session ids; the common name of its certificate under a router
+    ACL (docs/deployment.md).
     """
+    if identity is not None:
+        P.check_identity(identity)
     if isinstance(config, zenoh.Config):
+        if tls:
+            raise ValueError("tls= applies to a config built here, not to a zenoh.Config given as is")
         conf = config
     else:
-        conf = zenoh_config(endpoint, mode=mode, file=config)
+        conf = zenoh_config(endpoint, mode=mode, file=config, tls=tls)
     deadline = _mono() + timeout
     while True:
         try:
@@ -748,7 +758,7 @@ def connect(endpoint: str | Iterable[str] | None = P.DEFAULT_ENDPOINT, *, prefix
             if not wait or _mono() >= deadline:
                 raise NoServiceError(f"cannot reach {endpoint}: {e}", endpoint=str(endpoint)) from None
             time.sleep(0.1)
-    service = Service(z, prefix=prefix, timeout=timeout)
+    service = Service(z, prefix=prefix, timeout=timeout, identity=identity)
     if wait:
         try:
             service.wait(timeout)

@@ -21,6 +21,7 @@ __all__ = [
     "InputRejected",
     "OutOfBoxRejected",
     "ShuttingDownError",
+    "NotRecordingError",
     "StepTimeout",
     "NoServiceError",
     "SessionLost",
@@ -96,6 +97,12 @@ class ShuttingDownError(ServiceError):
     code = "shutting_down"
 
 
+class NotRecordingError(ServiceError):
+    """``not_recording``: the instance cannot write its log; nothing was applied (another instance may serve)."""
+
+    code = "not_recording"
+
+
 class StepTimeout(AeroromError, TimeoutError):
     """No reply in time, after retrying the same ``seq``; the step may or may not have been applied."""
 
@@ -131,6 +138,7 @@ _BY_CODE: dict[str, type[AeroromError]] = {
     "bad_input": InputRejected,
     "out_of_box": OutOfBoxRejected,
     "shutting_down": ShuttingDownError,
+    "not_recording": NotRecordingError,
     "internal": ServiceError,
     "timeout": StepTimeout,
     "no_service": NoServiceError,

@@ -43,6 +43,8 @@ __all__ = [
     "decode",
     "check_prefix",
     "check_id",
+    "check_identity",
+    "session_owner",
     "step_request",
     "parse_step_request",
     "step_reply",
@@ -88,6 +90,7 @@ class ErrorCode(str, Enum):
     BAD_INPUT = "bad_input"
     OUT_OF_BOX = "out_of_box"
     SHUTTING_DOWN = "shutting_down"
+    NOT_RECORDING = "not_recording"
     INTERNAL = "internal"
     # client side only: never on the wire
     TIMEOUT = "timeout"
@@ -111,6 +114,8 @@ ERROR_CODES: dict[str, tuple[str, str]] = {
     "bad_input": ("service", "conditions or q are NaN/Inf or of the wrong count; the state is unchanged"),
     "out_of_box": ("service", "an input left the sampled box under out_of_box=error; inputs names them; the state is unchanged"),
     "shutting_down": ("service", "the instance is shutting down and opens no new session"),
+    "not_recording": ("service", "the instance cannot write its log (--record: disk full, folder gone) and, by its "
+                                 "--on-record-error refuse policy, opens no session and applies no step until it can"),
     "internal": ("service", "an unexpected failure in the service (a bug); the message says what"),
     "timeout": ("client", "no reply within the timeout, after the configured retries of the same seq"),
     "no_service": ("client", "no service instance answered (wrong endpoint or prefix, or none running)"),
@@ -172,6 +177,23 @@ def check_id(kind: str, value: str) -> str:
     if not isinstance(value, str) or not _ID_RE.match(value):
         raise ValueError(f"{kind} id must be 1-64 letters, digits, '_' or '-', got {value!r}")
     return value
+
+
+_OWNER_RE = re.compile(r"[A-Za-z0-9_]{1,32}")
+
+
+def check_identity(identity: str) -> str:
+    """A client identity (the common name of its certificate under mTLS): 1-32 of ``[A-Za-z0-9_]``, no ``-``."""
+    if not isinstance(identity, str) or not _OWNER_RE.fullmatch(identity):
+        raise ValueError(f"identity must be 1-32 letters, digits or '_' (no '-'), got {identity!r}")
+    return identity
+
+
+def session_owner(client_or_session_id: str) -> str | None:
+    """``OWNER`` of an id ``OWNER-REST`` (a client id of ``connect(identity=OWNER)``, or a session id an
+    instance with ``--session-ids owner`` gave it), else None. Router ACLs grant ``.../s/OWNER-$*/...``."""
+    head, sep, rest = client_or_session_id.partition("-")
+    return head if sep and rest and _OWNER_RE.fullmatch(head) else None
 
 
 class Keys:

@@ -63,6 +63,23 @@ def riccati_linear(run_cache):
     return rom, campaign
 
 
+WING_STEP_MACHS = [0.3, 0.9, 1.05, 1.1, 1.7, 3.0]  # seed table 5.2 plus 1.7 (fig. 5.27b)
+
+
+@pytest.fixture(scope="session")
+def wing_rom(run_cache):
+    """A small ROM C of examples/agard_wing.toml over Mach 0.3-3 (split at 1), step Machs WING_STEP_MACHS;
+    full-order samples only (no simplified model): (rom, campaign)."""
+    from aerorom_service.build.builder import build_from_config
+    from aerorom_service.build.config import load_config
+
+    over = ["sampling.n_lhs=16", "sampling.n_zero=6", f"step_response.machs={WING_STEP_MACHS}", "kriging.n_start=1",
+            "build.workers=1", f"build.cache_dir='{run_cache}'"]
+    raw = load_config(EXAMPLES / "agard_wing.toml", over).as_dict()
+    raw.pop("simplified")
+    return build_from_config(load_config(raw), progress=False)
+
+
 # ---- service & client (tests/test_service.py, test_client.py, test_examples.py) -------------
 @pytest.fixture(scope="session")
 def served_rom_file(hypersonic_small, tmp_path_factory) -> Path:

@@ -69,7 +69,8 @@ def test_appendix_d_error_grows_with_memory_length(run_cache):
     for alpha in alphas:
         rom, campaign = build(RICCATI, [f"fom.alpha={alpha}"], run_cache)
         truth = create_model(campaign.provenance["fom"]["settings"]).simulate({}, x)
-        errors.append(float(l1_error(Simulation(rom).run(None, x).outputs, truth)[0]))
+        # the seed's steady f_c (our ROMs default to the lag-consistent one: tests/test_unsteady_correction.py)
+        errors.append(float(l1_error(Simulation(rom, fc_scheme="steady").run(None, x).outputs, truth)[0]))
         t95.append(t95_steps(alpha, 0.01, 0.01))
     assert t95 == sorted(t95)
     assert errors == sorted(errors), errors

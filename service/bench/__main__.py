@@ -76,6 +76,62 @@ def _plot_flat(rows: list, path: Path) -> None:
     plt.close(fig)
 
 
+def _plot_statespace(rows: list, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 3.2))
+    L = [r["L"] for r in rows]
+    ax.plot(L, [r["push_exact_us"] for r in rows], "o-", label="exact, push")
+    ax.plot(L, [r["push_ss_us"] for r in rows], "s-", label="state-space, push")
+    ax.plot(L, [r["step_exact_us"] for r in rows], "o--", label="exact, whole step")
+    ax.plot(L, [r["step_ss_us"] for r in rows], "s--", label="state-space, whole step")
+    ax.set_xscale("log")
+    ax.set_xlabel("memory length L (steps)")
+    ax.set_ylabel("median us")
+    ax.set_ylim(0, None)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def _statespace_section(quick: bool, fig_dir: Path) -> tuple[list[str], dict]:
+    """Exact against state-space convolution (service/online/statespace.py) against memory length, and the target."""
+    tol = 1e-6
+    rows = inprocess.realization_study(tol=tol, n_steps=600 if quick else 3000)
+    _plot_statespace(rows, fig_dir / "evaluator_statespace.png")
+    pair = inprocess.target_pair(n_steps=2000 if quick else 10000, tol=tol)
+    exact_t, ss_t = pair["exact"], pair["state_space"]
+    cut = inprocess.unsettled_realization(tol=tol)
+    at = next((r for r in rows if r["L"] == 2500), rows[-1])
+    lines = ["### Exact against state-space convolution", "",
+             "`SimulationOptions(convolution=\"state-space\", realization_tol=1e-6)`: each mode's step responses "
+             "realized by ERA (docs/method.md, \"State-space realization\"), O(order) per step instead of O(L). "
+             "Synthetic ROMs as above (m = 3, p = 3, n = 100, S = 1) with *settled* responses (a lag and a damped "
+             "oscillation per mode and output); exact and state-space measured alternately on the same inputs. "
+             "*error*: the realization's reported max step-response error relative to each channel's peak; "
+             "*run diff*: max |y_conv| difference over a random 3-mode run, relative to max |y_conv|.", "",
+             "![exact against state-space](figures/evaluator_statespace.png)", "",
+             "| memory L | states | error | exact push us | state-space push us | exact step us | state-space step us "
+             "| run diff | realize s |", "|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    lines += [f"| {r['L']} | {r['order']} | {r['error']:.1e} | {r['push_exact_us']:.1f} | {r['push_ss_us']:.1f} | "
+              f"{r['step_exact_us']:.1f} | {r['step_ss_us']:.1f} | {r['run_rel_diff']:.1e} | {r['realize_s']:.2f} |"
+              for r in rows]
+    met = ss_t["median"] <= 50.0
+    lines += ["", f"Target case with settled responses (states {at['order']}, error {at['error']:.1e}), the two "
+              f"taking turns every 100 steps: exact median {exact_t['median']:.1f} us (p90 {exact_t['p90']:.1f}), "
+              f"state-space median {ss_t['median']:.1f} us (p90 {ss_t['p90']:.1f}, p99 {ss_t['p99']:.1f}; target at "
+              f"most 50 us): **{'met' if met else 'not met'}** with state-space.", "",
+              f"Responses cut off before they settle (the `first-order` synthetic ROM above, L = {cut['L']}) have "
+              f"no good low-order realization: the best found has {cut['order']} states and error "
+              f"{cut['error']:.1e}, so `realization_tol = {tol:g}` is refused with an error naming the mode.", ""]
+    return lines, {"rows": rows, "target_exact": exact_t, "target_state_space": ss_t, "unsettled": cut, "tol": tol}
+
+
 def run_inprocess(quick: bool, fig_dir: Path) -> tuple[list[str], dict]:
     lines, data = [], {}
     n = 400 if quick else 1500
@@ -98,6 +154,9 @@ def run_inprocess(quick: bool, fig_dir: Path) -> tuple[list[str], dict]:
     lines += ["### Target: 3 modes, 3 outputs, 1,000 kriging points, 2,500-step memory, one step Mach", "",
               f"median {target['median']:.1f} us, p90 {target['p90']:.1f}, p99 {target['p99']:.1f} "
               f"(target: at most 50 us median): **{'met' if met else 'not met'}**.", ""]
+    s_lines, s_data = _statespace_section(quick, fig_dir)
+    lines += s_lines
+    data["statespace"] = s_data
     flat = inprocess.flatness_study(total=20_000 if quick else 60_000)
     data["flatness"] = flat
     _plot_flat(flat, fig_dir / "evaluator_flatness.png")

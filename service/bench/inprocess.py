@@ -18,23 +18,41 @@ from ..build.kriging import refit_with_theta
 from ..build.sampling import latin_hypercube
 from ..rom.file import content_hash
 from ..rom.model import CorrectionSet, ReducedOrderModel
-from ..online.evaluator import Simulation
+from ..online.evaluator import Simulation, SimulationOptions
 
 __all__ = ["synthetic_rom", "step_costs", "percentiles", "scaling_study", "flatness_study", "predictor_study",
-           "rom_vs_fom_study"]
+           "rom_vs_fom_study", "realization_study", "target_case", "target_pair", "paired_step_costs",
+           "unsettled_realization"]
 
 
-def synthetic_rom(*, m: int = 3, p: int = 3, L: int = 2500, n_points: int = 100, S: int = 1, seed: int = 0) -> ReducedOrderModel:
+def synthetic_rom(*, m: int = 3, p: int = 3, L: int = 2500, n_points: int = 100, S: int = 1, seed: int = 0,
+                  response: str = "first-order") -> ReducedOrderModel:
+    """A random ROM of the given sizes.
+
+    ``response="first-order"``: every step response is ``1 - exp(-t / tau)``,
+    ``tau = L / 6``, cut at ``L`` (not settled: it jumps by 0.25% there, which
+    no low-order realization can follow). ``"settled"``: per mode and output a
+    random mix of a first-order lag (``tau = L / 25``) and a damped oscillation
+    (``tau = L / 40``, four periods over ``L``), settled to ~1e-11 at ``L``.
+    """
     rng = np.random.default_rng(seed)
     d = 1 + m
     lo = np.array([5.0] + [-50.0] * m)
     hi = np.array([9.0] + [50.0] * m)
-    tau = max(L / 6.0, 1.0)
     j = np.arange(L)
-    shape = 1.0 - np.exp(-(j + 1) / tau)
-    shape[-1] = 1.0 - np.exp(-L / tau)
     amp = rng.normal(size=(S, m, 1, p)) * 1e-3
-    plus = amp * shape[None, None, :, None]
+    if response == "settled":
+        t = (j + 1.0)[None, None, :, None]
+        mix = rng.uniform(0.2, 0.8, size=(S, m, 1, p))
+        plus = amp * (mix * (1.0 - np.exp(-t / max(L / 25.0, 0.5)))
+                      + (1.0 - mix) * (1.0 - np.exp(-t / max(L / 40.0, 0.5)) * np.cos(8.0 * np.pi * t / L)))
+    elif response == "first-order":
+        tau = max(L / 6.0, 1.0)
+        shape = 1.0 - np.exp(-(j + 1) / tau)
+        shape[-1] = 1.0 - np.exp(-L / tau)
+        plus = amp * shape[None, None, :, None]
+    else:
+        raise ValueError(f"response must be 'first-order' or 'settled', got {response!r}")
     minus = -1.3 * plus
     x = latin_hypercube(lo, hi, n_points, criterion="center", seed=seed)
     y = 1.0 + 0.01 * np.sin(x @ rng.normal(size=(d, p)) * 0.05).T
@@ -52,12 +70,13 @@ def synthetic_rom(*, m: int = 3, p: int = 3, L: int = 2500, n_points: int = 100,
     return replace(rom, content_hash=content_hash(rom))
 
 
-def step_costs(rom: ReducedOrderModel, n_steps: int, *, mach: float = 7.3, seed: int = 1, warmup: int = 50) -> np.ndarray:
+def step_costs(rom: ReducedOrderModel, n_steps: int, *, mach: float = 7.3, seed: int = 1, warmup: int = 50,
+               options: SimulationOptions | None = None) -> np.ndarray:
     """Wall time of each ``Simulation.step`` (seconds), after ``warmup`` steps."""
     rng = np.random.default_rng(seed)
     m = len(rom.modes)
     q = rng.uniform(-40, 40, size=(n_steps + warmup, m))
-    sim = Simulation(rom)
+    sim = Simulation(rom, options)
     cond = {"mach": mach}
     out = np.empty(n_steps)
     clock = time.perf_counter
@@ -96,10 +115,105 @@ def scaling_study(n_steps: int = 1500) -> dict[str, list[tuple[int, dict]]]:
     return res
 
 
-def target_case(n_steps: int = 5000) -> dict:
+def target_case(n_steps: int = 5000, options: SimulationOptions | None = None, response: str = "first-order") -> dict:
     """Issue 7's target: three modes, three outputs, 1,000 kriging points, 2,500-step memory, one step Mach."""
-    rom = synthetic_rom(m=3, p=3, L=2500, n_points=1000, S=1)
-    return percentiles(step_costs(rom, n_steps))
+    rom = synthetic_rom(m=3, p=3, L=2500, n_points=1000, S=1, response=response)
+    return percentiles(step_costs(rom, n_steps, options=options))
+
+
+def target_pair(n_steps: int = 5000, tol: float = 1e-6) -> dict:
+    """The target case with settled responses, exact and state-space convolution taking turns: percentiles of each."""
+    rom = synthetic_rom(m=3, p=3, L=2500, n_points=1000, S=1, response="settled")
+    ss = SimulationOptions(convolution="state-space", realization_tol=tol)
+    exact, state_space = paired_step_costs(rom, [None, ss], n_steps)
+    return {"exact": percentiles(exact), "state_space": percentiles(state_space)}
+
+
+def paired_step_costs(rom: ReducedOrderModel, options: list, n_steps: int, *, block: int = 100, mach: float = 7.3,
+                      seed: int = 1, warmup: int = 50) -> list[np.ndarray]:
+    """``step_costs`` of one run per entry of ``options`` on the same inputs, taking turns every ``block`` steps.
+
+    Taking turns puts the runs side by side in time, so a change of load on a
+    shared machine hits them alike.
+    """
+    rng = np.random.default_rng(seed)
+    q = rng.uniform(-40, 40, size=(n_steps + warmup, len(rom.modes)))
+    sims = [Simulation(rom, o) for o in options]
+    cond = {"mach": mach}
+    out = [np.empty(n_steps) for _ in sims]
+    clock = time.perf_counter
+    for sim in sims:
+        for i in range(warmup):
+            sim.step(cond, q[i])
+    for b0 in range(0, n_steps, block):
+        for sim, o in zip(sims, out):
+            for i in range(b0, min(b0 + block, n_steps)):
+                t0 = clock()
+                sim.step(cond, q[warmup + i])
+                o[i] = clock() - t0
+    return out
+
+
+def _push_costs(conv, q: np.ndarray) -> np.ndarray:
+    clock = time.perf_counter
+    out = np.empty(len(q))
+    for i in range(min(50, len(q))):
+        conv.push(q[i])
+    conv.reset()
+    for i, row in enumerate(q):
+        t0 = clock()
+        conv.push(row)
+        out[i] = clock() - t0
+    return out
+
+
+def realization_study(lengths=(50, 200, 500, 1000, 2500, 5000), tol: float = 1e-6, n_steps: int = 1500) -> list[dict]:
+    """Exact against state-space convolution, per memory length ``L`` (m = 3, p = 3, S = 1, n = 100, settled responses).
+
+    Per ``L``: median cost of the convolution push alone and of a whole
+    ``Simulation.step``, both ways, measured alternately on the same inputs;
+    the realization's order, its reported step-response error and the time
+    it took; and the largest output difference of the two on a random run,
+    relative to the largest output offset ``|y_conv|``.
+    """
+    from ..online.convolution import SignedConvolution
+    from ..online.statespace import rom_realization
+
+    rows = []
+    ss = SimulationOptions(convolution="state-space", realization_tol=tol)
+    for L in lengths:
+        rom = synthetic_rom(m=3, p=3, L=L, n_points=100, S=1, response="settled")
+        t0 = time.perf_counter()
+        real = rom_realization(rom, tol)
+        t_real = time.perf_counter() - t0
+        rng = np.random.default_rng(2)
+        q = rng.uniform(-40, 40, size=(n_steps, 3))
+        exact = SignedConvolution(np.ascontiguousarray(rom.step_plus.transpose(1, 2, 0, 3)),
+                                  np.ascontiguousarray(rom.step_minus.transpose(1, 2, 0, 3)))
+        push_e, push_s = [], []
+        for part in np.array_split(q, 10):  # taking turns, so load changes hit both alike
+            push_e.append(_push_costs(exact, part))
+            push_s.append(_push_costs(real.convolution(), part))
+        step_e, step_s = ([c] for c in paired_step_costs(rom, [None, ss], n_steps))
+        cond = np.full((n_steps, 1), 7.3)
+        ye = Simulation(rom).run(cond, q).y_conv
+        ys = Simulation(rom, ss).run(cond, q).y_conv
+        med = lambda parts: float(np.median(np.concatenate(parts)) * 1e6)  # noqa: E731
+        rows.append({"L": L, "push_exact_us": med(push_e), "push_ss_us": med(push_s),
+                     "step_exact_us": med(step_e), "step_ss_us": med(step_s),
+                     "order": real.order, "orders": [r.order for r in real.reports], "error": real.error,
+                     "spectral_radius": max(r.spectral_radius for r in real.reports),
+                     "run_rel_diff": float(np.abs(ys - ye).max() / np.abs(ye).max()), "realize_s": t_real})
+    return rows
+
+
+def unsettled_realization(L: int = 2500, tol: float = 1e-6) -> dict:
+    """The best realization of the cut-off ``"first-order"`` responses: what ERA can do with data that never settled."""
+    from ..online.statespace import realize
+
+    rom = synthetic_rom(m=3, p=3, L=L, n_points=10, S=1)
+    real = realize(rom.step_plus.transpose(1, 2, 0, 3), rom.step_minus.transpose(1, 2, 0, 3), tol, strict=False)
+    return {"L": L, "tol": tol, "order": real.order, "error": real.error, "met": real.met}
 
 
 def flatness_study(total: int = 60_000, block: int = 2000) -> list[tuple[int, float]]:

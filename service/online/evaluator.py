@@ -25,6 +25,8 @@ import numpy as np
 from ..rom.model import ReducedOrderModel
 from .blend import BLEND_METHODS, MachBlend
 from .convolution import SignedConvolution
+from .statespace import StateSpaceConvolution, rom_realization
+from .unsteady_correction import SCHEMES, UnsteadyState, fc_many as _uc_fc_many, resolve_scheme
 
 __all__ = [
     "SimulationOptions",
@@ -38,11 +40,13 @@ __all__ = [
     "FIELDS",
     "step_many",
     "OUT_OF_BOX_POLICIES",
+    "CONVOLUTIONS",
 ]
 
 #: variant name -> correction set key (``None``: linear ROM, ``f_c = 1``); seed tables 3.4, 4.5
 VARIANTS = {"corrected": "fom", "C": "fom", "B": "simplified", "linear": None, "D": None, "A": "direct"}
 OUT_OF_BOX_POLICIES = ("clamp", "extrapolate", "error")
+CONVOLUTIONS = ("exact", "state-space")
 #: the per-output fields of a step, in the row order of ``BatchResult.rows``
 FIELDS = ("outputs", "y_conv", "y_lin", "fc", "y_corr", "q0")
 _ZERO_INDEX = np.zeros(1, dtype=np.int64)
@@ -75,14 +79,34 @@ class SimulationOptions:
       the surfaces and the ``Q0`` table outside it; ``"error"`` refuses the step.
       Every policy flags the step.
     * ``fc_variance``: also report the kriging variance ``s^2`` of ``f_c`` (eq. 2.21).
+    * ``convolution``: ``"exact"`` (the FIR sum, O(L) per step) or ``"state-space"``
+      (an ERA realization of the step responses, O(order) per step, within
+      ``realization_tol`` relative step-response error, at most
+      ``realization_max_order`` states per mode and sign; service/online/statespace.py).
+    * ``fc_scheme``: where ``f_c`` is looked up: ``None`` (the ROM's own scheme; ROM files
+      without one: ``"steady"``), ``"steady"`` (the seed: at the instantaneous ``q``),
+      ``"lagged"`` (at lag-consistent effective amplitudes) or ``"augmented"`` (lagged plus
+      a residual kriged over the unsteady state); service/online/unsteady_correction.py.
     """
 
     variant: str = "corrected"
     blend: str = "linear"
     out_of_box: str = "clamp"
     fc_variance: bool = False
+    convolution: str = "exact"
+    realization_tol: float = 1e-6
+    realization_max_order: int = 64
+    fc_scheme: str | None = None
 
     def __post_init__(self):
+        if self.fc_scheme is not None and self.fc_scheme not in SCHEMES:
+            raise ValueError(f"fc_scheme must be one of {list(SCHEMES)} or None (the ROM's own), got {self.fc_scheme!r}")
+        if self.convolution not in CONVOLUTIONS:
+            raise ValueError(f"convolution must be one of {list(CONVOLUTIONS)}, got {self.convolution!r}")
+        if not (isinstance(self.realization_tol, (int, float)) and 0.0 < self.realization_tol < 1.0):
+            raise ValueError(f"realization_tol must be a number in (0, 1), got {self.realization_tol!r}")
+        if not (isinstance(self.realization_max_order, int) and self.realization_max_order >= 1):
+            raise ValueError(f"realization_max_order must be an integer >= 1, got {self.realization_max_order!r}")
         if self.variant not in VARIANTS:
             raise ValueError(f"variant must be one of {list(VARIANTS)}, got {self.variant!r}")
         if str(self.blend) not in BLEND_METHODS:
@@ -153,16 +177,20 @@ class Simulation:
         self._p = len(rom.outputs)
         self._mach_idx = rom.conditions.index(rom.blend_condition) if rom.blend_condition else None
         S = rom.step_machs.size
-        # (m, L, S, p): one contiguous block per mode, so each step is m axpy's
-        self._conv = SignedConvolution(
-            np.ascontiguousarray(rom.step_plus.transpose(1, 2, 0, 3)),
-            np.ascontiguousarray(rom.step_minus.transpose(1, 2, 0, 3)),
-        )
+        if options.convolution == "state-space":  # channels (S, p), as below; computed once per ROM and tolerance
+            self._conv = rom_realization(rom, options.realization_tol, options.realization_max_order).convolution()
+        else:
+            # (m, L, S, p): one contiguous block per mode, so each step is m axpy's
+            self._conv = SignedConvolution(
+                np.ascontiguousarray(rom.step_plus.transpose(1, 2, 0, 3)),
+                np.ascontiguousarray(rom.step_minus.transpose(1, 2, 0, 3)),
+            )
         self._blend = MachBlend(rom.step_machs, options.blend) if self._mach_idx is not None else None
         self._one_weight = np.ones(1)
         self._lo, self._hi = rom.box_lo, rom.box_hi
         self._delta = rom.delta
         self._x_eval = np.zeros(self._nc + self._m)
+        self._x_row = np.zeros(self._nc + self._m)  # step()'s input row: scratch, nothing keeps it
         self._fc_s = np.zeros(self._p)
         self._work = {}
         if self._corr is not None:
@@ -179,26 +207,36 @@ class Simulation:
         self._q0_grid = rom.q0_machs.tolist()
         self._q0_slopes = np.diff(rom.q0_values, axis=0) if rom.q0_machs.size > 1 else None
         self._edges = self._corr.region_edges.tolist() if self._corr is not None else [-np.inf, np.inf]
+        resolved = resolve_scheme(rom, options.fc_scheme, key, fc_source is not None)
+        self._uc = None if resolved is None else UnsteadyState(
+            resolved, n_conditions=self._nc, dt=rom.dt, lo=rom.box_lo, hi=rom.box_hi, extrapolate=self._extrapolate)
         self.n = 0
 
     # -- state --------------------------------------------------------------
     def reset(self) -> None:
         """Back to rest: undeformed, no history."""
         self._conv.reset()
+        if self._uc is not None:
+            self._uc.reset()
         self.n = 0
 
     def state(self) -> dict[str, np.ndarray]:
         """A snapshot of the run's state; ``load_state`` resumes it bit for bit."""
-        return self._conv.state()
+        st = self._conv.state()
+        if self._uc is not None:
+            st.update(self._uc.state())  # keys unsteady_*
+        return st
 
     def load_state(self, state: Mapping[str, np.ndarray]) -> None:
+        if self._uc is not None:
+            self._uc.load_state(state)
         self._conv.load_state(dict(state))
         self.n = self._conv.n
 
     # -- stepping -----------------------------------------------------------
     def step(self, conditions: Mapping[str, float] | Sequence[float] | np.ndarray | None, q) -> StepResult:
         """Advance one time step with flight ``conditions`` and modal inputs ``q``."""
-        x = np.empty(self._nc + self._m)
+        x = self._x_row
         x[: self._nc] = self._conditions_row(conditions)
         x[self._nc :] = self._modes_row(q)
         mask = self._check_one(x)
@@ -206,8 +244,8 @@ class Simulation:
         weights = np.empty(self._conv.channels[0])
         var = np.empty(self._p) if self.options.fc_variance else None
         self._advance(x, rows, weights, var, mask)
-        return StepResult(n=self.n, weights=weights, out_of_box=mask, fc_variance=var,
-                          **{f: rows[k] for k, f in enumerate(FIELDS)})
+        return StepResult(n=self.n, outputs=rows[0], y_conv=rows[1], y_lin=rows[2], fc=rows[3], y_corr=rows[4],
+                          q0=rows[5], weights=weights, out_of_box=mask, fc_variance=var)  # rows in FIELDS order
 
     def run(self, conditions, q) -> RunResult:
         """Advance ``N`` steps: ``conditions`` ``(N, n_conditions)`` or a mapping of ``(N,)`` arrays, ``q`` ``(N, m)``.
@@ -247,6 +285,8 @@ class Simulation:
         q = x[self._nc :]
         y_conv_s = self._conv.push(q)  # (S, p)
         self.n = self._conv.n
+        if self._uc is not None:
+            self._uc.push(q)
         if self._mach_idx is None:
             mach = None
             w = self._one_weight
@@ -291,7 +331,7 @@ class Simulation:
                 fc.fill(1.0)
                 np.copyto(y_corr, ycs)
             else:
-                self._fc_source(s, xe, fc)
+                self._fc_source(s, xe if self._uc is None else self._uc.point(s, xe), fc)
                 np.add(ycs, self._delta, out=y_corr)
                 np.multiply(y_corr, fc, out=y_corr)
                 np.subtract(y_corr, self._delta, out=y_corr)
@@ -299,12 +339,15 @@ class Simulation:
                 var.fill(0.0)
             return
         surf = self._corr.surfaces[s][region]
-        surf.predict_into(xe, fc, self._work[id(surf)])
+        if self._uc is None:
+            surf.predict_into(xe, fc, self._work[id(surf)])
+        else:
+            self._uc.fc_into(s, region, surf, self._work[id(surf)], xe, fc)
         np.add(ycs, self._delta, out=y_corr)
         np.multiply(y_corr, fc, out=y_corr)
         np.subtract(y_corr, self._delta, out=y_corr)
         if var is not None:
-            np.copyto(var, surf.variance(xe[None, :])[0])
+            np.copyto(var, surf.variance((xe if self._uc is None else self._uc.point(s, xe))[None, :])[0])
 
     def _region(self, mach: float | None) -> int:
         edges = self._edges
@@ -357,6 +400,11 @@ class Simulation:
 
     def _conditions_row(self, conditions) -> np.ndarray:
         names = self.rom.conditions
+        if type(conditions) is dict and len(conditions) == len(names):  # the common case, without the checks
+            try:
+                return [float(conditions[n]) for n in names]
+            except (KeyError, TypeError, ValueError):
+                pass  # the checks below name what is wrong
         if conditions is None:
             conditions = {}
         if isinstance(conditions, Mapping):
@@ -473,13 +521,22 @@ def step_many(sims: Sequence[Simulation], X: np.ndarray) -> BatchResult:
     k = ok.size
     y_conv_s = np.empty((k, S, p))
     Q = Xo[:, nc:]
-    if first._conv.length <= _SHORT_MEMORY and k > 1:
+    if isinstance(first._conv, StateSpaceConvolution):
+        StateSpaceConvolution.push_many([sims[b]._conv for b in ok], Q, y_conv_s.reshape(k, -1))
+        for b in ok:
+            sims[b].n = sims[b]._conv.n
+    elif first._conv.length <= _SHORT_MEMORY and k > 1:
         _push_many(first._conv, [sims[b] for b in ok], Q, y_conv_s.reshape(k, -1))
     else:
         for j, b in enumerate(ok):  # each run's own convolution state: O(L) per row
             conv = sims[b]._conv
             y_conv_s[j] = conv.push(Q[j])
             sims[b].n = conv.n
+    ucs = None
+    if first._uc is not None:
+        ucs = [sims[b]._uc for b in ok]
+        for j, uc in enumerate(ucs):
+            uc.push(Q[j])
     ylin_s = _settled_many(first._conv, Q).reshape(k, S, p)
     W = np.empty((k, S))
     if first._mach_idx is None:
@@ -506,14 +563,16 @@ def step_many(sims: Sequence[Simulation], X: np.ndarray) -> BatchResult:
                 continue
             y_conv[sel] = y_conv_s[sel, s]
             y_lin[sel] = ylin_s[sel, s]
-            fc[sel], y_corr[sel] = _correct_many(first, int(s), int(r), xe[sel], y_conv_s[sel, s])
+            fc[sel], y_corr[sel] = _correct_many(first, int(s), int(r), xe[sel], y_conv_s[sel, s],
+                                                 None if ucs is None else [ucs[j] for j in sel])
     multi = np.flatnonzero(~single)
     for s in range(S):
         rows_s = multi[W[multi, s] != 0.0]
         for r in np.unique(region[rows_s]):
             sel = rows_s[region[rows_s] == r]
             ws = W[sel, s][:, None]
-            f_s, tmp = _correct_many(first, s, int(r), xe[sel], y_conv_s[sel, s])
+            f_s, tmp = _correct_many(first, s, int(r), xe[sel], y_conv_s[sel, s],
+                                     None if ucs is None else [ucs[j] for j in sel])
             y_corr[sel] = y_corr[sel] + ws * tmp
             fc[sel] = fc[sel] + ws * f_s
             y_conv[sel] = y_conv[sel] + ws * y_conv_s[sel, s]
@@ -616,11 +675,12 @@ def _regions_many(sim: Simulation, mach, k: int) -> np.ndarray:
     return np.clip(r, 0, len(edges) - 2)
 
 
-def _correct_many(sim: Simulation, s: int, r: int, xe: np.ndarray, ycs: np.ndarray):
-    """``f_c`` and ``y_corr`` (eq. C.4) for rows ``xe`` on step Mach ``s``, region ``r``."""
+def _correct_many(sim: Simulation, s: int, r: int, xe: np.ndarray, ycs: np.ndarray, ucs=None):
+    """``f_c`` and ``y_corr`` (eq. C.4) for rows ``xe`` on step Mach ``s``, region ``r`` (``ucs``: the rows' scheme states)."""
     if sim._corr is None:
         return np.ones_like(ycs), ycs.copy()
-    fc = sim._corr.surfaces[s][r].predict(xe)
+    surf = sim._corr.surfaces[s][r]
+    fc = surf.predict(xe) if ucs is None else _uc_fc_many(ucs, s, r, surf, xe)
     y_corr = ycs + sim._delta
     y_corr *= fc
     y_corr -= sim._delta

@@ -26,6 +26,7 @@ from typing import Any
 import numpy as np
 
 from ..online.kriging import KrigingSurfaces
+from ..online.unsteady_correction import MANIFEST_KEY as UNSTEADY_KEY, UnsteadyCorrection
 from .model import CorrectionSet, ReducedOrderModel, RomError
 
 __all__ = ["save_rom", "load_rom", "rom_bytes", "rom_from_bytes", "FORMAT", "FORMAT_VERSION", "content_hash"]
@@ -62,6 +63,8 @@ def _collect_arrays(rom: ReducedOrderModel) -> tuple[dict[str, np.ndarray], dict
                 row.append(sp)
             grid.append(row)
         layout[key] = {"source": cs.source, "surfaces": grid}
+    if rom.unsteady is not None:
+        arrays.update(rom.unsteady.to_arrays())
     return arrays, layout
 
 
@@ -73,7 +76,7 @@ def _manifest_core(rom: ReducedOrderModel, arrays: dict[str, np.ndarray], layout
             "shape": list(a.shape),
             "sha256": hashlib.sha256(np.array(a, order="C").tobytes()).hexdigest(),
         }
-    return {
+    core = {
         "format": FORMAT,
         "format_version": FORMAT_VERSION,
         "name": rom.name,
@@ -84,6 +87,9 @@ def _manifest_core(rom: ReducedOrderModel, arrays: dict[str, np.ndarray], layout
         "corrections": layout,
         "arrays": entries,
     }
+    if rom.unsteady is not None:  # absent for the seed's steady form: older files keep their content hash
+        core[UNSTEADY_KEY] = rom.unsteady.manifest()
+    return core
 
 
 def _canonical(obj: Any) -> bytes:
@@ -220,6 +226,12 @@ def rom_from_bytes(data: bytes, source: str = "<bytes>") -> ReducedOrderModel:
         except (KeyError, TypeError, ValueError) as e:
             raise fail(f"correction set '{key}' is malformed ({e})") from None
         corrections[key] = CorrectionSet(region_edges=edges, surfaces=surfaces, source=str(spec.get("source", key)))
+    unsteady = None
+    if UNSTEADY_KEY in manifest:
+        try:
+            unsteady = UnsteadyCorrection.from_manifest(manifest[UNSTEADY_KEY], arrays)
+        except (KeyError, TypeError, ValueError) as e:
+            raise fail(f"unsteady correction is malformed ({e})") from None
 
     rom = ReducedOrderModel(
         name=manifest["name"],
@@ -231,6 +243,7 @@ def rom_from_bytes(data: bytes, source: str = "<bytes>") -> ReducedOrderModel:
         corrections=corrections,
         provenance=manifest.get("provenance") or {},
         content_hash=manifest["content_hash"],
+        unsteady=unsteady,
     )
     try:
         rom.validate()

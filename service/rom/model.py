@@ -21,6 +21,7 @@ from typing import Any, Mapping
 import numpy as np
 
 from ..online.kriging import KrigingSurfaces
+from ..online.unsteady_correction import UnsteadyCorrection
 
 __all__ = ["ReducedOrderModel", "CorrectionSet", "RomError"]
 
@@ -67,6 +68,7 @@ class ReducedOrderModel:
     corrections: Mapping[str, CorrectionSet] = field(default_factory=dict)
     provenance: Mapping[str, Any] = field(default_factory=dict)
     content_hash: str = ""
+    unsteady: UnsteadyCorrection | None = None  # correction-factor scheme; None: the seed's steady form
 
     @property
     def blend_condition(self) -> str | None:
@@ -149,4 +151,9 @@ class ReducedOrderModel:
                             f"correction set '{key}' surface ({s},{r}) is over {n_dim} inputs for {n_out} outputs, "
                             f"expected {d} inputs ({', '.join(self.inputs)}) and {p} outputs"
                         )
+        if self.unsteady is not None:
+            try:
+                self.unsteady.validate(self)
+            except ValueError as e:
+                raise RomError(str(e)) from None
         return self

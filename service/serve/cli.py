@@ -102,6 +102,8 @@ def cmd_serve(args: argparse.Namespace) -> int:
         if hasattr(r, "files"):
             st = r.stats()
             lost = f", {st['lost']} lost" if st["lost"] else ""
+            if st.get("steps_lost"):
+                lost += f" ({st['steps_lost']} step(s) not logged: write errors)"
             print(f"aerorom serve: recorded {st['steps_written']} step(s){lost} to {', '.join(st['files'])}", flush=True)
         elif hasattr(r, "targets"):
             st = r.stats()

@@ -109,6 +109,18 @@ def declare_serve_options(opts: Options) -> Options:
       desc="stream every session live to Rerun: FILE.rrd, connect[:PORT] (a viewer on 127.0.0.1), "
            "serve[:PORT] (a gRPC server on 127.0.0.1 for viewers)")
     d("zenoh_config", None, types=str, desc="JSON5 Zenoh configuration file for all other Zenoh settings")
+    d("tls_root_ca", None, types=str,
+      desc="PEM file of the CA that signs the router's certificate (and the peers', under mTLS): for tls/ endpoints")
+    d("tls_certificate", None, types=str,
+      desc="PEM certificate of this instance (with tls_private_key): sent on tls/ links, mTLS on; its common name "
+           "is the instance's subject in a router ACL (docs/deployment.md)")
+    d("tls_private_key", None, types=str, desc="PEM private key of tls_certificate")
+    d("session_ids", "random", types=str, values=("random", "owner"),
+      desc="random: 12 hex digits; owner: OWNER-<12 hex> for a client id OWNER-... (connect(identity=OWNER)), "
+           "so that a router ACL can give each identity its own session keys only (docs/deployment.md)")
+    d("on_record_error", "refuse", types=str, values=("refuse", "continue"),
+      desc="when the MCAP log cannot be written (disk full, folder gone): refuse (new sessions and further steps "
+           "get not_recording until the log is written again) or continue (serve the steps unlogged, counted lost)")
     d("log_level", "info", types=str, values=("debug", "info", "warning", "error"), desc="log level (stderr)")
     return opts
 
@@ -134,7 +146,7 @@ class ServeConfig:
         for key in ("roms",):
             if key in data and isinstance(data[key], list):
                 data[key] = [str((base / p) if not Path(p).is_absolute() else p) for p in data[key]]
-        for key in ("zenoh_config", "record", "snapshot_dir"):
+        for key in ("zenoh_config", "record", "snapshot_dir", "tls_root_ca", "tls_certificate", "tls_private_key"):
             if isinstance(data.get(key), str) and not Path(data[key]).is_absolute():
                 data[key] = str(base / data[key])
         if isinstance(data.get("rerun"), list):  # .rrd files relative to the file's folder too
@@ -162,9 +174,15 @@ class ServeConfig:
         return self.instance_id or secrets.token_hex(6)
 
     def zenoh(self):
-        """The ``zenoh.Config`` of this instance (scouting off, endpoints as configured)."""
+        """The ``zenoh.Config`` of this instance (scouting off, endpoints and TLS files as configured)."""
         import zenoh
 
+        from aerorom_client.config import tls_settings
+
+        try:
+            tls = tls_settings(self.tls_root_ca, self.tls_certificate, self.tls_private_key)
+        except ValueError as e:
+            raise ConfigFileError(f"serve config: {e}") from None
         if self.zenoh_config:
             try:
                 conf = zenoh.Config.from_file(self.zenoh_config)
@@ -180,4 +198,6 @@ class ServeConfig:
             listen = ["tcp/127.0.0.1:0"]
         conf.insert_json5("listen/endpoints", json.dumps(listen))
         conf.insert_json5("connect/endpoints", json.dumps(list(self.connect)))
+        for key, value in tls.items():
+            conf.insert_json5(f"transport/link/tls/{key}", json.dumps(value))
         return conf

@@ -88,6 +88,9 @@ class Service:
         self._threads: list[threading.Thread] = []
         self._z: zenoh.Session | None = None
         self.recorder = None  # telemetry.Recorders, when recording
+        self._mcap = None  # the MCAP recorder, whose .failure drives --on-record-error
+        self._refuse_unlogged = False
+        self._failure_seen: str | None = None
         self._snap_dir: Path | None = None  # --snapshot-dir, checked writable at start()
 
     # -- lifecycle ----------------------------------------------------------------
@@ -100,6 +103,8 @@ class Service:
         except BaseException:
             z.close()
             raise
+        self._mcap = next((r for r in getattr(self.recorder, "recorders", ()) if hasattr(r, "failure")), None)
+        self._refuse_unlogged = self._mcap is not None and cfg.on_record_error == "refuse"
         depth = cfg.queue_depth
         self._step_sub = z.declare_subscriber(keys.all_in(iid), zenoh.handlers.FifoChannel(depth))
         self._step_qable = z.declare_queryable(keys.all_step(iid), zenoh.handlers.FifoChannel(depth))
@@ -321,7 +326,7 @@ class Service:
                 if sess is not None:
                     with sess.lock:
                         if not sess.closed:
-                            reply = sess.handle_step(sample.payload.to_bytes())
+                            reply = self._not_recording(sess.sid) or sess.handle_step(sample.payload.to_bytes())
                             self._persist(sess)
                             sess.publisher.put(reply)
                             continue
@@ -350,8 +355,12 @@ class Service:
         try:
             live = [k for k, (sess, _) in enumerate(items) if not sess.closed]
             out: list = [None] * len(items)
-            for k, reply in zip(live, step_batch([items[k] for k in live])):
-                out[k] = reply
+            if self._not_recording(None) is not None:
+                for k in live:
+                    out[k] = self._not_recording(items[k][0].sid)
+            else:
+                for k, reply in zip(live, step_batch([items[k] for k in live])):
+                    out[k] = reply
             for sess in sessions:
                 self._persist(sess)
             if publish:
@@ -413,11 +422,20 @@ class Service:
                     data = payload.to_bytes() if payload is not None else b""
                     with sess.lock:
                         if not sess.closed:
-                            reply = sess.handle_step(data)
+                            reply = self._not_recording(sess.sid) or sess.handle_step(data)
                             self._persist(sess)
                 if reply is None:
                     reply = self._unknown_session(key)
                 query.reply(query.key_expr, reply, encoding=_ENCODING)
+
+    def _not_recording(self, sid: str | None) -> bytes | None:
+        """The ``not_recording`` reply while the MCAP log fails under ``--on-record-error refuse``, else None."""
+        if not self._refuse_unlogged or self._mcap.failure is None:
+            return None
+        return P.encode(P.error_reply(
+            P.ErrorCode.NOT_RECORDING.value,
+            f"instance {self.iid} applies no step while it cannot log it: {self._mcap.failure} "
+            f"(--on-record-error refuse); the session is unchanged", session=sid))
 
     def _unknown_session(self, key: str) -> bytes:
         sid = self.keys.session_of(key)
@@ -467,7 +485,16 @@ class Service:
                     self._client_gone.pop(cid, None)
 
     def _sweep(self) -> None:
-        """Free the sessions of clients gone longer than the grace, and idle sessions."""
+        """Free the sessions of clients gone longer than the grace, and idle sessions; say when the log fails."""
+        if self._mcap is not None and self._mcap.failure != self._failure_seen:
+            failure = self._failure_seen = self._mcap.failure
+            if failure is None:
+                log.warning("the MCAP log is written again (%s): serving again", self._mcap.path)
+            elif self._refuse_unlogged:
+                log.error("%s: refusing new sessions and steps (not_recording) until it can be written again "
+                          "(--on-record-error refuse)", failure)
+            else:
+                log.error("%s: serving on, UNLOGGED (--on-record-error continue)", failure)
         now = time.monotonic()
         grace, idle = self.config.client_grace, self.config.idle_timeout
         doomed: list[tuple[ServedSession, str, str]] = []
@@ -498,6 +525,10 @@ class Service:
         resume = P.parse_resume(msg)
         if self._stopping.is_set():
             raise P.ProtocolError(P.ErrorCode.SHUTTING_DOWN.value, f"instance {self.iid} is shutting down")
+        if self._not_recording(None) is not None:
+            raise P.ProtocolError(P.ErrorCode.NOT_RECORDING.value,
+                                  f"instance {self.iid} opens no session while it cannot log it: {self._mcap.failure} "
+                                  f"(--on-record-error refuse)")
         entry = self.registry.find(rom_key)
         if entry is None:
             known = [e.id for e in self.registry.entries()]
@@ -506,12 +537,23 @@ class Service:
         if len(self._sessions) >= self.config.max_sessions:
             raise P.ProtocolError(P.ErrorCode.TOO_MANY_SESSIONS.value,
                                   f"instance {self.iid} holds its maximum of {self.config.max_sessions} sessions")
+        owner = None
+        if self.config.session_ids == "owner":  # docs/deployment.md: a router ACL per identity
+            owner = P.session_owner(client)
+            if owner is None:
+                raise P.ProtocolError(P.ErrorCode.BAD_MESSAGE.value,
+                                      f"instance {self.iid} names sessions by owner (--session-ids owner): the client "
+                                      f"id must be IDENTITY-..., got {client!r} (connect with identity=)")
+            if resume is not None and P.session_owner(resume) != owner:
+                raise P.ProtocolError(P.ErrorCode.UNKNOWN_SESSION.value,
+                                      f"no session {resume!r} of {owner!r} to resume on instance {self.iid}",
+                                      session=resume)
         if resume is not None:
             sess = self._resume(resume, client)
             sid, entry, options = sess.sid, sess.entry, sess.options
             log.info("resuming session %s from its snapshot at next seq %d", sid, sess.next_seq)
         else:
-            sid = secrets.token_hex(6)
+            sid = secrets.token_hex(6) if owner is None else f"{owner}-{secrets.token_hex(6)}"
             sess = ServedSession(sid, client, entry, options, self.config.reply_cache, self.config.max_message_bytes)
         iid, keys = self.iid, self.keys
         sess.publisher = self._z.declare_publisher(

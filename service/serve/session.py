@@ -52,7 +52,8 @@ def make_simulation(entry: RomEntry, options: dict) -> Simulation:
     try:
         opts = SimulationOptions(
             variant=options["variant"], blend=options["blend"], out_of_box=options["out_of_box"],
-            fc_variance=options["fc_variance"],
+            fc_variance=options["fc_variance"], convolution=options.get("convolution", "exact"),
+            realization_tol=options.get("realization_tol", 1e-6),
         )
         return Simulation(entry.rom, opts)
     except ValueError as e:
@@ -187,11 +188,15 @@ class ServedSession:
         """The session's state as msgpack bytes (no pickle): ROM hash, options, next seq, state, reply cache."""
         st = self.sim.state()
         lags = np.ascontiguousarray(st["lags"], dtype="<f8")
+        extra = {}  # further state arrays (e.g. the unsteady correction's lag filters), by name
+        for k in sorted(set(st) - {"lags", "n"}):
+            a = np.ascontiguousarray(st[k], dtype="<f8")
+            extra[k] = [a.tobytes(), list(a.shape)]
         return P.encode({
             "v": P.PROTOCOL_VERSION, "kind": SNAPSHOT_KIND, "session": self.sid, "client": self.client,
             "rom_hash": self.entry.rom.content_hash, "rom_id": self.entry.id, "options": dict(self.options),
             "next_seq": self.next_seq, "steps_applied": self.steps_applied, "n": int(st["n"]),
-            "lags": lags.tobytes(), "lags_shape": list(lags.shape),
+            "lags": lags.tobytes(), "lags_shape": list(lags.shape), "extra": extra,
             "cache": [[k, a, b] for k, (a, b) in self._cache.items()],
         })
 
@@ -205,7 +210,17 @@ class ServedSession:
         if int(np.prod(shape)) * 8 != len(lags):
             raise ValueError(f"snapshot state of {len(lags)} bytes does not match its shape {shape}")
         arr = np.frombuffer(lags, dtype="<f8").reshape(shape)
-        self.sim.load_state({"lags": arr, "n": np.int64(n)})  # checks the shape against this ROM
+        state = {"lags": arr, "n": np.int64(n)}
+        extra = snap.get("extra", {})
+        if type(extra) is not dict:
+            raise ValueError("snapshot extra state is malformed")
+        for k, e in extra.items():
+            if (type(k) is not str or type(e) is not list or len(e) != 2 or type(e[0]) is not bytes
+                    or type(e[1]) is not list or not all(type(x) is int and x >= 0 for x in e[1])
+                    or int(np.prod(e[1])) * 8 != len(e[0])):
+                raise ValueError("snapshot extra state is malformed")
+            state[k] = np.frombuffer(e[0], dtype="<f8").reshape(e[1])
+        self.sim.load_state(state)  # checks the shapes against this ROM
         cache = {}
         for e in snap.get("cache", []):
             if (type(e) is not list or len(e) != 3 or type(e[0]) is not int or type(e[1]) is not bytes

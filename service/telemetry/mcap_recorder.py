@@ -33,6 +33,18 @@ truncated (no summary, no footer): ``aerorom recover`` rewrites it as a valid
 MCAP file. ``fsync=True`` also survives power loss to the same bound, at the
 cost of an ``fsync`` per flush.
 
+**Write errors** (disk full, a file-size limit, the file or its folder
+deleted: noticed at the next flush, as writes to a deleted file succeed
+and go nowhere): the first ``OSError`` of the writer sets :attr:`McapRecorder.failure` (a message
+naming the file and the error), abandons that file as it stands (truncated:
+``aerorom recover`` salvages it) and counts in ``stats()["steps_lost"]``
+the steps handed to the writer but not yet flushed, plus every step queued
+while the failure lasts (their sessions' bookkeeping is kept). Every
+``retry_interval`` seconds it tries to start the next file; once that works
+``failure`` is None again and the new file re-announces the open sessions,
+as after a rotation. The service reads ``failure`` to apply its
+``--on-record-error`` policy (docs/reliability.md).
+
 **Rotation.** With ``max_bytes`` or ``max_seconds`` the recorder finishes the
 current file and starts the next one (``<stem>-001.mcap``, ...). Each file
 is self-describing: it repeats the metadata, embeds the ROMs of the sessions
@@ -42,6 +54,8 @@ still open and repeats their ``open`` events (``continued: true``,
 
 from __future__ import annotations
 
+import errno
+import io
 import json
 import logging
 import os
@@ -97,7 +111,7 @@ class McapRecorder:
                  chunk_size: int = DEFAULT_CHUNK_SIZE, compression: str = "zstd",
                  flush_interval: float = DEFAULT_FLUSH_INTERVAL, max_bytes: int = 0, max_seconds: float = 0.0,
                  queue_size: int = DEFAULT_QUEUE_SIZE, fsync: bool = False,
-                 opener: Callable[[Path], IO[bytes]] | None = None):
+                 opener: Callable[[Path], IO[bytes]] | None = None, retry_interval: float = 2.0):
         from mcap.writer import CompressionType
 
         if encoding not in C.ENCODINGS:
@@ -140,6 +154,11 @@ class McapRecorder:
         self._failed = 0
         self._closed = False
         self._writer = None
+        #: why the log is not being written (a write error), None while it is; see the module docstring
+        self.failure: str | None = None
+        self.retry_interval = float(retry_interval)
+        self._retry_at = 0
+        self._steps_lost = 0
         self._open_file()
         self._q = Backlog("mcap-recorder", self._handle, maxsize=queue_size, policy="block", tick=_TICK,
                           idle=self._idle)
@@ -201,6 +220,8 @@ class McapRecorder:
             "max_depth": q.max_depth,
             "blocked": q.blocked,
             "lost": q.lost + self._failed,
+            "steps_lost": self._steps_lost,
+            "failure": self.failure,
             "files": [str(p) for p in self.files],
         }
 
@@ -317,7 +338,14 @@ class McapRecorder:
         for item in items:
             self._q.yield_if_keeping_up()
             try:
-                if self._handle_one(item):
+                if self.failure is not None:
+                    if self._skip_one(item):
+                        return
+                elif self._handle_one(item):
+                    return
+            except OSError as e:  # disk full, folder gone, file-size limit: the file is broken from here
+                self._fail(e)
+                if self._skip_one(item):  # the item that failed is not in the file either
                     return
             except Exception:
                 self._failed += 1
@@ -361,6 +389,85 @@ class McapRecorder:
             return True
         return False
 
+    # -- write errors (module docstring) ------------------------------------------------------------
+    def _fail(self, e: OSError) -> None:
+        """The file cannot be written: abandon it, count what it will not hold, retry in a new file later."""
+        unflushed = self._steps_written - self._steps_durable
+        self._steps_lost += unflushed
+        self._steps_written = self._steps_durable
+        self.failure = f"cannot write the MCAP log {self.path}: {e.strerror or e}"
+        self._retry_at = _mono_ns() + int(self.retry_interval * 1e9)
+        self._abandon()
+        log.error("MCAP recorder: %s; the file stops after step %d (`aerorom recover` makes it readable), %d "
+                  "unflushed step(s) lost; trying a new file every %g s", self.failure, self._steps_durable,
+                  unflushed, self.retry_interval)
+
+    def _abandon(self) -> None:
+        self._writer = None
+        try:
+            self._stream.close()
+        except OSError:
+            pass
+
+    def _skip_one(self, item: tuple) -> bool:
+        """While failed: write nothing, keep the sessions' bookkeeping for the next file; True after "stop"."""
+        op = item[0]
+        if op == "step":
+            _, sid, _req, _rep, _t, seq, result, _ts = item
+            s = self._sessions.get(sid)
+            if result is not None:
+                self._steps_lost += 1
+                if s is not None:
+                    s.next_seq, s.last_mask = seq + 1, int(result.out_of_box)
+        elif op == "open":
+            _, sid, info, _ts = item
+            plain = plain_info(info)
+            plain["attachment"] = C.attachment_name(str(plain.get("content_hash") or ""))
+            self._sessions[sid] = _Session(plain)
+            h, rom = str(plain.get("content_hash") or ""), info.get("rom")
+            if h and rom is not None and h not in self._rom_bytes:
+                from ..rom.file import rom_bytes
+
+                self._rom_bytes[h] = rom_bytes(rom)
+        elif op == "event":
+            _, sid, kind, _detail, _ts = item
+            s = self._sessions.get(sid)
+            if kind == "reset" and s is not None:
+                s.next_seq, s.last_mask = 1, 0
+            elif kind == "close":
+                self._sessions.pop(sid, None)
+        elif op == "flush":
+            item[1].set()
+            return False
+        elif op == "stop":
+            log.error("MCAP recorder: stopped while failing (%s); %s is truncated: run `aerorom recover` on it",
+                      self.failure, self.path)
+            return True
+        self._failed += 1
+        return False
+
+    def _retry(self) -> None:
+        """Try to start the next file; a failed attempt's file is removed so the next one reuses its name."""
+        self._retry_at = _mono_ns() + int(self.retry_interval * 1e9)
+        n = len(self.files)
+        try:
+            self._first.parent.mkdir(parents=True, exist_ok=True)  # the folder may have been removed
+            self._open_file()
+        except OSError as e:
+            if len(self.files) > n:
+                bad = self.files.pop()
+                self._abandon()
+                try:
+                    bad.unlink()
+                except OSError:
+                    pass
+            self._writer = None
+            log.debug("MCAP recorder: still cannot write (%s)", e.strerror or e)
+            return
+        log.warning("MCAP recorder: writing again, to %s, after %s (%d step(s) not logged in all)",
+                    self.path, self.failure, self._steps_lost)
+        self.failure = None
+
     def _write_step(self, sid: str, request: bytes, reply: bytes, t: float, seq: int, result, ts: int) -> None:
         s = self._sessions.get(sid)
         if s is None:  # a step of a session opened before the recorder started
@@ -400,21 +507,36 @@ class McapRecorder:
         self._writer.flush()
         if self.fsync:
             os.fsync(self._stream.fileno())
+        if self._unlinked():  # writes to a deleted file succeed, and go nowhere
+            raise OSError(errno.ENOENT, "the file was deleted while being written")
         self._pending = 0
         self._last_flush = _mono_ns()
         self._steps_durable = self._steps_written
 
+    def _unlinked(self) -> bool:
+        try:
+            return os.fstat(self._stream.fileno()).st_nlink == 0
+        except (AttributeError, OSError, ValueError, io.UnsupportedOperation):  # not a real file (tests' openers)
+            return False
+
     def _idle(self) -> None:
+        if self.failure is not None:
+            if not self._closed and _mono_ns() >= self._retry_at:
+                self._retry()
+            return
         if self._writer is None:
             return
         now = _mono_ns()
-        if self._pending and now - self._last_flush >= self.flush_interval * 1e9:
-            self._flush()
-        if (self.max_bytes or self.max_seconds) and self._steps_written > self._file_first_step:
-            size = self._stream.tell()
-            if (self.max_bytes and size >= self.max_bytes) or \
-                    (self.max_seconds and now - self._file_t0 >= self.max_seconds * 1e9):
-                self._rotate()
+        try:
+            if self._pending and now - self._last_flush >= self.flush_interval * 1e9:
+                self._flush()
+            if (self.max_bytes or self.max_seconds) and self._steps_written > self._file_first_step:
+                size = self._stream.tell()
+                if (self.max_bytes and size >= self.max_bytes) or \
+                        (self.max_seconds and now - self._file_t0 >= self.max_seconds * 1e9):
+                    self._rotate()
+        except OSError as e:
+            self._fail(e)
 
     def _close_file(self, kind: str, ts: int) -> None:
         self._write_event(None, kind, {"stats": {k: v for k, v in self.stats().items() if k != "files"}}, ts)
@@ -433,7 +555,11 @@ class McapRecorder:
     def _finish(self, ts: int) -> None:
         if self._writer is None:
             return
-        self._close_file("stop", ts)
+        try:
+            self._close_file("stop", ts)
+        except OSError as e:
+            self._fail(e)
+            return
         self._writer = None
         log.info("MCAP recorder: %d step(s) in %s", self._steps_written, ", ".join(str(p) for p in self.files))
 

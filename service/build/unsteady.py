@@ -1,0 +1,208 @@
+"""Offline side of the unsteady-aware correction factors (``service/online/unsteady_correction.py``).
+
+``attach_unsteady(rom, cfg)`` gives a built ROM its ``[unsteady]`` scheme:
+
+* ``"steady"``: nothing (the seed's form; the ROM file has no scheme entry);
+* ``"lagged"``: the lag functions of the step responses (no extra runs);
+* ``"augmented"``: also residual kriging surfaces ``E_s(z)``, ``z = (c, q_eff,
+  r, v)``, fitted to ``(y_fom - Q0 + delta) / (y_conv[s] + delta) - K_s(c,
+  q_eff[s])`` along ``n_runs`` full-order sinusoidal runs (a Latin hypercube
+  over the box, the amplitudes and ``omega``; one-sided modes get ``d (1 -
+  cos wt) / 2``, a smooth ramp up and down). Every time step of every run is a
+  candidate; ``n_points`` of them are chosen by farthest-point sampling in
+  standardised ``z`` per step Mach and Mach region. The features are computed
+  with the online classes themselves, so training sees what a run sees.
+
+Steady samples carry no information here: at ``r = v = 0`` the online form
+``E(z) - E(z0)`` is zero by construction, so the steady behaviour is the
+seed's surface ``K_s`` whatever ``E`` is.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import replace
+from typing import Any
+
+import numpy as np
+
+from ..online.convolution import SignedConvolution
+from ..online.unsteady_correction import EXTRA_INPUTS, SCHEMES, ResidualSet, UnsteadyCorrection, UnsteadyState, lag_functions
+from ..options import Options
+from ..rom.model import ReducedOrderModel
+
+__all__ = ["declare_options", "attach_unsteady", "run_features", "farthest_points"]
+
+
+def declare_options(opts: Options) -> None:
+    """The ``[unsteady]`` section of the build configuration."""
+    opts.declare("scheme", "lagged", values=SCHEMES,
+                 desc="Correction-factor scheme stored in the ROM: 'steady' (the seed: f_c at the instantaneous q), "
+                 "'lagged' (f_c at lag-consistent effective amplitudes q_eff from each mode's own step response; no "
+                 "extra runs) or 'augmented' (lagged plus a residual kriged over q_eff, the lag q - q_eff and the "
+                 "modal velocity, sampled along full-order sinusoidal runs). docs/studies/unsteady-correction.md.")
+    opts.declare("extra_inputs", ["lag", "rate"], types=list,
+                 check=lambda v: len(v) > 0 and len(set(v)) == len(v) and set(v) <= set(EXTRA_INPUTS),
+                 check_desc=f"must be distinct names from {list(EXTRA_INPUTS)}",
+                 desc="'augmented': per-mode unsteady kriging dimensions, 'lag' (q - q_eff) and/or 'rate' (dq/dt).")
+    opts.declare("omega", [], types=list,
+                 check=lambda v: v == [] or (len(v) == 2 and all(isinstance(t, (int, float)) for t in v)
+                                             and 0 < v[0] < v[1]),
+                 check_desc="must be [] or [lo, hi] with 0 < lo < hi",
+                 desc="'augmented': modal frequency range [lo, hi] of the training runs, rad/s (required).")
+    opts.declare("n_runs", 48, types=int, check=lambda v: v >= 2, check_desc="must be >= 2",
+                 desc="'augmented': full-order sinusoidal training runs (Latin hypercube over box, amplitudes, omega).")
+    opts.declare("n_steps", 500, types=int, check=lambda v: v >= 2, check_desc="must be >= 2",
+                 desc="'augmented': steps per training run.")
+    opts.declare("n_points", 400, types=int, check=lambda v: v >= 2, check_desc="must be >= 2",
+                 desc="'augmented': kriging points per residual surface (farthest-point sampling of the run steps).")
+    opts.declare("nugget", 1e-4, types=float, check=lambda v: v > 0, check_desc="must be > 0",
+                 desc="'augmented': kriging nugget of the residual surfaces (regularises: the residual is not an "
+                 "exact function of z).")
+    opts.declare("n_start", 2, types=int, check=lambda v: v > 0, check_desc="must be > 0",
+                 desc="'augmented': hyperparameter optimizer starts of the residual fits.")
+    opts.declare("poly", "constant", values=("constant", "linear"), desc="'augmented': kriging regression model.")
+    opts.declare("seed", 101, types=int, desc="'augmented': seed of the training-run Latin hypercube and fits "
+                 "(keep it apart from assessment cases).")
+    opts.declare("sources", ["fom"], types=list, check=lambda v: len(v) > 0 and set(v) <= {"fom", "simplified"},
+                 check_desc="must list 'fom' and/or 'simplified'",
+                 desc="'augmented': correction sets that get residual surfaces, each from its own model's runs.")
+
+
+def farthest_points(z: np.ndarray, n: int) -> np.ndarray:
+    """Indices of ``n`` rows of ``z`` ``(N, d)`` chosen greedily, each farthest from those chosen (standardised)."""
+    N = z.shape[0]
+    if n >= N:
+        return np.arange(N)
+    sd = z.std(axis=0)
+    zn = (z - z.mean(axis=0)) / np.where(sd > 0, sd, 1.0)
+    first = int(np.argmax(np.einsum("nd,nd->n", zn, zn)))
+    idx = [first]
+    dmin = np.einsum("nd,nd->n", zn - zn[first], zn - zn[first])
+    for _ in range(n - 1):
+        j = int(np.argmax(dmin))
+        idx.append(j)
+        d = zn - zn[j]
+        np.minimum(dmin, np.einsum("nd,nd->n", d, d), out=dmin)
+    return np.array(idx)
+
+
+def run_features(rom: ReducedOrderModel, resolved, conditions: np.ndarray, q: np.ndarray):
+    """Online features along one run: ``y_conv`` ``(N, S, p)``, ``q_eff``, ``r`` ``(N, S, m)`` and ``v`` ``(N, m)``.
+
+    Computed step by step with :class:`SignedConvolution` and :class:`UnsteadyState` (clamp policy).
+    """
+    S, m, L, p = rom.step_plus.shape
+    conv = SignedConvolution(np.ascontiguousarray(rom.step_plus.transpose(1, 2, 0, 3)),
+                             np.ascontiguousarray(rom.step_minus.transpose(1, 2, 0, 3)))
+    st = UnsteadyState((resolved[0], resolved[1], resolved[2], None, ()), n_conditions=len(rom.conditions),
+                       dt=rom.dt, lo=rom.box_lo, hi=rom.box_hi, extrapolate=False)
+    N = q.shape[0]
+    yc, qe, r, v = np.empty((N, S, p)), np.empty((N, S, m)), np.empty((N, S, m)), np.empty((N, m))
+    for n in range(N):
+        yc[n] = conv.push(q[n])
+        st.push(q[n])
+        qe[n], r[n], v[n] = st.q_eff, st.r, st.rate
+    return yc, qe, r, v
+
+
+def _training(rom, key, cases, histories, hp, hm, extra):
+    """Candidate coordinates and residual targets per (step Mach, region)."""
+    from .builder import q0_at
+
+    nc = len(rom.conditions)
+    cs = rom.corrections[key]
+    S = rom.step_machs.size
+    R = cs.region_edges.size - 1
+    Z = {(s, r): [] for s in range(S) for r in range(R)}
+    T = {(s, r): [] for s in range(S) for r in range(R)}
+    has_mach = rom.blend_condition is not None
+    mi = rom.conditions.index(rom.blend_condition) if has_mach else None
+    for case, y in zip(cases, histories):
+        q = case.inputs(rom.dt)
+        N = q.shape[0]
+        cond = np.tile(np.asarray(case.conditions, dtype=np.float64), (N, 1))
+        cond = np.clip(cond, rom.box_lo[:nc], rom.box_hi[:nc])
+        yc, qe, lag, v = run_features(rom, ("lagged", hp, hm), cond, q)
+        if has_mach:
+            mach = cond[:, mi]
+            q0 = q0_at(rom.q0_machs, rom.q0_values, mach)
+            region = int(cs.region_of(float(mach[0])))
+        else:
+            q0 = np.broadcast_to(rom.q0_values[0], y.shape)
+            region = 0
+        for s in range(S):
+            pts = np.concatenate([cond, qe[:, s]], axis=1)
+            base = cs.surfaces[s][region].predict(pts)
+            target = (y - q0 + rom.delta) / (yc[:, s] + rom.delta) - base
+            cols = [pts] + [lag[:, s] if e == "lag" else v for e in extra]
+            Z[(s, region)].append(np.concatenate(cols, axis=1))
+            T[(s, region)].append(target)
+    return Z, T
+
+
+def attach_unsteady(rom: ReducedOrderModel, cfg, *, progress: bool | None = None) -> ReducedOrderModel:
+    """``rom`` with the ``[unsteady]`` scheme of ``cfg`` (training runs through the cached runner for 'augmented')."""
+    opts = cfg["unsteady"]
+    scheme = opts["scheme"]
+    if scheme == "steady":
+        return rom
+    hp, hm = lag_functions(rom.step_plus, rom.step_minus)
+    residuals: dict[str, ResidualSet] = {}
+    prov: dict[str, Any] = {"scheme": scheme}
+    extra = tuple(opts["extra_inputs"]) if scheme == "augmented" else ()
+    if scheme == "augmented":
+        from ..validation import sinusoid_cases, truth_runs
+        from .builder import _fit_all
+
+        if not opts["omega"]:
+            raise ValueError("[unsteady] scheme 'augmented' needs omega = [lo, hi] (rad/s) for its training runs")
+        cases = sinusoid_cases(rom, opts["n_runs"], omega=tuple(map(float, opts["omega"])), n_steps=opts["n_steps"],
+                               seed=opts["seed"])
+        b = cfg["build"]
+        from ..campaign.runner import default_cache_dir
+
+        cache = (b["cache_dir"] or default_cache_dir()) if b["cache"] else None
+        t0 = time.perf_counter()
+        jobs, boxes = [], {}
+        for key in opts["sources"]:
+            settings = cfg.fom if key == "fom" else cfg.simplified
+            if key not in rom.corrections or settings is None:
+                continue
+            hist = truth_runs(settings, rom.conditions, cases, workers=b["workers"], cache_dir=cache,
+                              label=f"unsteady training runs ({key})", progress=progress)
+            Z, T = _training(rom, key, cases, hist, hp, hm, extra)
+            for sr in Z:
+                if not Z[sr]:
+                    raise ValueError(f"[unsteady] no training run falls in Mach region {sr[1]}; raise n_runs")
+                z, t = np.concatenate(Z[sr]), np.concatenate(T[sr])
+                idx = farthest_points(z, opts["n_points"])
+                jobs.append(((key, *sr), z[idx], np.ascontiguousarray(t[idx].T)))
+                lo, hi = z[idx].min(axis=0), z[idx].max(axis=0)
+                d0 = len(rom.conditions) + len(rom.modes)
+                lo[d0:], hi[d0:] = np.minimum(lo[d0:], 0.0), np.maximum(hi[d0:], 0.0)
+                old = boxes.get(key)
+                boxes[key] = (lo, hi) if old is None else (np.minimum(old[0], lo), np.maximum(old[1], hi))
+        features_s = time.perf_counter() - t0
+        fit_kw = dict(corr="squar_exp", poly=opts["poly"], n_start=opts["n_start"], hyper_opt="Cobyla",
+                      nugget=opts["nugget"], seed=opts["seed"])
+        t1 = time.perf_counter()
+        fitted = _fit_all(jobs, fit_kw, cfg["build"]["workers"])
+        S, R = rom.step_machs.size, None
+        for key in boxes:
+            R = rom.corrections[key].region_edges.size - 1
+            residuals[key] = ResidualSet(
+                surfaces=tuple(tuple(fitted[(key, s, r)] for r in range(R)) for s in range(S)),
+                z_lo=boxes[key][0].astype(np.float64), z_hi=boxes[key][1].astype(np.float64))
+        if not residuals:
+            raise ValueError("[unsteady] scheme 'augmented': none of the sources "
+                             f"{opts['sources']} has a correction set and a model to run")
+        prov.update(extra_inputs=list(extra), n_runs=opts["n_runs"], n_steps=opts["n_steps"],
+                    omega=list(opts["omega"]), n_points=opts["n_points"], nugget=opts["nugget"], seed=opts["seed"],
+                    sources=sorted(residuals), feature_seconds=round(features_s, 2),
+                    fit_seconds=round(time.perf_counter() - t1, 2))
+    uc = UnsteadyCorrection(scheme=scheme, lag_plus=hp, lag_minus=hm, extra_inputs=extra, residuals=residuals)
+    from ..rom.file import content_hash
+
+    out = replace(rom, unsteady=uc, provenance={**dict(rom.provenance), "unsteady": prov}).validate()
+    return replace(out, content_hash=content_hash(out))

@@ -1,0 +1,390 @@
+"""Unsteady-aware correction factors: ``f_c`` that knows the run's memory (beyond the seed, its sec. 6.5).
+
+The seed looks the correction factor up at the instantaneous inputs,
+``f_c(c, q[n])`` (eqs. 2.10, 2.13), and applies it to a convolution output
+that lags them (eq. C.4). The schemes here change only where, and with what,
+``f_c`` is looked up; ``y_corr = f_c (y_conv + delta) - delta`` stays.
+
+``"steady"`` (the seed)
+    ``f_c[s] = K_s(c, q[n])``.
+
+``"lagged"`` (lag-consistent effective amplitudes)
+    ``f_c[s] = K_s(c, q_eff[s])`` with, per mode ``i`` and sign part
+    ``u = u+ - u-`` (as the convolution splits it),
+
+        q_eff,i[n] = q_i[n] - r_i[n],   r_i[n] = sum_{j=0}^{L-2} (1 - h_i[j]) (du_i[n-j])
+
+    ``du[k] = u[k] - u[k-1]``: ``q_eff`` is the Duhamel sum of the input with
+    the mode's own *lag function* ``h_i`` (:func:`lag_functions`): its step
+    responses normalised by their settled values (one least-squares shape
+    over the outputs), with the grid-velocity impulse removed (lower monotone
+    envelope, clipped to [0, 1]). ``q_eff`` is the amplitude the linear ROM's
+    lagging part has reached; its impulse coefficients are >= 0 and sum to 1,
+    so it is a weighted mean of past inputs and never leaves their range.
+
+``"augmented"`` (unsteady coordinates as extra kriging dimensions)
+    ``f_c[s] = K_s(c, q_eff[s]) + E_s(z) - E_s(z0)``, ``z = (c, q_eff[s],
+    r[s], v)``, ``v_i = (q_i[n] - q_i[n-1]) / dt`` (modal velocity), ``z0`` the
+    same point with ``r = v = 0``; ``E_s`` is a kriging surface of
+    ``(y_fom - Q0 + delta) / (y_conv[s] + delta) - K_s(c, q_eff[s])`` sampled
+    along full-order sinusoidal runs (``service/build/unsteady.py``).
+
+Steady limit: a held input makes every ``du`` in the last ``L - 1`` steps
+exactly zero, so ``r = 0.0`` and ``v = 0.0`` exactly, ``q_eff = q`` and
+``z = z0`` bit for bit: both schemes return the seed's ``f_c`` with the
+same bits. Equations, reasoning and measurements:
+``docs/studies/unsteady-correction.md``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Mapping, Sequence
+
+import numpy as np
+
+from .kriging import KrigingSurfaces
+
+__all__ = [
+    "SCHEMES",
+    "EXTRA_INPUTS",
+    "lag_functions",
+    "ResidualSet",
+    "UnsteadyCorrection",
+    "UnsteadyState",
+    "resolve_scheme",
+    "fc_many",
+    "MANIFEST_KEY",
+]
+
+#: correction-factor schemes, seed form first
+SCHEMES = ("steady", "lagged", "augmented")
+#: per-mode unsteady coordinates the "augmented" scheme can krige over
+EXTRA_INPUTS = ("lag", "rate")
+MANIFEST_KEY = "unsteady_correction"
+_PREFIX = "unsteady"
+
+
+def lag_functions(step_plus: np.ndarray, step_minus: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Lag functions ``h+``, ``h-`` ``(S, m, L)`` of the step responses ``(S, m, L, p)`` (+1 and -1 steps).
+
+    Per step Mach ``s``, mode ``i`` and sign: outputs are scaled by their
+    largest settled magnitude over every mode and sign, then
+    ``h[j] = sum_k H_k[j] H_k[inf] / sum_k H_k[inf]^2`` (the least-squares common
+    shape of ``H_k[j] ~ h[j] H_k[inf]``); ``h[L-1] = 1``. The lag is the lower
+    monotone envelope ``min_{j' >= j} h[j']`` clipped to [0, 1]; the first
+    sample, where a step puts its grid-velocity impulse (eq. 2.18), is kept
+    only if it lies on that rise. A mode with no settled response has
+    ``h = 1`` (no lag: the seed's lookup).
+    """
+    sp = np.asarray(step_plus, dtype=np.float64)
+    sm = np.asarray(step_minus, dtype=np.float64)
+    if sp.shape != sm.shape or sp.ndim != 4:
+        raise ValueError(f"step responses must share a shape (S, m, L, p); got {sp.shape} and {sm.shape}")
+    scale = np.maximum(np.abs(sp[:, :, -1]).max(axis=(0, 1)), np.abs(sm[:, :, -1]).max(axis=(0, 1)))
+    keep = scale > 0.0
+    return _lag_one(sp, scale, keep), _lag_one(sm, scale, keep)
+
+
+def _lag_one(step: np.ndarray, scale: np.ndarray, keep: np.ndarray) -> np.ndarray:
+    S, m, L, _ = step.shape
+    Hn = step[..., keep] / scale[keep]
+    Hinf = Hn[:, :, -1]
+    den = np.einsum("smk,smk->sm", Hinf, Hinf)
+    num = np.einsum("smjk,smk->smj", Hn, Hinf)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        h = np.where(den[..., None] > 0.0, num / np.where(den > 0.0, den, 1.0)[..., None], 1.0)
+    h[..., -1] = 1.0
+    env = np.clip(np.minimum.accumulate(h[..., ::-1], axis=-1)[..., ::-1], 0.0, 1.0)
+    if L > 1:
+        first = h[..., 0]
+        env[..., 0] = np.where((first >= 0.0) & (first <= env[..., 1]), first, env[..., 1])
+    env[..., -1] = 1.0
+    return np.ascontiguousarray(env)
+
+
+@dataclass(frozen=True, eq=False)
+class ResidualSet:
+    """The "augmented" scheme's surfaces ``E[s][r]`` for one correction set, and the box ``z`` is clipped to."""
+
+    surfaces: tuple[tuple[KrigingSurfaces, ...], ...]
+    z_lo: np.ndarray  # (d_z,): conditions, q_eff, then the extra inputs per mode
+    z_hi: np.ndarray
+
+
+@dataclass(frozen=True, eq=False)
+class UnsteadyCorrection:
+    """A ROM's correction-factor scheme and what it needs (stored in the ROM file, manifest key ``unsteady_correction``)."""
+
+    scheme: str
+    lag_plus: np.ndarray  # (S, m, L) lag functions, lag_functions()
+    lag_minus: np.ndarray
+    extra_inputs: tuple[str, ...] = ()
+    residuals: Mapping[str, ResidualSet] = field(default_factory=dict)  # correction-set key -> surfaces
+
+    def validate(self, rom) -> None:
+        """Raise ``ValueError`` unless this fits ``rom`` (shapes, names, finiteness, surface dimensions)."""
+        if self.scheme not in SCHEMES:
+            raise ValueError(f"unsteady correction scheme {self.scheme!r} is not one of {list(SCHEMES)}")
+        S, m, L, p = rom.step_plus.shape
+        for name in ("lag_plus", "lag_minus"):
+            a = getattr(self, name)
+            if not isinstance(a, np.ndarray) or a.dtype != np.float64 or a.shape != (S, m, L):
+                raise ValueError(f"unsteady {name} must be float64 of shape {(S, m, L)}")
+            if not np.all(np.isfinite(a)) or np.any(a < 0.0) or np.any(a > 1.0) or np.any(a[..., -1] != 1.0):
+                raise ValueError(f"unsteady {name} must lie in [0, 1] and end at exactly 1")
+        bad = [e for e in self.extra_inputs if e not in EXTRA_INPUTS]
+        if bad or len(set(self.extra_inputs)) != len(self.extra_inputs):
+            raise ValueError(f"unsteady extra inputs {list(self.extra_inputs)} must be distinct names from {list(EXTRA_INPUTS)}")
+        if self.scheme == "augmented" and not self.residuals:
+            raise ValueError("unsteady scheme 'augmented' needs residual surfaces for at least one correction set")
+        d_z = len(rom.conditions) + m * (1 + len(self.extra_inputs))
+        for key, rs in self.residuals.items():
+            if key not in rom.corrections:
+                raise ValueError(f"unsteady residual surfaces for correction set {key!r}, which the ROM lacks")
+            R = rom.corrections[key].region_edges.size - 1
+            if len(rs.surfaces) != S or any(len(row) != R for row in rs.surfaces):
+                raise ValueError(f"unsteady residual surfaces of {key!r} must be {S} step Machs x {R} regions")
+            for row in rs.surfaces:
+                for surf in row:
+                    if surf.theta.shape != (p, d_z):
+                        raise ValueError(f"unsteady residual surface of {key!r} is over {surf.theta.shape[1]} inputs "
+                                         f"for {surf.theta.shape[0]} outputs, expected {d_z} and {p}")
+            for a in (rs.z_lo, rs.z_hi):
+                if not isinstance(a, np.ndarray) or a.shape != (d_z,) or not np.all(np.isfinite(a)):
+                    raise ValueError(f"unsteady residual box of {key!r} must be finite of shape ({d_z},)")
+            if np.any(rs.z_hi < rs.z_lo):
+                raise ValueError(f"unsteady residual box of {key!r} has hi below lo")
+
+    # -- ROM file -------------------------------------------------------------------
+    def manifest(self) -> dict[str, Any]:
+        """The manifest entry (array names are derived from it)."""
+        res = {}
+        for key in sorted(self.residuals):
+            rs = self.residuals[key]
+            res[key] = {"surfaces": [[f"{_PREFIX}/residual/{key}/s{s}/r{r}" for r in range(len(row))]
+                                     for s, row in enumerate(rs.surfaces)]}
+        return {"scheme": self.scheme, "extra_inputs": list(self.extra_inputs), "residuals": res}
+
+    def to_arrays(self) -> dict[str, np.ndarray]:
+        arrays = {f"{_PREFIX}/lag_plus": self.lag_plus, f"{_PREFIX}/lag_minus": self.lag_minus}
+        for key, entry in self.manifest()["residuals"].items():
+            rs = self.residuals[key]
+            arrays[f"{_PREFIX}/residual/{key}/z_lo"] = rs.z_lo
+            arrays[f"{_PREFIX}/residual/{key}/z_hi"] = rs.z_hi
+            for s, row in enumerate(entry["surfaces"]):
+                for r, sp in enumerate(row):
+                    for name, a in rs.surfaces[s][r].to_arrays().items():
+                        arrays[f"{sp}/{name}"] = np.asarray(a)
+        return arrays
+
+    @classmethod
+    def from_manifest(cls, entry: Any, arrays: Mapping[str, np.ndarray]) -> "UnsteadyCorrection":
+        """Rebuild from the manifest entry and the file's arrays; ``ValueError``/``KeyError`` on a malformed one."""
+        if not isinstance(entry, dict) or not isinstance(entry.get("scheme"), str):
+            raise ValueError("manifest field 'unsteady_correction' must be an object with a 'scheme'")
+        extra = entry.get("extra_inputs", [])
+        res_spec = entry.get("residuals", {})
+        if not isinstance(extra, list) or not all(isinstance(e, str) for e in extra) or not isinstance(res_spec, dict):
+            raise ValueError("manifest field 'unsteady_correction' has malformed 'extra_inputs' or 'residuals'")
+        residuals = {}
+        for key, spec in res_spec.items():
+            grid = spec["surfaces"]
+            surfaces = tuple(
+                tuple(KrigingSurfaces.from_arrays({n[len(sp) + 1 :]: a for n, a in arrays.items() if n.startswith(sp + "/")})
+                      for sp in row)
+                for row in grid
+            )
+            residuals[key] = ResidualSet(surfaces=surfaces,
+                                         z_lo=np.asarray(arrays[f"{_PREFIX}/residual/{key}/z_lo"], dtype=np.float64),
+                                         z_hi=np.asarray(arrays[f"{_PREFIX}/residual/{key}/z_hi"], dtype=np.float64))
+        return cls(scheme=entry["scheme"], lag_plus=np.asarray(arrays[f"{_PREFIX}/lag_plus"]),
+                   lag_minus=np.asarray(arrays[f"{_PREFIX}/lag_minus"]), extra_inputs=tuple(extra),
+                   residuals=residuals)
+
+
+def resolve_scheme(rom, requested: str | None, corr_key: str | None, direct: bool):
+    """``(scheme, lag_plus, lag_minus, residual_set, extra_inputs)`` a run uses, or ``None`` for the seed's form.
+
+    ``requested`` ``None`` takes the ROM's own scheme (``"steady"`` for ROM files
+    without one); an ``"augmented"`` ROM run on a correction set without
+    residual surfaces (variant B without them, variant A) falls back to
+    ``"lagged"``. Asked for explicitly, ``"augmented"`` needs the surfaces.
+    ``"lagged"`` works on any ROM (lag functions are derived from the step
+    responses when the file has none). The linear variant has no ``f_c``.
+    """
+    uc = getattr(rom, "unsteady", None)
+    if requested is not None and requested not in SCHEMES:
+        raise ValueError(f"fc_scheme must be one of {list(SCHEMES)} (or None: the ROM's own), got {requested!r}")
+    scheme = requested if requested is not None else (uc.scheme if uc is not None else "steady")
+    if scheme == "steady" or (corr_key is None and not direct):
+        return None
+    residual = None
+    if scheme == "augmented":
+        residual = uc.residuals.get(corr_key) if (uc is not None and corr_key is not None) else None
+        if residual is None:
+            if requested == "augmented":
+                have = sorted(uc.residuals) if uc is not None else []
+                raise ValueError(
+                    f"fc_scheme 'augmented' needs residual surfaces for correction set "
+                    f"'{corr_key if corr_key is not None else 'direct (variant A)'}'; this ROM has them for: "
+                    f"{', '.join(have) or 'none'} (build with [unsteady] scheme = 'augmented')")
+            scheme = "lagged"
+    if uc is not None:
+        hp, hm = uc.lag_plus, uc.lag_minus
+    else:
+        hp, hm = lag_functions(rom.step_plus, rom.step_minus)
+    if scheme == "lagged" and np.all(hp == 1.0) and np.all(hm == 1.0):
+        return None  # no lag anywhere (e.g. piston theory): q_eff = q, the seed's form exactly
+    return scheme, hp, hm, residual, (tuple(uc.extra_inputs) if residual is not None else ())
+
+
+class UnsteadyState:
+    """One run's state for a scheme: the lag deficits ``r[s, i]`` (FIR in scatter form), last inputs, velocities.
+
+    ``push(q)`` advances one step; then ``point(s, xe)`` is the ``f_c`` lookup
+    row at step Mach ``s`` and ``fc_into`` evaluates the scheme there. The
+    arithmetic per row is elementwise and fixed, so streamed, batch
+    (:func:`fc_many`) and served runs get identical bits.
+    """
+
+    def __init__(self, resolved, *, n_conditions: int, dt: float, lo: np.ndarray, hi: np.ndarray, extrapolate: bool):
+        """``resolved`` from :func:`resolve_scheme`; ``lo``, ``hi`` the ROM's box; ``extrapolate``: no clipping of ``q_eff``."""
+        self.scheme, hp, hm, self.residual, extra = resolved
+        S, m, L = hp.shape
+        self._S, self._m, self._L, self._nc = S, m, L, n_conditions
+        self._cp = np.ascontiguousarray((1.0 - hp).transpose(1, 2, 0))  # (m, L, S)
+        self._cm = np.ascontiguousarray((1.0 - hm).transpose(1, 2, 0))
+        self._live = [bool(np.any(self._cp[i] != 0.0) or np.any(self._cm[i] != 0.0)) for i in range(m)]
+        self._dt = float(dt)
+        self._lo, self._hi = lo[n_conditions:], hi[n_conditions:]
+        self._clip = not extrapolate
+        self._extra = tuple(extra)
+        self._acc = np.zeros((m, 2 * L, S))
+        self._tmp = np.empty((L, S))
+        self.r = np.zeros((S, m))
+        self.rate = np.zeros(m)
+        self.q_eff = np.zeros((S, m))
+        self._prev = np.zeros(m)  # q[n-1]
+        self._w = 0
+        self._pt = np.zeros(n_conditions + m)
+        if self.residual is not None:
+            d_z = n_conditions + m * (1 + len(self._extra))
+            self._z = np.zeros(d_z)
+            self._z0 = np.zeros(d_z)
+            p = self.residual.surfaces[0][0].n_outputs
+            self._res_a, self._res_b = np.zeros(p), np.zeros(p)
+            self._work = {}
+            for row in self.residual.surfaces:
+                for surf in row:
+                    self._work[id(surf)] = surf.workspace()
+
+    def reset(self) -> None:
+        self._acc.fill(0.0)
+        self._prev.fill(0.0)
+        self.r.fill(0.0)
+        self.rate.fill(0.0)
+        self.q_eff.fill(0.0)
+        self._w = 0
+
+    def push(self, q: np.ndarray) -> None:
+        """Advance one step with modal inputs ``q`` (m,): ``r``, ``rate`` and ``q_eff`` of this step."""
+        L, w, acc, tmp = self._L, self._w, self._acc, self._tmp
+        prev = self._prev
+        for i in range(self._m):
+            qi, qp = float(q[i]), float(prev[i])
+            self.rate[i] = (qi - qp) / self._dt
+            if not self._live[i]:
+                continue
+            dp = (qi if qi > 0.0 else 0.0) - (qp if qp > 0.0 else 0.0)
+            dm = (-qi if qi < 0.0 else 0.0) - (-qp if qp < 0.0 else 0.0)
+            win = acc[i, w : w + L]
+            if dp != 0.0:
+                np.multiply(self._cp[i], dp, out=tmp)
+                np.add(win, tmp, out=win)
+            if dm != 0.0:
+                np.multiply(self._cm[i], dm, out=tmp)
+                np.subtract(win, tmp, out=win)
+        np.copyto(self.r, acc[:, w, :].T)
+        np.copyto(prev, q)
+        if w + 1 == L:
+            acc[:, :L] = acc[:, L:]
+            acc[:, L:] = 0.0
+            self._w = 0
+        else:
+            self._w = w + 1
+        np.subtract(prev[None, :], self.r, out=self.q_eff)
+        if self._clip:
+            np.clip(self.q_eff, self._lo, self._hi, out=self.q_eff)
+
+    def point(self, s: int, xe: np.ndarray) -> np.ndarray:
+        """The lookup row ``(c, q_eff[s])`` (a buffer, valid until the next call)."""
+        pt = self._pt
+        pt[: self._nc] = xe[: self._nc]
+        pt[self._nc :] = self.q_eff[s]
+        return pt
+
+    def _coords(self, s: int, pt: np.ndarray, z: np.ndarray, z0: np.ndarray) -> None:
+        d0 = pt.size
+        z[:d0] = pt
+        z0[:d0] = pt
+        z0[d0:] = 0.0
+        k = d0
+        m = self._m
+        for e in self._extra:
+            z[k : k + m] = self.r[s] if e == "lag" else self.rate
+            k += m
+        np.clip(z, self.residual.z_lo, self.residual.z_hi, out=z)
+        np.clip(z0, self.residual.z_lo, self.residual.z_hi, out=z0)
+
+    def fc_into(self, s: int, region: int, surf: KrigingSurfaces, work, xe: np.ndarray, fc: np.ndarray) -> None:
+        """``f_c`` of step Mach ``s``, region ``region`` (p,) into ``fc``, from the seed surface ``surf``."""
+        pt = self.point(s, xe)
+        surf.predict_into(pt, fc, work)
+        if self.residual is None:
+            return
+        res = self.residual.surfaces[s][region]
+        wk = self._work[id(res)]
+        self._coords(s, pt, self._z, self._z0)
+        a, b = self._res_a, self._res_b
+        res.predict_into(self._z, a, wk)
+        res.predict_into(self._z0, b, wk)
+        np.subtract(a, b, out=a)
+        np.add(fc, a, out=fc)
+
+    def state(self) -> dict[str, np.ndarray]:
+        L = self._L
+        return {"unsteady_lags": np.ascontiguousarray(self._acc[:, self._w : self._w + L]),
+                "unsteady_prev": self._prev.copy()}
+
+    def load_state(self, state: Mapping[str, np.ndarray]) -> None:
+        if "unsteady_lags" not in state or "unsteady_prev" not in state:
+            raise ValueError("the state lacks the unsteady correction's arrays (unsteady_lags, unsteady_prev): "
+                             "it was saved from a run with another correction-factor scheme")
+        lags = np.asarray(state["unsteady_lags"], dtype=np.float64)
+        prev = np.asarray(state["unsteady_prev"], dtype=np.float64)
+        if lags.shape != (self._m, self._L, self._S) or prev.shape != (self._m,):
+            raise ValueError(f"unsteady state has shapes {lags.shape}, {prev.shape}; expected "
+                             f"{(self._m, self._L, self._S)}, {(self._m,)}")
+        self._acc.fill(0.0)
+        self._acc[:, : self._L] = lags
+        self._w = 0
+        np.copyto(self._prev, prev)  # r, rate and q_eff are recomputed by the next push, before any lookup
+
+
+def fc_many(states: Sequence[UnsteadyState], s: int, region: int, surf: KrigingSurfaces, xe: np.ndarray) -> np.ndarray:
+    """:meth:`UnsteadyState.fc_into` for row ``j`` of ``xe`` ``(k, d)`` with ``states[j]``, evaluated together."""
+    pts = np.stack([st.point(s, xe[j]).copy() for j, st in enumerate(states)])
+    fc = surf.predict(pts)
+    first = states[0]
+    if first.residual is None:
+        return fc
+    res = first.residual.surfaces[s][region]
+    k, d_z = len(states), first._z.size
+    Z, Z0 = np.empty((k, d_z)), np.empty((k, d_z))
+    for j, st in enumerate(states):
+        st._coords(s, pts[j], Z[j], Z0[j])
+    a = res.predict(Z)
+    np.subtract(a, res.predict(Z0), out=a)
+    np.add(fc, a, out=fc)
+    return fc

@@ -1,0 +1,288 @@
+"""Unsteady-aware correction factors (service/online/unsteady_correction.py): steady limit, causality, batch."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from aerorom_service.build.config import ConfigError, load_config
+from aerorom_service.build.kriging import refit_with_theta
+from aerorom_service.fom import create_model
+from aerorom_service.metrics import l1_error
+from aerorom_service.online.evaluator import Simulation, SimulationOptions, step_many
+from aerorom_service.online.unsteady_correction import (ResidualSet, UnsteadyCorrection, lag_functions,
+                                                        resolve_scheme)
+from aerorom_service.rom.file import content_hash, rom_bytes, rom_from_bytes
+from tests.conftest import RICCATI, build
+
+SMALL_AUGMENTED = ["unsteady.scheme='augmented'", "unsteady.omega=[0.2, 3.0]", "unsteady.n_runs=6",
+                   "unsteady.n_steps=400", "unsteady.n_points=60", "sampling.n_lhs=10", "kriging.n_start=1",
+                   "unsteady.n_start=1"]
+
+
+def appendix_d_input(n: int, amplitude: float = 25.0) -> np.ndarray:
+    t = (np.arange(n) + 1) * 0.01
+    return (amplitude * (1 - np.cos(2 * np.pi * 0.1 * t)))[:, None]
+
+
+@pytest.fixture(scope="module")
+def riccati_augmented(run_cache):
+    """alpha = 2 (memory L ~ 1000 steps), 'augmented' from six short training runs."""
+    rom, _ = build(RICCATI, ["fom.alpha=2.0", *SMALL_AUGMENTED], run_cache)
+    return rom
+
+
+@pytest.fixture(scope="module")
+def riccati_linear_augmented(run_cache):
+    rom, campaign = build(RICCATI, ["fom.eps=0.0", "rom.delta=100.0", *SMALL_AUGMENTED], run_cache)
+    return rom, campaign
+
+
+@pytest.fixture(scope="module")
+def lagging_multi_mach(hypersonic_small):
+    """hypersonic_small (two step Machs, blending) with first-order-lag step responses and residual surfaces
+    on made-up data: not physical, but every code path of both schemes (live lags, blend, both signs)."""
+    rom, _ = hypersonic_small
+    S, m, _, p = rom.step_plus.shape
+    L = 24
+    rise = 1.0 - np.exp(-np.arange(1, L + 1) / (3.0 + np.arange(m)[:, None]))  # (m, L), slower per mode
+    rise[:, -1] = 1.0
+    plus = np.ascontiguousarray(rom.step_plus[:, :, -1:, :] * rise[None, :, :, None])
+    minus = np.ascontiguousarray(rom.step_minus[:, :, -1:, :] * rise[None, :, :, None])
+    base = replace(rom, step_plus=plus, step_minus=minus, unsteady=None)
+    hp, hm = lag_functions(plus, minus)
+    rng = np.random.default_rng(3)
+    d_z = 1 + 3 * m
+    lo = np.r_[rom.box_lo, -5.0 * np.ones(m), -1e5 * np.ones(m)]
+    hi = np.r_[rom.box_hi, 5.0 * np.ones(m), 1e5 * np.ones(m)]
+    residuals = {}
+    for key, cs in rom.corrections.items():
+        R = cs.region_edges.size - 1
+        z = rng.uniform(lo, hi, (30, d_z))
+        surf = refit_with_theta(np.full(d_z, 0.5), z, 1e-3 * rng.standard_normal((p, 30)))
+        residuals[key] = ResidualSet(surfaces=tuple(tuple(surf for _ in range(R)) for _ in range(S)), z_lo=lo, z_hi=hi)
+    lagged = replace(base, unsteady=UnsteadyCorrection("lagged", hp, hm))
+    augmented = replace(base, unsteady=UnsteadyCorrection("augmented", hp, hm, ("lag", "rate"), residuals))
+    out = {}
+    for name, r in (("steady", base), ("lagged", lagged), ("augmented", augmented)):
+        r = r.validate()
+        out[name] = replace(r, content_hash=content_hash(r))
+    return out
+
+
+def hypersonic_rows(rng, n):
+    X = np.empty((n, 4))
+    X[:, 0] = rng.uniform(5.0, 9.0, n)
+    X[:, 1:] = rng.uniform([-70, -35, -30], [70, 35, 30], (n, 3))
+    return X
+
+
+# -- the lag functions -------------------------------------------------------------------------
+@settings(max_examples=40, deadline=None)
+@given(seed=st.integers(0, 10_000), L=st.integers(1, 30), p=st.integers(1, 4))
+def test_lag_functions_are_nondecreasing_in_the_unit_interval_and_end_at_one(seed, L, p):
+    rng = np.random.default_rng(seed)
+    plus = rng.standard_normal((2, 3, L, p)) * rng.uniform(0.1, 10.0, p)
+    minus = rng.standard_normal((2, 3, L, p))
+    for h in lag_functions(plus, minus):
+        assert h.shape == (2, 3, L)
+        assert np.all((h >= 0.0) & (h <= 1.0)) and np.all(h[..., -1] == 1.0)
+        assert np.all(np.diff(h[..., 1:], axis=-1) >= 0.0) and np.all(h[..., 0] <= h[..., min(1, L - 1)])
+
+
+def test_a_first_order_rise_is_its_own_lag_and_an_impulse_is_dropped():
+    j = np.arange(1, 41)
+    rise = 1.0 - np.exp(-j / 6.0)
+    rise[-1] = 1.0
+    step = np.stack([rise * 2.0, rise * -0.5], axis=-1)[None, None]  # two outputs, one shape
+    h, _ = lag_functions(step, -step)
+    np.testing.assert_allclose(h[0, 0], rise, rtol=1e-14)
+    for first in (17.0, -19.0):  # piston theory: the grid-velocity impulse, then settled
+        imp = np.array([first, 1.0])[None, None, :, None]
+        h, _ = lag_functions(imp, -imp)
+        assert h.tolist() == [[[1.0, 1.0]]]
+
+
+def test_a_rom_without_lag_runs_the_seed_form_exactly(hypersonic_small):
+    """Piston theory has no memory past the impulse: 'lagged' is the seed's form, bit for bit."""
+    rom, _ = hypersonic_small
+    assert resolve_scheme(rom, "lagged", "fom", False) is None
+    X = hypersonic_rows(np.random.default_rng(1), 50)
+    a = Simulation(rom, fc_scheme="steady").run(X[:, :1], X[:, 1:])
+    b = Simulation(rom, fc_scheme="lagged").run(X[:, :1], X[:, 1:])
+    assert a.outputs.tobytes() == b.outputs.tobytes()
+
+
+# -- steady limit ---------------------------------------------------------------------------------
+@settings(max_examples=8, deadline=None)
+@given(hold=st.floats(0.0, 50.0), ramp=st.integers(1, 300))
+def test_a_held_input_after_settling_gives_the_seed_fc_bit_for_bit(riccati_augmented, hold, ramp):
+    rom = riccati_augmented
+    L = rom.memory_length
+    x = np.r_[np.linspace(0.0, hold, ramp + 1)[1:], np.full(L + 3, hold)][:, None]
+    seed = Simulation(rom, fc_scheme="steady").run(None, x)
+    for scheme in ("lagged", "augmented"):
+        res = Simulation(rom, fc_scheme=scheme).run(None, x)
+        assert res.fc[-3:].tobytes() == seed.fc[-3:].tobytes(), scheme
+        assert res.outputs[-3:].tobytes() == seed.outputs[-3:].tobytes(), scheme
+        if ramp > 1 and hold > 1.0:
+            assert not np.array_equal(res.fc[:ramp], seed.fc[:ramp]), scheme  # it does differ while moving
+
+
+def test_held_inputs_on_a_multi_mach_rom_give_the_seed_fc(lagging_multi_mach):
+    rng = np.random.default_rng(4)
+    row = hypersonic_rows(rng, 1)
+    X = np.repeat(row, 60, axis=0)
+    X[:20, 1:] *= np.linspace(0.0, 1.0, 20)[:, None]
+    seed = Simulation(lagging_multi_mach["steady"]).run(X[:, :1], X[:, 1:])
+    for scheme in ("lagged", "augmented"):
+        res = Simulation(lagging_multi_mach[scheme]).run(X[:, :1], X[:, 1:])
+        assert res.fc[-5:].tobytes() == seed.fc[-5:].tobytes(), scheme
+        assert not np.array_equal(res.fc[:20], seed.fc[:20]), scheme
+
+
+def test_a_linear_system_has_fc_one_under_every_scheme(riccati_linear, riccati_linear_augmented):
+    x = np.r_[appendix_d_input(700), np.zeros((50, 1)), np.linspace(0, 50, 200)[:, None]]
+    for rom, scheme in ((riccati_linear[0], "lagged"), (riccati_linear_augmented[0], "augmented")):
+        res = Simulation(rom, fc_scheme=scheme).run(None, x)
+        np.testing.assert_allclose(res.fc, 1.0, rtol=0, atol=1e-8)
+        truth = create_model(riccati_linear[1].provenance["fom"]["settings"]).simulate({}, x)
+        np.testing.assert_allclose(res.outputs, truth, rtol=0, atol=1e-7 * np.abs(truth).max())
+
+
+# -- causality, streaming, batch, state -----------------------------------------------------------------
+@settings(max_examples=10, deadline=None)
+@given(seed=st.integers(0, 10_000), k=st.integers(1, 80), scheme=st.sampled_from(["lagged", "augmented"]))
+def test_a_step_does_not_depend_on_later_inputs(lagging_multi_mach, seed, k, scheme):
+    rng = np.random.default_rng(seed)
+    X = hypersonic_rows(rng, 90)
+    Y = X.copy()
+    Y[k:] = hypersonic_rows(rng, 90 - k)
+    rom = lagging_multi_mach[scheme]
+    a = Simulation(rom).run(X[:, :1], X[:, 1:])
+    b = Simulation(rom).run(Y[:, :1], Y[:, 1:])
+    assert a.outputs[:k].tobytes() == b.outputs[:k].tobytes()
+    assert a.fc[:k].tobytes() == b.fc[:k].tobytes()
+
+
+def test_causal_on_the_circuit(riccati_augmented):
+    x = appendix_d_input(1500)
+    y = x.copy()
+    y[700:] = 50.0 - y[700:]
+    for scheme in ("lagged", "augmented"):
+        a = Simulation(riccati_augmented, fc_scheme=scheme).run(None, x).outputs
+        b = Simulation(riccati_augmented, fc_scheme=scheme).run(None, y).outputs
+        assert a[:700].tobytes() == b[:700].tobytes() and not np.array_equal(a[700:], b[700:])
+
+
+@settings(max_examples=10, deadline=None)
+@given(B=st.integers(1, 6), seed=st.integers(0, 10_000), scheme=st.sampled_from(["lagged", "augmented"]),
+       blend=st.sampled_from(["1", "2"]), policy=st.sampled_from(["clamp", "extrapolate"]))
+def test_streaming_equals_run_equals_batch_bit_for_bit(lagging_multi_mach, B, seed, scheme, blend, policy):
+    rom = lagging_multi_mach[scheme]
+    rng = np.random.default_rng(seed)
+    kw = dict(blend=blend, out_of_box=policy)
+    n = 40  # past the lag buffer's fold (L = 24)
+    Xs = [hypersonic_rows(rng, n) for _ in range(B)]
+    for X in Xs:
+        X[rng.random(n) < 0.3, 0] = 6.0  # exactly on a step Mach: the single-weight path
+        X[:, 1:][rng.random((n, 3)) < 0.2] = 0.0
+    batch = [Simulation(rom, **kw).run(X[:, :1], X[:, 1:]) for X in Xs]
+    alone = [Simulation(rom, **kw) for _ in range(B)]
+    together = [Simulation(rom, **kw) for _ in range(B)]
+    for i in range(n):
+        res = step_many(together, np.stack([X[i] for X in Xs]))
+        for b in range(B):
+            r = alone[b].step(Xs[b][i, :1], Xs[b][i, 1:])
+            got = res.result(b, together[b].n)
+            for f in ("outputs", "fc", "y_corr"):
+                assert getattr(got, f).tobytes() == getattr(r, f).tobytes(), (f, b, i)
+                assert getattr(r, f).tobytes() == getattr(batch[b], f)[i].tobytes(), (f, b, i)
+
+
+def test_batch_equals_streaming_on_a_long_memory(riccati_augmented):
+    x = appendix_d_input(1200)
+    for scheme in ("lagged", "augmented"):
+        ref = [Simulation(riccati_augmented, fc_scheme=scheme).run(None, x * a).outputs for a in (1.0, 0.5, 0.2)]
+        sims = [Simulation(riccati_augmented, fc_scheme=scheme) for _ in range(3)]
+        got = np.array([step_many(sims, np.array([[v], [0.5 * v], [0.2 * v]])).rows[:, 0, 0] for v in x[:, 0]])
+        for j in range(3):
+            assert got[:, j].tobytes() == ref[j][:, 0].tobytes(), (scheme, j)
+
+
+def test_a_snapshot_resumes_bit_for_bit(riccati_augmented):
+    x = appendix_d_input(1600)
+    for scheme in ("lagged", "augmented"):
+        whole = Simulation(riccati_augmented, fc_scheme=scheme).run(None, x).outputs
+        first = Simulation(riccati_augmented, fc_scheme=scheme)
+        first.run(None, x[:900])
+        st = first.state()
+        assert {"unsteady_lags", "unsteady_prev"} <= set(st)
+        second = Simulation(riccati_augmented, fc_scheme=scheme)
+        second.load_state(st)
+        assert second.run(None, x[900:]).outputs.tobytes() == whole[900:].tobytes()
+        with pytest.raises(ValueError, match="unsteady"):
+            Simulation(riccati_augmented, fc_scheme=scheme).load_state({k: st[k] for k in ("lags", "n")})
+
+
+# -- selection, files, configuration ----------------------------------------------------------------
+def test_scheme_selection_and_its_errors(riccati, riccati_augmented):
+    rom, _ = riccati
+    with pytest.raises(ValueError, match="fc_scheme"):
+        SimulationOptions(fc_scheme="unsteady")
+    with pytest.raises(ValueError, match="residual surfaces for correction set 'fom'"):
+        Simulation(rom, fc_scheme="augmented")
+    assert Simulation(riccati_augmented)._uc.scheme == "augmented"  # the ROM's own scheme by default
+    assert Simulation(riccati_augmented, fc_scheme="steady")._uc is None
+    assert Simulation(riccati_augmented, variant="linear")._uc is None
+    no_scheme = replace(rom, unsteady=None)
+    assert Simulation(no_scheme)._uc is None  # a ROM file without a scheme: the seed's form
+    assert Simulation(no_scheme, fc_scheme="lagged")._uc.scheme == "lagged"  # derived from its step responses
+
+
+def test_rom_files_keep_the_scheme_and_old_files_load_as_the_seed_form(riccati_augmented, riccati):
+    loaded = rom_from_bytes(rom_bytes(riccati_augmented))
+    assert loaded.unsteady.scheme == "augmented" and loaded.content_hash == riccati_augmented.content_hash
+    x = appendix_d_input(600)
+    assert Simulation(loaded).run(None, x).outputs.tobytes() == Simulation(riccati_augmented).run(None, x).outputs.tobytes()
+    old = replace(riccati[0], unsteady=None, provenance={})
+    old = replace(old, content_hash=content_hash(old))
+    import io
+    import json
+    import zipfile
+
+    manifest = json.loads(zipfile.ZipFile(io.BytesIO(rom_bytes(old))).read("manifest.json"))
+    assert "unsteady_correction" not in manifest and not any(k.startswith("unsteady/") for k in manifest["arrays"])
+    back = rom_from_bytes(rom_bytes(old))
+    assert back.unsteady is None and back.content_hash == old.content_hash
+    assert Simulation(back).run(None, x).outputs.tobytes() == Simulation(old, fc_scheme="steady").run(None, x).outputs.tobytes()
+
+
+def test_a_manifest_scheme_that_does_not_fit_is_refused(riccati_augmented):
+    bad = replace(riccati_augmented, unsteady=replace(riccati_augmented.unsteady,
+                                                      lag_plus=riccati_augmented.unsteady.lag_plus[..., :-1]))
+    with pytest.raises(ValueError, match="lag_plus"):
+        bad.validate()
+
+
+def test_augmented_needs_its_training_frequencies():
+    with pytest.raises(ConfigError, match="omega"):
+        load_config(RICCATI, ["unsteady.scheme='augmented'"])
+    with pytest.raises(ConfigError, match="omega"):
+        load_config(RICCATI, ["unsteady.omega=[3.0, 1.0]"])
+    assert load_config(RICCATI)["unsteady"]["scheme"] == "lagged"
+
+
+# -- what it is for ---------------------------------------------------------------------------------
+def test_lagged_more_than_halves_the_appendix_d_error_at_alpha_half(run_cache):
+    """App. D: alpha = 0.5, the seed's form is past 30% L1; the lag-consistent lookup cuts it by more than half."""
+    rom, campaign = build(RICCATI, ["fom.alpha=0.5"], run_cache)
+    x = appendix_d_input(3000)
+    truth = create_model(campaign.provenance["fom"]["settings"]).simulate({}, x)
+    seed = float(l1_error(Simulation(rom, fc_scheme="steady").run(None, x).outputs, truth)[0])
+    lagged = float(l1_error(Simulation(rom).run(None, x).outputs, truth)[0])
+    assert seed > 25.0 and lagged < 0.5 * seed, (seed, lagged)
