@@ -68,7 +68,8 @@ def test_variants_b_and_c_differ_only_through_their_samples(run_cache):
     x = (25 * (1 - np.cos(2 * np.pi * 0.1 * t)))[:, None]
     b, c = (Simulation(twin, variant=v).run(None, x).outputs for v in ("B", "C"))
     assert np.array_equal(b, c)
-    b0, c0 = (Simulation(rom, variant=v).run(None, x).outputs for v in ("B", "C"))
+    # build_rom (twin) stores no correction-factor scheme: compare rom under the same, the seed's steady form
+    b0, c0 = (Simulation(rom, variant=v, fc_scheme="steady").run(None, x).outputs for v in ("B", "C"))
     assert not np.array_equal(b0, c0)
     assert np.array_equal(c0, c)  # C never looked at the simplified samples
 

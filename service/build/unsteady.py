@@ -52,6 +52,9 @@ def declare_options(opts: Options) -> None:
                  desc="'augmented': modal frequency range [lo, hi] of the training runs, rad/s (required).")
     opts.declare("n_runs", 48, types=int, check=lambda v: v >= 2, check_desc="must be >= 2",
                  desc="'augmented': full-order sinusoidal training runs (Latin hypercube over box, amplitudes, omega).")
+    opts.declare("anchor_runs", 8, types=int, check=lambda v: v >= 0, check_desc="must be >= 0",
+                 desc="'augmented': further training runs at each step-response Mach (where the ROM's linear part is "
+                 "exact and the residual should vanish), Latin hypercube over amplitudes and omega.")
     opts.declare("n_steps", 500, types=int, check=lambda v: v >= 2, check_desc="must be >= 2",
                  desc="'augmented': steps per training run.")
     opts.declare("n_points", 400, types=int, check=lambda v: v >= 2, check_desc="must be >= 2",
@@ -157,8 +160,16 @@ def attach_unsteady(rom: ReducedOrderModel, cfg, *, progress: bool | None = None
 
         if not opts["omega"]:
             raise ValueError("[unsteady] scheme 'augmented' needs omega = [lo, hi] (rad/s) for its training runs")
-        cases = sinusoid_cases(rom, opts["n_runs"], omega=tuple(map(float, opts["omega"])), n_steps=opts["n_steps"],
-                               seed=opts["seed"])
+        omega = tuple(map(float, opts["omega"]))
+        cases = sinusoid_cases(rom, opts["n_runs"], omega=omega, n_steps=opts["n_steps"], seed=opts["seed"])
+        if rom.blend_condition is not None and opts["anchor_runs"] > 0:
+            for s, ms in enumerate(rom.step_machs):
+                lo, hi = rom.box()[rom.blend_condition]
+                if not lo <= ms <= hi:
+                    continue
+                box = {rom.blend_condition: (float(ms), float(ms))}
+                cases += sinusoid_cases(rom, opts["anchor_runs"], omega=omega, n_steps=opts["n_steps"],
+                                        amplitude_box=box, seed=opts["seed"] + 1 + s)
         b = cfg["build"]
         from ..campaign.runner import default_cache_dir
 
@@ -197,7 +208,7 @@ def attach_unsteady(rom: ReducedOrderModel, cfg, *, progress: bool | None = None
         if not residuals:
             raise ValueError("[unsteady] scheme 'augmented': none of the sources "
                              f"{opts['sources']} has a correction set and a model to run")
-        prov.update(extra_inputs=list(extra), n_runs=opts["n_runs"], n_steps=opts["n_steps"],
+        prov.update(extra_inputs=list(extra), n_runs=len(cases), n_steps=opts["n_steps"],
                     omega=list(opts["omega"]), n_points=opts["n_points"], nugget=opts["nugget"], seed=opts["seed"],
                     sources=sorted(residuals), feature_seconds=round(features_s, 2),
                     fit_seconds=round(time.perf_counter() - t1, 2))

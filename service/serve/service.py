@@ -30,7 +30,9 @@ recorders made by :func:`~aerorom_service.telemetry.interface.make_recorders`
 are handed to every session, which calls them under its lock; they queue and
 return, and their own threads write. A folder or ``.rrd`` file that cannot
 be written is a :class:`RecordingError` at ``start()``, before any step is
-served.
+served. Once serving, while the MCAP recorder cannot write (its
+``failure``: disk full, ...) and ``--on-record-error refuse``, ``open`` and
+every step get ``not_recording`` (docs/reliability.md).
 """
 
 from __future__ import annotations
@@ -355,9 +357,10 @@ class Service:
         try:
             live = [k for k, (sess, _) in enumerate(items) if not sess.closed]
             out: list = [None] * len(items)
-            if self._not_recording(None) is not None:
+            refusal = self._not_recording(None)
+            if refusal is not None:
                 for k in live:
-                    out[k] = self._not_recording(items[k][0].sid)
+                    out[k] = self._not_recording(items[k][0].sid) or refusal
             else:
                 for k, reply in zip(live, step_batch([items[k] for k in live])):
                     out[k] = reply
@@ -430,11 +433,12 @@ class Service:
 
     def _not_recording(self, sid: str | None) -> bytes | None:
         """The ``not_recording`` reply while the MCAP log fails under ``--on-record-error refuse``, else None."""
-        if not self._refuse_unlogged or self._mcap.failure is None:
+        failure = self._mcap.failure if self._refuse_unlogged else None
+        if failure is None:
             return None
         return P.encode(P.error_reply(
             P.ErrorCode.NOT_RECORDING.value,
-            f"instance {self.iid} applies no step while it cannot log it: {self._mcap.failure} "
+            f"instance {self.iid} applies no step while it cannot log it: {failure} "
             f"(--on-record-error refuse); the session is unchanged", session=sid))
 
     def _unknown_session(self, key: str) -> bytes:
@@ -525,9 +529,10 @@ class Service:
         resume = P.parse_resume(msg)
         if self._stopping.is_set():
             raise P.ProtocolError(P.ErrorCode.SHUTTING_DOWN.value, f"instance {self.iid} is shutting down")
-        if self._not_recording(None) is not None:
+        failure = self._mcap.failure if self._refuse_unlogged else None
+        if failure is not None:
             raise P.ProtocolError(P.ErrorCode.NOT_RECORDING.value,
-                                  f"instance {self.iid} opens no session while it cannot log it: {self._mcap.failure} "
+                                  f"instance {self.iid} opens no session while it cannot log it: {failure} "
                                   f"(--on-record-error refuse)")
         entry = self.registry.find(rom_key)
         if entry is None:

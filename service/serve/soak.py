@@ -141,6 +141,23 @@ def _slope(t: np.ndarray, m: np.ndarray) -> float:
     return float(np.polyfit(t, m, 1)[0]) * 60 if len(t) > 2 else 0.0
 
 
+#: seconds of the run left out of the "after warm-up" figures: the sessions' buffers, reply caches and the
+#: recorder's queue fill up in the first seconds of stepping
+WARMUP_S = 60.0
+
+
+def rss_figures(samples) -> dict:
+    """RSS figures of ``samples`` ``(t s, VmRSS KiB, step)``: least-squares slopes (KiB/min), range after warm-up."""
+    s = np.asarray(samples, dtype=float).reshape(-1, 3)
+    t, m = s[:, 0], s[:, 1]
+    half, warm = t >= t[-1] / 2 if t.size else t, t >= WARMUP_S
+    out = {"rss_slope_kib_per_min": _slope(t, m), "rss_slope_second_half_kib_per_min": _slope(t[half], m[half]),
+           "rss_slope_after_warmup_kib_per_min": _slope(t[warm], m[warm])}
+    if warm.any():
+        out.update(rss_after_warmup_min_kib=int(m[warm].min()), rss_after_warmup_max_kib=int(m[warm].max()))
+    return out
+
+
 def run(sessions: int = 100, steps: int = 100_000, workers: int = 2, rom: str | None = None,
         record_max_bytes: int = 64 << 20, record_dir: str | None = None, seed: int = 1,
         progress=print) -> dict:
@@ -211,9 +228,7 @@ def run(sessions: int = 100, steps: int = 100_000, workers: int = 2, rom: str | 
     files = sorted((rec / "mcap").glob("*.mcap"))
     counts, problems = _mcap_counts(files)
     log_text = log_path.read_text()
-    t = np.array([s[0] for s in samples])
     m = np.array([s[1] for s in samples], dtype=float)
-    half = len(t) // 2
     answered = sum(r.get("answered", 0) for r in results)
     expected = sessions * steps
     checks = {
@@ -233,8 +248,7 @@ def run(sessions: int = 100, steps: int = 100_000, workers: int = 2, rom: str | 
         "answered": answered, "expected": expected, "wall_s": wall, "steps_per_s": answered / wall if wall else 0.0,
         "rss_start_kib": rss0, "rss_end_kib": rss_end,
         "rss_min_kib": int(m.min()) if m.size else None, "rss_max_kib": int(m.max()) if m.size else None,
-        "rss_slope_kib_per_min": _slope(t, m),
-        "rss_slope_second_half_kib_per_min": _slope(t[half:], m[half:]),
+        **(rss_figures(samples) if samples else {}),
         "mcap_files": len(files), "mcap_bytes": sum(p.stat().st_size for p in files),
         "logged_steps": sum(counts.values()), "workers_report": results,
         "service_stdout": out.lines[-len(files) - 3:], "samples": samples,
@@ -257,8 +271,10 @@ def plot(report: dict, path: str | Path) -> None:
     ax.plot(s[:, 0] / 60, s[:, 1] / 1024, lw=1)
     ax.set_xlabel("minutes")
     ax.set_ylabel("service VmRSS (MiB)")
+    f = rss_figures(report["samples"])
+    ax.axvline(WARMUP_S / 60, color="0.8", lw=0.8)
     ax.set_title(f"{report['sessions']} sessions x {report['steps_per_session']:,} steps, MCAP recording with rotation; "
-                 f"slope {report['rss_slope_kib_per_min']:+.1f} KiB/min", fontsize=9)
+                 f"slope after {WARMUP_S:.0f} s {f['rss_slope_after_warmup_kib_per_min']:+.0f} KiB/min", fontsize=9)
     ax2 = ax.twinx()
     ax2.plot(s[:, 0] / 60, s[:, 2], color="0.6", lw=0.8, ls="--")
     ax2.set_ylabel("time step reached", color="0.4")
@@ -292,7 +308,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{'ok  ' if ok else 'FAIL'} {name}")
     print(f"{rep['answered']:,} steps answered of {rep['expected']:,} in {rep['wall_s']:.0f} s "
           f"({rep['steps_per_s']:,.0f}/s); service RSS {rep['rss_start_kib'] / 1024:.1f} -> "
-          f"{rep['rss_end_kib'] / 1024:.1f} MiB, slope {rep['rss_slope_kib_per_min']:+.1f} KiB/min "
+          f"{rep['rss_end_kib'] / 1024:.1f} MiB, slope {rep['rss_slope_kib_per_min']:+.1f} KiB/min, "
+          f"after {WARMUP_S:.0f} s {rep.get('rss_slope_after_warmup_kib_per_min', 0.0):+.1f} "
           f"(second half {rep['rss_slope_second_half_kib_per_min']:+.1f}); {rep['mcap_files']} MCAP files, "
           f"{rep['mcap_bytes'] / 2**20:.0f} MiB, {rep['logged_steps']:,} steps logged")
     for pr in rep["problems"]:

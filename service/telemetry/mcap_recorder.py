@@ -454,14 +454,13 @@ class McapRecorder:
             self._first.parent.mkdir(parents=True, exist_ok=True)  # the folder may have been removed
             self._open_file()
         except OSError as e:
+            self._abandon()
             if len(self.files) > n:
                 bad = self.files.pop()
-                self._abandon()
                 try:
                     bad.unlink()
                 except OSError:
                     pass
-            self._writer = None
             log.debug("MCAP recorder: still cannot write (%s)", e.strerror or e)
             return
         log.warning("MCAP recorder: writing again, to %s, after %s (%d step(s) not logged in all)",

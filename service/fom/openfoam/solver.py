@@ -51,10 +51,10 @@ def openfoam_version() -> str:
     return ""
 
 
-def _env() -> dict[str, str]:
+def _env(case: Path) -> dict[str, str]:
     env = dict(os.environ)
     env["WM_PROJECT_DIR"] = _project_dir()
-    env.pop("PWD", None)  # OpenFOAM warns on every file access when $PWD is not the cwd
+    env["PWD"] = str(Path(case).resolve())  # OpenFOAM warns on every file access when $PWD is not the cwd
     env.setdefault("OMPI_MCA_btl", "self,vader")
     return env
 
@@ -66,7 +66,7 @@ def run_program(case: Path, program: str, *args: str, timeout: float | None = No
     log = case / f"log.{program}"
     with open(log, "w") as out:
         try:
-            rc = subprocess.run([program, *args], cwd=case, env=_env(), stdout=out, stderr=subprocess.STDOUT,
+            rc = subprocess.run([program, *args], cwd=case, env=_env(case), stdout=out, stderr=subprocess.STDOUT,
                                 timeout=timeout).returncode
         except subprocess.TimeoutExpired:
             rc = "timeout"
