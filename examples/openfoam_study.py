@@ -45,13 +45,17 @@ def mesh_check(meshes: dict[str, dict], mach: float, n_steps: int, tol: float, w
         specs = [RunSpec("step", (("mach", mach),), mode=k, sign=s, n_steps=n_steps) for k in range(3)
                  for s in (1.0, -1.0)]
         t0 = time.perf_counter()
-        runs = run_all(cfg, specs + [RunSpec("steady", (("mach", mach),), q=(0.0, 0.0, 0.0))],
-                       workers=workers, cache_dir=default_cache_dir(), label=f"mesh '{name}' step runs")
+        out["meshes"][name] = {**settings, "cells": model.geometry.n_cells(), "substeps": model.substeps(mach)}
+        try:
+            runs = run_all(cfg, specs + [RunSpec("steady", (("mach", mach),), q=(0.0, 0.0, 0.0))],
+                           workers=workers, cache_dir=default_cache_dir(), label=f"mesh '{name}' step runs")
+        except Exception as exc:  # a mesh whose solution diverges or never settles fails the check; say so
+            out["meshes"][name]["failed"] = str(exc).splitlines()[0][:300]
+            continue
         q0 = runs[-1]
         H[name] = np.stack(runs[:-1]) - q0
-        out["meshes"][name] = {**settings, "cells": model.geometry.n_cells(), "substeps": model.substeps(mach),
-                               "seconds": time.perf_counter() - t0}
-    names = list(meshes)
+        out["meshes"][name]["seconds"] = time.perf_counter() - t0
+    names = list(H)
     settled = slice(n_steps // 2, None)
     out["pairs"] = []
     for a, b in zip(names[:-1], names[1:]):  # each mesh against the next finer one
@@ -259,8 +263,9 @@ def report(path: Path, *, mesh, ramp, cfg, rom, campaign, build_seconds, val, ro
                   "", "| mesh | chord cells | normal cells | wall cell | cells | solver steps per ROM step | wall time s |",
                   "|---|---|---|---|---|---|---|"]
         for name, m in mesh["meshes"].items():
+            took = f"{m['seconds']:.0f}" if "seconds" in m else f"failed: {m['failed']}"
             lines.append(f"| {name} | {m['chord_cells']} | {m['normal_cells']} | {m['wall_cell']} | {m['cells']} | "
-                         f"{m['substeps']} | {m['seconds']:.0f} |")
+                         f"{m['substeps']} (max_co {m.get('max_co', 0.3)}) | {took} |")
         lines += ["", "Each mesh against the next finer one, relative to the finer mesh's largest response (whole "
                   "history) and to its largest settled value (settled: mean of the second half), every mode and sign:",
                   "", "| meshes | | " + " | ".join(OUTPUTS) + " | passes |", "|---" * (len(OUTPUTS) + 3) + "|"]
@@ -324,7 +329,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--quick", action="store_true", help="coarse mesh, short runs, few cases (a smoke run)")
     ap.add_argument("--cases", type=int, default=20)
-    ap.add_argument("--steps", type=int, default=1000)
+    ap.add_argument("--steps", type=int, default=800)
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--seed", type=int, default=11)
     ap.add_argument("--out", default=str(ROOT / "docs" / "studies"))
@@ -342,11 +347,11 @@ def main(argv=None) -> int:
     overrides: list[str] = []
     meshes = {"coarse": {"chord_cells": 100, "normal_cells": 24, "wall_cell": 0.01},
               "medium": {"chord_cells": 140, "normal_cells": 32, "wall_cell": 0.007},
-              "fine": {"chord_cells": 200, "normal_cells": 44, "wall_cell": 0.005}}
+              "fine": {"chord_cells": 200, "normal_cells": 44, "wall_cell": 0.005, "max_co": 0.2}}
     n_mesh_steps = 200
     if a.quick:
         overrides = ["fom.chord_cells=40", "fom.normal_cells=8", "fom.wall_cell=0.03", "fom.settle=30",
-                     "fom.steady_tol=1e-3", "fom.base_transits=4", "fom.steady_transits=2", "q0.num=3",
+                     "fom.steady_tol=1e-3", "fom.base_transits=4", "q0.num=3",
                      "sampling.adaptive=false", "sampling.n_lhs=4", "sampling.n_zero=1", "simplified.n_panels=40"]
         meshes = {"coarse": {"chord_cells": 40, "normal_cells": 8, "wall_cell": 0.03, "steady_tol": 1e-3,
                              "base_transits": 4},
@@ -354,12 +359,6 @@ def main(argv=None) -> int:
                            "base_transits": 4}}
         n_mesh_steps = 20
         a.cases, a.steps = min(a.cases, 2), min(a.steps, 40)
-    mesh = ramp = None
-    if not a.skip_mesh:
-        mesh = mesh_check(meshes, 8.0, n_mesh_steps, 0.05, a.workers)
-        print("mesh check:", json.dumps({k: mesh[k] for k in ("meshes", "pairs", "chosen")}, indent=1), flush=True)
-        ramp = ramp_check(next(iter(meshes.values())), 8.0, n_mesh_steps, 3, a.workers)
-        print("ramp check:", ramp["max_difference"], flush=True)
     campaign_dir = Path(a.campaign_out) if a.campaign_out else (None if a.quick else CAMPAIGN)
     cfg, rom, campaign, build_seconds = campaign_and_rom(CONFIG, overrides, campaign_dir)
     print(f"ROM built in {build_seconds:.0f} s: {campaign.samples['fom'][0].shape[0]} CFD correction-factor points",
@@ -368,6 +367,12 @@ def main(argv=None) -> int:
     rom_per_run = val["cmp"].rom_seconds["C"] / len(val["cases"])
     for v in ("C", "B", "D"):
         print(f"ROM {v}:\n" + "\n".join(_table(val["cmp"].l1[v], val["cmp"].linf[v], rom.outputs)), flush=True)
+    mesh = ramp = None  # after the campaign: its runs are the ones that matter most
+    if not a.skip_mesh:
+        mesh = mesh_check(meshes, 8.0, n_mesh_steps, 0.05, a.workers)
+        print("mesh check:", json.dumps({k: mesh[k] for k in ("meshes", "pairs", "chosen")}, indent=1), flush=True)
+        ramp = ramp_check(next(iter(meshes.values())), 8.0, n_mesh_steps, 3, a.workers)
+        print("ramp check:", ramp["max_difference"], flush=True)
     if a.quick:
         return 0
     made = figures(mesh, ramp, val, rom, out / "figures")

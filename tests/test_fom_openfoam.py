@@ -15,7 +15,7 @@ needs_openfoam = pytest.mark.skipif(not openfoam_available(), reason="OpenFOAM n
 
 #: a coarse, quickly settling case: for the plumbing, not for accuracy
 SMALL = {"model": "openfoam-halfdiamond", "chord_cells": 60, "normal_cells": 12, "wall_cell": 0.02,
-         "steady_tol": 1e-3, "base_transits": 4.0, "steady_transits": 2.0, "settle": 20}
+         "steady_tol": 1e-3, "base_transits": 4.0, "settle": 20}
 
 
 @settings(max_examples=40, deadline=None)

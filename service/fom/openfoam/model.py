@@ -45,7 +45,7 @@ __all__ = ["OpenFoamHalfDiamond", "deconvolve_ramp"]
 
 _MODES = ("q1", "q2", "q3")
 _OUTPUTS = ("cl", "cd", "cm", "gaf1", "gaf2", "gaf3")
-_RUN_VERSION = 1
+_RUN_VERSION = 2
 #: settings that change where and how runs are kept, never their results
 _NOT_PROVENANCE = ("work_dir", "keep_runs")
 #: the settings a base flow (the undeformed steady solution at one Mach) depends on
@@ -98,22 +98,21 @@ class OpenFoamHalfDiamond(FullOrderModel):
         options.declare("mode_shapes", "cantilever", types=str, values=("cantilever", "sine"),
                         desc="Chordwise mode shapes (as the piston model).")
         options.declare("x_ref", 0.25, types=float, desc="Moment reference point, fraction of chord.")
-        options.declare("chord_cells", 100, types=int, desc="Cells along the chord (also the load panels); even.",
+        options.declare("chord_cells", 140, types=int, desc="Cells along the chord (also the load panels); even.",
                         check=lambda v: v >= 4 and v % 2 == 0, check_desc="must be an even integer >= 4")
-        options.declare("normal_cells", 24, types=int, desc="Cells from the airfoil to the far boundary, each side.",
+        options.declare("normal_cells", 32, types=int, desc="Cells from the airfoil to the far boundary, each side.",
                         check=lambda v: v >= 4, check_desc="must be >= 4")
-        options.declare("wall_cell", 0.01, types=float, desc="First cell height at the wall, in chords.", **pos)
+        options.declare("wall_cell", 0.007, types=float, desc="First cell height at the wall, in chords.", **pos)
         options.declare("height", 0.4, types=float, desc="Domain half-height, in chords.", **pos)
         options.declare("max_co", 0.3, types=float, desc="Courant number limit of the solver's steps.",
                         check=lambda v: 0 < v <= 1, check_desc="must be in (0, 1]")
         options.declare("flux_scheme", "Kurganov", types=str, values=("Kurganov", "Tadmor"),
                         desc="rhoCentralFoam's central flux scheme.")
         options.declare("base_transits", 8.0, types=float,
-                        desc="Chord transit times the undeformed steady solve runs from freestream.", **pos)
-        options.declare("steady_transits", 4.0, types=float,
-                        desc="Chord transit times a deformed steady solve runs from the base flow.", **pos)
-        options.declare("steady_tol", 3e-5, types=float,
-                        desc="Largest change of any output over the last fifth of a steady solve.", **pos)
+                        desc="Chord transit times a steady solve (undeformed or deformed) runs from freestream.", **pos)
+        options.declare("steady_tol", 8e-5, types=float,
+                        desc="Largest spread (max - min) of any output over the last fifth of a steady solve; the "
+                        "steady value is that fifth's mean.", **pos)
         options.declare("settle", 200, types=int, desc="ROM steps after which a step response counts as settled.",
                         check=lambda v: v >= 1, check_desc="must be >= 1")
         options.declare("step_ramp", 1, types=int,
@@ -169,23 +168,29 @@ class OpenFoamHalfDiamond(FullOrderModel):
         return self._transient(float(mach[0]), q)
 
     def steady(self, conditions: Mapping[str, float], q: np.ndarray) -> np.ndarray:
+        """The settled outputs on the held state ``q``: mean of the last fifth of a solve from freestream.
+
+        Always the same procedure (``base_transits`` chord transits from uniform
+        freestream with the deformed wall), so a value never depends on which
+        runs happen to be cached; ``q = 0`` is the base flow itself.
+        """
         q = self._check_q(q, ndim=1)
         mach = float(self._check_mach(conditions, None)[0])
-        base = self._base_flow(mach)
         if not np.any(q):
-            return np.load(base / "q0.npy")
-        end = self.options["steady_transits"] / mach
+            return np.load(self._base_flow(mach) / "q0.npy")
+        end = self.options["base_transits"] / mach
         with self._run_folder() as case:
-            self._prepare(case, mach, base, end_time=end, delta_t=self.dt_nd / self.substeps(mach), adjustable=True,
-                          probe_every=1)
+            write_case(case, self.geometry, mach, end_time=end, delta_t=self.dt_nd / self.substeps(mach),
+                       adjustable=True, max_co=self.options["max_co"], write_every=0, probe_every=1)
+            self._write_schemes(case)
             w, w_x = self._displacement(q[None, :])
             U = wall_velocity(self.geometry, mach, np.repeat(w, 2, 0), np.repeat(w_x, 2, 0), np.zeros((2, w.shape[1])))
             write_boundary_data(case, self.geometry, np.array([0.0, 2.0 * end]), U)
+            run_program(case, "blockMesh")
             run_program(case, "rhoCentralFoam")
             _, p = read_probes(case)
             y = self._loads(mach, np.repeat(q[None, :], len(p), 0), p)
-            self._check_settled(case, y, f"steady solve at Mach {mach:g}, q = {q.tolist()}")
-            return y[-1].copy()
+            return self._settled(case, y, f"steady solve at Mach {mach:g}, q = {q.tolist()}")
 
     def step_response(self, conditions: Mapping[str, float], mode: int, sign: float, n_steps: int) -> np.ndarray:
         """The response ``(n_steps, p)`` to a unit step of ``mode`` (direct, or ramped and deconvolved).
@@ -265,14 +270,14 @@ class OpenFoamHalfDiamond(FullOrderModel):
             run_program(case, "rhoCentralFoam")
             _, p = read_probes(case)
             y = self._loads(mach, np.zeros((len(p), len(_MODES))), p)
-            self._check_settled(case, y, f"undeformed steady solve at Mach {mach:g}")
+            q0 = self._settled(case, y, f"undeformed steady solve at Mach {mach:g}")
             last = max((d for d in case.iterdir() if _is_time(d.name) and float(d.name) > 0), key=lambda d: float(d.name))
             fields = case / "fields"
             fields.mkdir()
             for name in ("U", "p", "T"):
                 shutil.copy2(last / name, fields / name)
             shutil.rmtree(last)
-            np.save(case / "q0.npy", y[-1], allow_pickle=False)
+            np.save(case / "q0.npy", q0, allow_pickle=False)
             (case / "provenance.json").write_text(json.dumps({**self.provenance(), "mach": mach}, indent=1, default=str))
             os.replace(case, root)
         return root
@@ -322,16 +327,21 @@ class OpenFoamHalfDiamond(FullOrderModel):
         return section_loads(g.x, g.dx, w, w_x, g.y_lower[None, :] + w, g.dy_lower[None, :] + w_x,
                              gauge[:, :n], gauge[:, n:], q_inf_c, 1.0, self.options["x_ref"], self.phi)
 
-    def _check_settled(self, case: Path, y: np.ndarray, what: str) -> None:
+    def _settled(self, case: Path, y: np.ndarray, what: str) -> np.ndarray:
+        """The mean of the last fifth of a steady solve's history, refused if it still spreads beyond ``steady_tol``.
+
+        The mean, not the last sample: on some meshes and Mach numbers the
+        inviscid solution keeps a small limit cycle (a few 1e-5 in ``cl``).
+        """
         tail = y[-max(len(y) // 5, 2):]
-        drift = np.abs(tail - tail[-1]).max(axis=0)
+        spread = tail.max(axis=0) - tail.min(axis=0)
         tol = self.options["steady_tol"]
-        if np.any(drift > tol):
-            worst = int(np.argmax(drift / tol))
+        if np.any(spread > tol):
+            worst = int(np.argmax(spread / tol))
             raise OpenFoamRunError(
-                f"{what} did not settle: '{_OUTPUTS[worst]}' still moved by {drift[worst]:.3g} over the last fifth "
-                f"(steady_tol {tol:g}); run longer (base_transits/steady_transits) or refine; folder {case} kept",
-                case)
+                f"{what} did not settle: '{_OUTPUTS[worst]}' still spread over {spread[worst]:.3g} in the last fifth "
+                f"(steady_tol {tol:g}); run longer (base_transits) or refine; folder {case} kept", case)
+        return tail.mean(axis=0)
 
 
 def _is_time(name: str) -> bool:

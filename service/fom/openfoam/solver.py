@@ -23,10 +23,13 @@ class OpenFoamMissing(RuntimeError):
 class OpenFoamRunError(RuntimeError):
     """An OpenFOAM program failed or its run diverged; the message has the log's last lines and the run's folder."""
 
-    def __init__(self, message: str, case: Path, log: Path | None = None):
+    def __init__(self, message: str, case: Path | None = None, log: Path | None = None):
         super().__init__(message)
         self.case = case
         self.log = log
+
+    def __reduce__(self):  # crosses process pools intact
+        return (type(self), (str(self), self.case, self.log))
 
 
 def _project_dir() -> str:
