@@ -22,7 +22,7 @@ from typing import Iterable
 import zenoh
 
 from . import protocol as P
-from .client import RunReply, Service, StepReply, _SessionBase
+from .client import RunReply, Service, StepReply, _open_options, _SessionBase
 from .client import connect as _connect_sync
 from .errors import AeroromError, StepTimeout, error_from_reply
 
@@ -189,9 +189,12 @@ class AsyncService:
         return await asyncio.to_thread(self.sync.catalog, timeout)
 
     async def open(self, rom: str, *, variant: str = "corrected", blend: str = "1", out_of_box: str = "clamp",
-                   fc_variance: bool = False, instance: str | None = None, timeout: float | None = None,
-                   retry_interval: float = 1.0, window: int = 32) -> AsyncSession:
-        options = {"variant": variant, "blend": str(blend), "out_of_box": out_of_box, "fc_variance": fc_variance}
+                   fc_variance: bool = False, convolution: str = "exact", realization_tol: float | None = None,
+                   realization_max_order: int | None = None, instance: str | None = None,
+                   timeout: float | None = None, retry_interval: float = 1.0, window: int = 32) -> AsyncSession:
+        """As :meth:`aerorom_client.Service.open` (same options), awaited."""
+        options = _open_options(variant, blend, out_of_box, fc_variance, convolution, realization_tol,
+                                realization_max_order)
         t = self.sync.timeout if timeout is None else timeout
         reply = await asyncio.to_thread(self.sync._open, rom, options, instance, t)
         s = AsyncSession(self, reply, options, t, retry_interval, window)

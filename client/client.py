@@ -205,6 +205,20 @@ def _floats(x, what: str) -> list:
         raise TypeError(f"{what} must be a sequence of numbers, got {x!r}") from None
 
 
+def _open_options(variant: str, blend, out_of_box: str, fc_variance: bool, convolution: str,
+                  realization_tol: float | None, realization_max_order: int | None) -> dict:
+    """The ``options`` of an open request; the convolution options only when not the defaults (so a default
+    open is the same message as before they existed)."""
+    options = {"variant": variant, "blend": str(blend), "out_of_box": out_of_box, "fc_variance": fc_variance}
+    if convolution != "exact":
+        options["convolution"] = convolution
+    if realization_tol is not None:
+        options["realization_tol"] = realization_tol
+    if realization_max_order is not None:
+        options["realization_max_order"] = realization_max_order
+    return options
+
+
 class _SessionBase:
     """What the sync and asyncio sessions share: names, request building, reply checks."""
 
@@ -584,15 +598,22 @@ class Service:
 
     # -- sessions -------------------------------------------------------------
     def open(self, rom: str, *, variant: str = "corrected", blend: str = "1", out_of_box: str = "clamp",
-             fc_variance: bool = False, instance: str | None = None, timeout: float | None = None,
+             fc_variance: bool = False, convolution: str = "exact", realization_tol: float | None = None,
+             realization_max_order: int | None = None, instance: str | None = None, timeout: float | None = None,
              retry_interval: float = 1.0, rpc: bool = False, window: int = 32, resume: str | None = None) -> Session:
         """Open a session on ROM ``rom`` (id, name or content hash) on the least-loaded instance serving it.
 
+        ``convolution="state-space"`` evaluates the convolution by an ERA
+        realization of the step responses within ``realization_tol`` relative
+        step-response error, at most ``realization_max_order`` states per mode and
+        sign (None: the service's defaults, ``protocol.OPEN_OPTIONS``); one it cannot
+        realize is refused (``OptionRejected``, code ``bad_option``).
         ``resume``: the id of a session lost with a restarted instance that keeps
         snapshots (``--snapshot-dir``); it comes back with its state and its
         ``next_seq`` (see :meth:`Session.resume`). The options are then the snapshot's.
         """
-        options = {"variant": variant, "blend": str(blend), "out_of_box": out_of_box, "fc_variance": fc_variance}
+        options = _open_options(variant, blend, out_of_box, fc_variance, convolution, realization_tol,
+                                realization_max_order)
         t = self.timeout if timeout is None else timeout
         reply = self._open(rom, options, instance, t, resume)
         s = Session(self, reply, options, t, retry_interval, rpc=rpc, window=window)

@@ -106,7 +106,8 @@ ERROR_CODES: dict[str, tuple[str, str]] = {
     "unknown_op": ("service", "a control query on an operation that does not exist"),
     "unknown_rom": ("service", "no ROM with that id, name or content hash on this instance"),
     "unknown_session": ("service", "no open session with that id on this instance (closed, freed or never opened)"),
-    "bad_option": ("service", "a session option is unknown or not available for this ROM (e.g. variant B without simplified samples)"),
+    "bad_option": ("service", "a session option is unknown, of a bad value or not available for this ROM (e.g. variant B "
+                              "without simplified samples, a state-space convolution that cannot meet realization_tol)"),
     "too_many_sessions": ("service", "the instance already holds max_sessions sessions"),
     "seq_gap": ("service", "seq is ahead of the next expected one; expected_seq names it; nothing was applied"),
     "stale_seq": ("service", "seq is older than the cached replies; expected_seq names the next one"),
@@ -125,8 +126,10 @@ ERROR_CODES: dict[str, tuple[str, str]] = {
 #: why the service closed a session (the ``closed`` event)
 CLOSE_REASONS = ("closed", "shutdown", "client_gone", "idle")
 
-#: session options accepted by ``open`` and their defaults
-OPEN_OPTIONS = {"variant": "corrected", "blend": "1", "out_of_box": "clamp", "fc_variance": False}
+#: session options accepted by ``open`` and their defaults (``convolution``: ``"exact"`` FIR sum or
+#: ``"state-space"`` ERA realization within ``realization_tol``, at most ``realization_max_order`` states)
+OPEN_OPTIONS = {"variant": "corrected", "blend": "1", "out_of_box": "clamp", "fc_variance": False,
+                "convolution": "exact", "realization_tol": 1e-6, "realization_max_order": 64}
 
 #: message name -> schema file in ``schemas/`` (``tests/test_protocol.py`` checks both ways)
 MESSAGES = (
@@ -442,11 +445,18 @@ def parse_open_request(msg: dict) -> tuple[str, str, dict]:
     if unknown:
         raise ProtocolError(ErrorCode.BAD_OPTION.value, f"unknown option(s) {unknown}; known: {sorted(OPEN_OPTIONS)}")
     merged = {**OPEN_OPTIONS, **options}
-    for k in ("variant", "blend", "out_of_box"):
+    for k in ("variant", "blend", "out_of_box", "convolution"):
         if type(merged[k]) is not str:
             raise ProtocolError(ErrorCode.BAD_OPTION.value, f"option '{k}' must be a string, got {merged[k]!r}")
     if type(merged["fc_variance"]) is not bool:
         raise ProtocolError(ErrorCode.BAD_OPTION.value, f"option 'fc_variance' must be a boolean, got {merged['fc_variance']!r}")
+    tol = merged["realization_tol"]
+    if type(tol) is not float and type(tol) is not int:
+        raise ProtocolError(ErrorCode.BAD_OPTION.value, f"option 'realization_tol' must be a number, got {tol!r}")
+    merged["realization_tol"] = float(tol)
+    if type(merged["realization_max_order"]) is not int:
+        raise ProtocolError(ErrorCode.BAD_OPTION.value,
+                            f"option 'realization_max_order' must be an integer, got {merged['realization_max_order']!r}")
     return rom, client, merged
 
 

@@ -75,7 +75,7 @@ class ModalStructure:
 
 def main(endpoint: str, steps: int, *, prefix: str = "aerorom", rom: str | None = None, mach_start: float = 6.0,
          mach_end: float = 8.0, p_inf: float = P_INF_27KM, chord: float = CHORD, h: float = MODE_AMPLITUDE,
-         variant: str = "corrected", plot: str | None = None, quiet: bool = False) -> dict:
+         variant: str = "corrected", convolution: str = "exact", plot: str | None = None, quiet: bool = False) -> dict:
     with connect(endpoint, prefix=prefix) as service:
         catalog = service.catalog()
         entry = next((e for e in catalog if rom in (None, e["id"], e["name"])), None)
@@ -93,7 +93,7 @@ def main(endpoint: str, steps: int, *, prefix: str = "aerorom", rom: str | None 
         cl_hist = np.zeros(steps)
         oob = 0
         rtt = np.zeros(steps)
-        with service.open(entry["id"], variant=variant) as session:
+        with service.open(entry["id"], variant=variant, convolution=convolution) as session:
             q = structure.q.copy()
             for n in range(steps):
                 t0 = time.perf_counter()
@@ -177,8 +177,10 @@ if __name__ == "__main__":
     parser.add_argument("--mach-start", type=float, default=6.0)
     parser.add_argument("--mach-end", type=float, default=8.0)
     parser.add_argument("--variant", default="corrected", choices=["corrected", "B", "linear"])
+    parser.add_argument("--convolution", default="exact", choices=["exact", "state-space"],
+                        help="state-space: the service's ERA realization of the step responses (docs/protocol.md)")
     parser.add_argument("--plot", metavar="PNG", help="write a plot of the coupled response")
     parser.add_argument("-q", "--quiet", action="store_true")
     a = parser.parse_args()
     main(a.endpoint, a.steps, prefix=a.prefix, rom=a.rom, mach_start=a.mach_start, mach_end=a.mach_end,
-         variant=a.variant, plot=a.plot, quiet=a.quiet)
+         variant=a.variant, convolution=a.convolution, plot=a.plot, quiet=a.quiet)

@@ -184,8 +184,9 @@ class Service:
             if snap.get("kind") != "aerorom-session-snapshot" or snap.get("session") != sid:
                 raise ValueError("not a snapshot of this session")
             options = snap.get("options")
-            if type(options) is not dict or set(options) != set(P.OPEN_OPTIONS):
+            if type(options) is not dict or not set(options) <= set(P.OPEN_OPTIONS):
                 raise ValueError("snapshot options are malformed")
+            options = {**P.OPEN_OPTIONS, **options}  # a snapshot from before an option existed: its default
             rom_hash = snap.get("rom_hash")
             entry = self.registry.find(rom_hash) if type(rom_hash) is str else None
             if entry is None or entry.rom.content_hash != rom_hash:

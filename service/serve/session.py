@@ -35,6 +35,7 @@ import numpy as np
 from aerorom_client import protocol as P
 
 from ..online.evaluator import FIELDS, InputError, OutOfBoxError, Simulation, SimulationOptions, step_many
+from ..online.statespace import RealizationError
 from .registry import RomEntry
 
 __all__ = ["ServedSession", "make_simulation", "step_batch", "SNAPSHOT_KIND"]
@@ -48,14 +49,22 @@ _ROW = {f: k for k, f in enumerate(FIELDS)}
 
 
 def make_simulation(entry: RomEntry, options: dict) -> Simulation:
-    """The session's :class:`Simulation`; :class:`aerorom_client.protocol.ProtocolError` ``bad_option`` if refused."""
+    """The session's :class:`Simulation`; :class:`aerorom_client.protocol.ProtocolError` ``bad_option`` if refused
+    (a bad option, a variant this ROM lacks, or a state-space realization that cannot meet ``realization_tol``)."""
     try:
         opts = SimulationOptions(
             variant=options["variant"], blend=options["blend"], out_of_box=options["out_of_box"],
             fc_variance=options["fc_variance"], convolution=options.get("convolution", "exact"),
             realization_tol=options.get("realization_tol", 1e-6),
+            realization_max_order=options.get("realization_max_order", 64),
         )
         return Simulation(entry.rom, opts)
+    except RealizationError as e:
+        raise P.ProtocolError(
+            P.ErrorCode.BAD_OPTION.value,
+            f"convolution 'state-space' refused for ROM {entry.id!r} (realization_tol={opts.realization_tol:g}, "
+            f"realization_max_order={opts.realization_max_order}): {e}",
+        ) from None
     except ValueError as e:
         raise P.ProtocolError(P.ErrorCode.BAD_OPTION.value, f"{e}; this ROM's variants: {entry.describe()['variants']}") from None
 

@@ -79,18 +79,23 @@ def session_info(rom, rom_id: str, options: Mapping[str, Any], *, client: str | 
     Rerun stream plots its surfaces); every other entry is plain data.
     """
     machs = [float(m) for m in rom.step_machs] if rom.conditions else []
+    opts = {
+        "variant": str(options.get("variant", "corrected")),
+        "blend": str(options.get("blend", "1")),
+        "out_of_box": str(options.get("out_of_box", "clamp")),
+        "fc_variance": bool(options.get("fc_variance", False)),
+    }
+    if options.get("convolution", "exact") != "exact":  # exact sessions log what they logged before
+        opts.update(convolution=str(options["convolution"]),
+                    realization_tol=float(options.get("realization_tol", 1e-6)),
+                    realization_max_order=int(options.get("realization_max_order", 64)))
     return {
         "rom": rom,
         "rom_id": str(rom_id),
         "rom_name": rom.name,
         "content_hash": rom.content_hash,
         "source": source,
-        "options": {
-            "variant": str(options.get("variant", "corrected")),
-            "blend": str(options.get("blend", "1")),
-            "out_of_box": str(options.get("out_of_box", "clamp")),
-            "fc_variance": bool(options.get("fc_variance", False)),
-        },
+        "options": opts,
         "conditions": list(rom.conditions),
         "modes": list(rom.modes),
         "outputs": list(rom.outputs),

@@ -143,7 +143,9 @@ def _simulation(log: Log, s: LoggedSession, roms: dict):
         roms[h] = log.rom(h)
     o = s.info.get("options", {})
     opts = SimulationOptions(variant=o.get("variant", "corrected"), blend=str(o.get("blend", "1")),
-                             out_of_box=o.get("out_of_box", "clamp"), fc_variance=bool(o.get("fc_variance", False)))
+                             out_of_box=o.get("out_of_box", "clamp"), fc_variance=bool(o.get("fc_variance", False)),
+                             convolution=o.get("convolution", "exact"), realization_tol=o.get("realization_tol", 1e-6),
+                             realization_max_order=o.get("realization_max_order", 64))
     return Simulation(roms[h], opts)
 
 
@@ -389,7 +391,10 @@ def replay_zenoh(log_or_paths, endpoint: str | Sequence[str], *, speed: float | 
                         live[sid] = service.open(info.get("content_hash") or info.get("rom_id"),
                                                  variant=o.get("variant", "corrected"), blend=str(o.get("blend", "1")),
                                                  out_of_box=o.get("out_of_box", "clamp"),
-                                                 fc_variance=bool(o.get("fc_variance", False)))
+                                                 fc_variance=bool(o.get("fc_variance", False)),
+                                                 convolution=o.get("convolution", "exact"),
+                                                 realization_tol=o.get("realization_tol"),
+                                                 realization_max_order=o.get("realization_max_order"))
                     except AeroromError as e:
                         rep.problem = f"the service refused to open it: {e}"
                     continue
