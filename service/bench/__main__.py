@@ -174,14 +174,25 @@ def run_inprocess(quick: bool, fig_dir: Path) -> tuple[list[str], dict]:
     lines += [f"| {r['n']} | {r['smt_one_us']:.0f} | {r['ours_one_us']:.1f} | {r['smt_batch_us']:.1f} | "
               f"{r['ours_batch_us']:.1f} | {r['max_abs_diff']:.1e} |" for r in pred]
     lines.append("")
-    fom = inprocess.rom_vs_fom_study()
+    fom = inprocess.rom_vs_fom_study(cfd=not quick)
     data["rom_vs_fom"] = fom
     lines += ["## ROM against its full-order model, whole run against whole run", "",
-              "Best of 5. Our full-order models are analytic reference models, not CFD: the piston-theory airfoil "
-              "has no memory and is vectorized over the whole run, so it is *faster* than a per-step ROM; the "
-              "comparison that matters (against OpenFOAM) needs the CFD backend.", "",
+              "Best of 5 (OpenFOAM: one run; its base flow, a one-time cost per Mach, is built first and not "
+              "counted). The analytic reference models are not CFD: the piston-theory airfoil has no memory and is "
+              "vectorized over the whole run, so it is *faster* than a per-step ROM. The OpenFOAM row (when "
+              "OpenFOAM is installed, `make openfoam`, and the stored campaign exists) is the comparison that "
+              "matters: the same chapter 3 case, Mach 7, one sinusoidal run. Target: ROM at least 1e4 times faster "
+              "than OpenFOAM.", "",
               "| model | steps | full-order s | ROM s | full-order / ROM |", "|---|---:|---:|---:|---:|"]
     lines += [f"| {r['model']} | {r['steps']} | {r['fom_s']:.3f} | {r['rom_s']:.3f} | {r['ratio']:.2f} |" for r in fom]
+    cfd = [r for r in fom if "OpenFOAM" in r["model"]]
+    if cfd:
+        r = cfd[0]
+        lines += ["", f"Target ROM >= 1e4 x faster than OpenFOAM: {'met' if r['ratio'] >= 1e4 else 'not met'} "
+                  f"({r['ratio']:,.0f}x; OpenFOAM's base flow at this Mach took {r['base_flow_s']:.0f} s more)."]
+    else:
+        lines += ["", "Target ROM >= 1e4 x faster than OpenFOAM: not measured in this run (OpenFOAM or the stored "
+                  "campaign missing)."]
     lines += ["", f"(in-process section: {time.perf_counter() - t0:.0f} s)", ""]
     return lines, data
 

@@ -259,8 +259,8 @@ def predictor_study(n_points=(100, 300, 1000), batch: int = 200) -> list[dict]:
     return out
 
 
-def rom_vs_fom_study() -> list[dict]:
-    """Whole run against whole run for every full-order model we have."""
+def rom_vs_fom_study(cfd: bool = True) -> list[dict]:
+    """Whole run against whole run for every full-order model we have (OpenFOAM too when ``cfd`` and installed)."""
     from ..build.builder import build_from_config
     from ..build.config import load_config
     from ..campaign.runner import sinusoid_inputs
@@ -285,11 +285,51 @@ def rom_vs_fom_study() -> list[dict]:
     x = (25 * (1 - np.cos(2 * np.pi * 0.1 * (np.arange(n) + 1) * 0.01)))[:, None]
     rows.append(_time_pair(f"Riccati circuit (alpha 1, memory {ric_rom.memory_length} steps)", n,
                            lambda: ric.simulate({}, x), lambda: Simulation(ric_rom).run(None, x)))
+    row = _openfoam_pair() if cfd else None
+    if row is not None:
+        rows.append(row)
     return rows
 
 
-def _time_pair(label: str, n: int, fom_run, rom_run, repeats: int = 5) -> dict:
-    def best(fn):
+def _openfoam_pair(n: int = 200, mach: float = 7.0) -> dict | None:
+    """OpenFOAM (chapter 3 case, study mesh) against the CFD ROM of the stored campaign, one sinusoidal run.
+
+    ``None`` without OpenFOAM or without the stored campaign. The solver's base
+    flow at ``mach`` (a one-time cost per Mach, cached) is built first and
+    reported apart; the timed run is the time-accurate run alone.
+    """
+    from pathlib import Path
+
+    from ..build.builder import build_rom
+    from ..build.config import load_config
+    from ..campaign.campaign import read_campaign
+    from ..campaign.runner import sinusoid_inputs
+    from ..fom import create_model
+    from ..fom.openfoam import openfoam_available
+
+    root = Path(__file__).resolve().parents[2]
+    folder = root / "examples" / "campaigns" / "openfoam_halfdiamond"
+    if not openfoam_available() or not (folder / "campaign.json").exists():
+        return None
+    cfg = load_config(root / "examples" / "openfoam_halfdiamond.toml")
+    rom = build_rom(read_campaign(folder), delta=cfg["rom"]["delta"], kriging=cfg["kriging"].as_dict(),
+                    settle_tol=cfg["step_response"]["settle_tol"], seed=cfg["sampling"]["seed"], name=cfg["rom"]["name"],
+                    workers=1)
+    fom = create_model(cfg.fom)
+    t0 = time.perf_counter()
+    fom.steady({"mach": mach}, np.zeros(3))  # the base flow
+    base_s = time.perf_counter() - t0
+    q = sinusoid_inputs([40.0, -20.0, 15.0], [600.0, 350.0, 800.0], n, rom.dt)
+    cond = np.full((n, 1), mach)
+    row = _time_pair(f"hypersonic half-diamond, OpenFOAM Euler ({fom.geometry.n_cells()} cells, 1 core)", n,
+                     lambda: fom.simulate({"mach": cond[:, 0]}, q), lambda: Simulation(rom).run(cond, q), repeats=1,
+                     rom_repeats=5)
+    row["base_flow_s"] = base_s
+    return row
+
+
+def _time_pair(label: str, n: int, fom_run, rom_run, repeats: int = 5, rom_repeats: int | None = None) -> dict:
+    def best(fn, repeats=repeats):
         ts = []
         for _ in range(repeats):
             t0 = time.perf_counter()
@@ -297,5 +337,5 @@ def _time_pair(label: str, n: int, fom_run, rom_run, repeats: int = 5) -> dict:
             ts.append(time.perf_counter() - t0)
         return min(ts)
 
-    t_fom, t_rom = best(fom_run), best(rom_run)
+    t_fom, t_rom = best(fom_run), best(rom_run, rom_repeats or repeats)
     return {"model": label, "steps": n, "fom_s": t_fom, "rom_s": t_rom, "ratio": t_fom / t_rom}
