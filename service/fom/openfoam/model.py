@@ -111,8 +111,8 @@ class OpenFoamHalfDiamond(FullOrderModel):
         options.declare("base_transits", 8.0, types=float,
                         desc="Chord transit times a steady solve (undeformed or deformed) runs from freestream.", **pos)
         options.declare("steady_tol", 8e-5, types=float,
-                        desc="Largest spread (max - min) of any output over the last fifth of a steady solve; the "
-                        "steady value is that fifth's mean.", **pos)
+                        desc="Settled when the means of the two halves of a steady solve's last fifth agree to this, "
+                        "for every output; the steady value is that fifth's mean.", **pos)
         options.declare("settle", 200, types=int, desc="ROM steps after which a step response counts as settled.",
                         check=lambda v: v >= 1, check_desc="must be >= 1")
         options.declare("step_ramp", 1, types=int,
@@ -187,7 +187,7 @@ class OpenFoamHalfDiamond(FullOrderModel):
             U = wall_velocity(self.geometry, mach, np.repeat(w, 2, 0), np.repeat(w_x, 2, 0), np.zeros((2, w.shape[1])))
             write_boundary_data(case, self.geometry, np.array([0.0, 2.0 * end]), U)
             run_program(case, "blockMesh")
-            run_program(case, "rhoCentralFoam")
+            _run_impulsive(case)
             _, p = read_probes(case)
             y = self._loads(mach, np.repeat(q[None, :], len(p), 0), p)
             return self._settled(case, y, f"steady solve at Mach {mach:g}, q = {q.tolist()}")
@@ -267,7 +267,7 @@ class OpenFoamHalfDiamond(FullOrderModel):
             write_boundary_data(case, self.geometry, np.array([0.0, 2.0 * end]), wall_velocity(
                 self.geometry, mach, z, z, z))
             run_program(case, "blockMesh")
-            run_program(case, "rhoCentralFoam")
+            _run_impulsive(case)
             _, p = read_probes(case)
             y = self._loads(mach, np.zeros((len(p), len(_MODES))), p)
             q0 = self._settled(case, y, f"undeformed steady solve at Mach {mach:g}")
@@ -328,20 +328,50 @@ class OpenFoamHalfDiamond(FullOrderModel):
                              gauge[:, :n], gauge[:, n:], q_inf_c, 1.0, self.options["x_ref"], self.phi)
 
     def _settled(self, case: Path, y: np.ndarray, what: str) -> np.ndarray:
-        """The mean of the last fifth of a steady solve's history, refused if it still spreads beyond ``steady_tol``.
+        """The mean of the last fifth of a steady solve's history, refused if that mean still drifts.
 
         The mean, not the last sample: on some meshes and Mach numbers the
-        inviscid solution keeps a small limit cycle (a few 1e-5 in ``cl``).
+        inviscid solution keeps a small limit cycle (up to ~1e-4 peak to peak in
+        ``cl`` on deformed states at Mach 5-7) around a stationary mean. Settled
+        means: the two halves of the last fifth have means within ``steady_tol``.
         """
-        tail = y[-max(len(y) // 5, 2):]
-        spread = tail.max(axis=0) - tail.min(axis=0)
+        tail = y[-max(len(y) // 5, 4):]
+        half = len(tail) // 2
+        drift = np.abs(tail[:half].mean(axis=0) - tail[half:].mean(axis=0))
         tol = self.options["steady_tol"]
-        if np.any(spread > tol):
-            worst = int(np.argmax(spread / tol))
+        if np.any(drift > tol):
+            worst = int(np.argmax(drift / tol))
+            spread = float(tail[:, worst].max() - tail[:, worst].min())
             raise OpenFoamRunError(
-                f"{what} did not settle: '{_OUTPUTS[worst]}' still spread over {spread[worst]:.3g} in the last fifth "
-                f"(steady_tol {tol:g}); run longer (base_transits) or refine; folder {case} kept", case)
+                f"{what} did not settle: the mean of '{_OUTPUTS[worst]}' moved by {drift[worst]:.3g} between the "
+                f"halves of the last fifth (steady_tol {tol:g}; peak to peak {spread:.3g}); run longer "
+                f"(base_transits) or refine; folder {case} kept", case)
         return tail.mean(axis=0)
+
+
+def _run_impulsive(case: Path) -> None:
+    """``rhoCentralFoam`` on a start from uniform freestream; on divergence, once more at half the Courant number.
+
+    The impulsive start is the fragile moment (the start-up waves off a deformed
+    wall); the retry is a fixed rule, so a result still depends only on its inputs.
+    """
+    try:
+        run_program(case, "rhoCentralFoam")
+    except OpenFoamRunError as first:
+        control = case / "system" / "controlDict"
+        text = control.read_text()
+        start = text.index("maxCo ") + len("maxCo ")
+        co = float(text[start:text.index(";", start)])
+        control.write_text(text[:start] + f"{0.5 * co:.17g}" + text[text.index(";", start):])
+        for d in case.iterdir():
+            if _is_time(d.name) and float(d.name) > 0:
+                shutil.rmtree(d)
+        shutil.rmtree(case / "postProcessing", ignore_errors=True)
+        try:
+            run_program(case, "rhoCentralFoam")
+        except OpenFoamRunError as second:
+            raise OpenFoamRunError(f"{second} (also at max_co {0.5 * co:g}, after: {str(first).splitlines()[0]})",
+                                   case, second.log) from None
 
 
 def _is_time(name: str) -> bool:
