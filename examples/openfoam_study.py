@@ -89,6 +89,26 @@ def ramp_check(settings: dict, mach: float, n_steps: int, ramp: int, workers: in
             "H_direct": Ha.tolist(), "H_ramped": Hb.tolist()}
 
 
+def deformation_check(settings: dict, mach: float, n_steps: int) -> dict:
+    """Transpiration against mesh motion (rhoCentralDyMFoam) on one sinusoidal case, the study mesh."""
+    from aerorom_service.campaign.runner import sinusoid_inputs
+    from aerorom_service.fom import create_model
+
+    q = sinusoid_inputs([40.0, 15.0, 10.0], [600.0, 350.0, 800.0], n_steps, 2e-5)
+    out: dict = {"mach": mach, "n_steps": n_steps, "amplitudes": [40.0, 15.0, 10.0], "omegas": [600.0, 350.0, 800.0]}
+    hist = {}
+    for kind in ("openfoam-halfdiamond", "openfoam-halfdiamond-moving-mesh"):
+        model = create_model({"model": kind, **settings})
+        model.steady({"mach": mach}, np.zeros(3))  # the shared base flow, not timed
+        t0 = time.perf_counter()
+        hist[kind] = model.simulate({"mach": np.full(n_steps, mach)}, q)
+        out[f"{kind}_seconds"] = time.perf_counter() - t0
+    a, b = hist["openfoam-halfdiamond"], hist["openfoam-halfdiamond-moving-mesh"]
+    out["rms_difference"] = dict(zip(OUTPUTS, (np.sqrt(((a - b) ** 2).mean(0)) / (b.max(0) - b.min(0))).tolist()))
+    out["transpiration"], out["moving_mesh"] = a.tolist(), b.tolist()
+    return out
+
+
 def campaign_and_rom(config: Path, overrides: list[str], campaign_dir: Path | None):
     from aerorom_service.build.builder import build_from_config
     from aerorom_service.build.config import load_config
@@ -159,7 +179,7 @@ def _table(l1: np.ndarray, linf: np.ndarray, outputs) -> list[str]:
     return rows
 
 
-def figures(mesh: dict | None, ramp: dict | None, val: dict, rom, out: Path) -> list[str]:
+def figures(mesh: dict | None, ramp: dict | None, val: dict, rom, out: Path, deform: dict | None = None) -> list[str]:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -193,6 +213,21 @@ def figures(mesh: dict | None, ramp: dict | None, val: dict, rom, out: Path) -> 
         fig.savefig(out / "openfoam_step_deconvolution.png", dpi=110)
         plt.close(fig)
         made.append("openfoam_step_deconvolution.png")
+    if deform is not None:
+        fig, axes = plt.subplots(1, 3, figsize=(14, 3.8))
+        a, b = np.asarray(deform["transpiration"]), np.asarray(deform["moving_mesh"])
+        t = (np.arange(len(a)) + 1) * rom.dt * 1e3
+        for ax, y in zip(axes, ("cl", "cd", "cm")):
+            k = OUTPUTS.index(y)
+            ax.plot(t, b[:, k], "k-", lw=2, label="moving mesh")
+            ax.plot(t, a[:, k], "r--", label="transpiration")
+            ax.set_title(y)
+            ax.set_xlabel("t, ms")
+        axes[0].legend()
+        fig.tight_layout()
+        fig.savefig(out / "openfoam_transpiration_vs_moving.png", dpi=110)
+        plt.close(fig)
+        made.append("openfoam_transpiration_vs_moving.png")
     cmp = val["cmp"]
     fig, axes = plt.subplots(1, 2, figsize=(12, 4))
     for ax, metric, name in ((axes[0], cmp.l1, "L1"), (axes[1], cmp.linf, "Linf")):
@@ -236,7 +271,7 @@ def _case_text(c) -> str:
             f"omega = ({', '.join(f'{w:.0f}' for w in c.omegas)}) rad/s")
 
 
-def report(path: Path, *, mesh, ramp, cfg, rom, campaign, build_seconds, val, rom_per_run, made, command) -> None:
+def report(path: Path, *, mesh, ramp, deform, cfg, rom, campaign, build_seconds, val, rom_per_run, made, command) -> None:
     from aerorom_service.fom import create_model
     from aerorom_service.fom.openfoam import openfoam_version
 
@@ -287,6 +322,16 @@ def report(path: Path, *, mesh, ramp, cfg, rom, campaign, build_seconds, val, ro
                   "(with transpiration a one-step ramp runs, so both exist). Largest difference relative to the "
                   "largest response: " + ", ".join(f"{y} {100 * v:.1f}%" for y, v in ramp["max_difference"].items())
                   + ".", "", "![deconvolution](figures/openfoam_step_deconvolution.png)", ""]
+    if deform is not None:
+        lines += ["## Transpiration against mesh motion", "",
+                  f"One sinusoidal run at Mach {deform['mach']:g} on the study mesh, {deform['n_steps']} steps, "
+                  f"d = {deform['amplitudes']}, omega = {deform['omegas']} rad/s, solved both ways "
+                  "(`openfoam-halfdiamond` and `openfoam-halfdiamond-moving-mesh`, rhoCentralDyMFoam with a "
+                  "displacementLaplacian mesh motion). RMS difference relative to the moving-mesh range: "
+                  + ", ".join(f"{y} {100 * v:.1f}%" for y, v in deform["rms_difference"].items())
+                  + f". Cost: transpiration {deform['openfoam-halfdiamond_seconds']:.0f} s, moving mesh "
+                  f"{deform['openfoam-halfdiamond-moving-mesh_seconds']:.0f} s.", "",
+                  "![transpiration vs mesh motion](figures/openfoam_transpiration_vs_moving.png)", ""]
     cfd_per_run = val["cfd_seconds_wall"] / n if val["cfd_seconds_wall"] > 0 else float("nan")
     lines += [
         "## The campaign", "",
@@ -318,9 +363,9 @@ def report(path: Path, *, mesh, ramp, cfg, rom, campaign, build_seconds, val, ro
               f"ROM C in-process: {1e3 * rom_per_run:.1f} ms a run -> ratio {cfd_per_run / rom_per_run:,.0f}x "
               "(the seed reports about three orders of magnitude against CFL3D).", "",
               "## Not done here", "",
-              "- moving-mesh runs (rhoCentralDyMFoam) as an option and their cross-check against transpiration "
-              "(openfoam-notes.md measured about 1% rms on cl and cm for a harmonic camber mode);",
-              "- a Dask executor for running the campaign on a cluster (runs go through the local process pool).",
+              "- steady solves on a pre-deformed mesh for the moving-mesh model (it ramps and holds instead);",
+              "- the campaign ran on the local process pool; the Dask executor (`--executor`) is tested on a "
+              "loopback cluster with the piston model only.",
               ""]
     path.write_text("\n".join(lines))
 
@@ -373,13 +418,18 @@ def main(argv=None) -> int:
         print("mesh check:", json.dumps({k: mesh[k] for k in ("meshes", "pairs", "chosen")}, indent=1), flush=True)
         ramp = ramp_check(next(iter(meshes.values())), 8.0, n_mesh_steps, 3, a.workers)
         print("ramp check:", ramp["max_difference"], flush=True)
+    deform = None
+    if not a.skip_mesh:
+        mesh_settings = {k: cfg.fom[k] for k in ("chord_cells", "normal_cells", "wall_cell")}
+        deform = deformation_check(mesh_settings, 8.0, 20 if a.quick else 200)
+        print("transpiration vs moving mesh, rms / range:", deform["rms_difference"], flush=True)
     if a.quick:
         return 0
-    made = figures(mesh, ramp, val, rom, out / "figures")
+    made = figures(mesh, ramp, val, rom, out / "figures", deform)
     if campaign_dir is not None:
         store_validation(campaign_dir, rom, val)
     cmd = "python examples/openfoam_study.py" + "".join(f" {x}" for x in (argv or []))
-    report(out / "openfoam.md", mesh=mesh, ramp=ramp, cfg=cfg, rom=rom, campaign=campaign,
+    report(out / "openfoam.md", mesh=mesh, ramp=ramp, deform=deform, cfg=cfg, rom=rom, campaign=campaign,
            build_seconds=build_seconds, val=val, rom_per_run=rom_per_run, made=made, command=cmd)
     print(f"wrote {out / 'openfoam.md'} and {', '.join(made)}")
     return 0

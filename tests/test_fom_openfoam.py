@@ -107,3 +107,29 @@ def test_a_small_case_end_to_end(tmp_path):
     assert list((tmp_path / "runs").iterdir()) == []  # successful runs leave no folders behind
     with pytest.raises(ValueError, match="Mach"):
         model.steady({"mach": 0.8}, np.zeros(3))
+
+
+def test_a_limit_cycle_around_a_stationary_mean_is_settled_and_a_drift_is_not(tmp_path):
+    from aerorom_service.fom.openfoam import OpenFoamRunError
+
+    model = create_model({**SMALL, "work_dir": str(tmp_path), "steady_tol": 1e-5})
+    t = np.arange(1000.0)
+    cycle = 3e-3 + 5e-5 * np.sin(2 * np.pi * t / 50.0)  # whole periods in each half of the last fifth
+    y = np.tile(cycle[:, None], (1, 6))
+    np.testing.assert_allclose(model._settled(tmp_path, y, "cycle"), 3e-3, atol=1e-9)
+    with pytest.raises(OpenFoamRunError, match="did not settle"):
+        model._settled(tmp_path, y + 1e-6 * t[:, None], "drift")
+
+
+@needs_openfoam
+def test_mesh_motion_and_transpiration_agree_on_a_small_deformation(tmp_path):
+    from aerorom_service.campaign.runner import sinusoid_inputs
+
+    settings = {**SMALL, "work_dir": str(tmp_path)}
+    q = sinusoid_inputs([10.0, 0.0, 0.0], [600.0, 1.0, 1.0], 12, 2e-5)
+    a = create_model({**settings, "model": "openfoam-halfdiamond"}).simulate({"mach": np.full(12, 8.0)}, q)
+    moving = create_model({**settings, "model": "openfoam-halfdiamond-moving-mesh"})
+    b = moving.simulate({"mach": np.full(12, 8.0)}, q)
+    change = np.abs(b[-1, 0] - b[0, 0])
+    assert change > 0 and np.abs(a[:, 0] - b[:, 0]).max() < 0.2 * change  # cl: same response, to first order
+    assert moving.steady({"mach": 8.0}, np.array([1.0, 0.0, 0.0])) is None  # ramp-and-hold instead

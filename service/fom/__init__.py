@@ -8,7 +8,7 @@ from typing import Any, Mapping
 
 from .halfdiamond import HalfDiamondPiston
 from .interface import FullOrderModel, ModelInfo
-from .openfoam import OpenFoamHalfDiamond
+from .openfoam import OpenFoamHalfDiamond, OpenFoamHalfDiamondMovingMesh
 from .riccati import RiccatiCircuit
 from .segments import MethodOfSegments
 from .wing import AgardWing
@@ -24,6 +24,7 @@ __all__ = [
     "AgardWing",
     "MethodOfSegments",
     "OpenFoamHalfDiamond",
+    "OpenFoamHalfDiamondMovingMesh",
 ]
 
 #: registry key (``fom.model`` in configs) -> plugin class
@@ -69,3 +70,4 @@ register_model(RiccatiCircuit)
 register_model(AgardWing)
 register_model(MethodOfSegments)
 register_model(OpenFoamHalfDiamond)
+register_model(OpenFoamHalfDiamondMovingMesh)

@@ -4,7 +4,8 @@ Needs Debian's ``openfoam`` package (``make openfoam``); nothing else in the pro
 """
 
 from .model import OpenFoamHalfDiamond, deconvolve_ramp
+from .moving import OpenFoamHalfDiamondMovingMesh
 from .solver import OpenFoamMissing, OpenFoamRunError, openfoam_available, openfoam_version
 
-__all__ = ["OpenFoamHalfDiamond", "deconvolve_ramp", "OpenFoamMissing", "OpenFoamRunError", "openfoam_available",
+__all__ = ["OpenFoamHalfDiamond", "OpenFoamHalfDiamondMovingMesh", "deconvolve_ramp", "OpenFoamMissing", "OpenFoamRunError", "openfoam_available",
            "openfoam_version"]
