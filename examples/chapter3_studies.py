@@ -147,7 +147,7 @@ def step_response_figure(path: Path) -> None:
     plt.close(fig)
 
 
-STUDIES = ("multimode", "multimode_adaptive", "multimode_vs_simplified", "mode1_amplitude", "mode1_amplitude_A_own_q0",
+STUDIES = ("multimode", "multimode_adaptive", "multimode_vs_simplified", "mode1_amplitude", "mode1_amplitude_A_rom_baseline",
            "mode3_amplitude", "mode1_frequency", "mode3_frequency", "stepmach5_amplitude", "stepmach8_amplitude",
            *(f"stepmach{ms}_frequency" for ms in (5, 6, 7, 8)))
 
@@ -188,7 +188,7 @@ def main(work: Path, quick: bool = False, repeats: int = 20, compose_only: bool 
         "m3_freq": copy_fig(work, "mode3_frequency", "sweep.png", "ch3_mode3_frequency.png"),
         "ms5_amp": copy_fig(work, "stepmach5_amplitude", "sweep.png", "ch3_stepmach5_amplitude.png"),
     }
-    sweeps = {k: res[k] for k in ("mode1_amplitude", "mode1_amplitude_A_own_q0", "mode3_amplitude", "mode1_frequency",
+    sweeps = {k: res[k] for k in ("mode1_amplitude", "mode1_amplitude_A_rom_baseline", "mode3_amplitude", "mode1_frequency",
                                   "mode3_frequency")}
     text = compose(saved["counts"], res["multimode"], res["multimode_adaptive"], res["multimode_vs_simplified"], sweeps,
                    ms_amp, ms_freq, figs, saved["commands"], work, saved["quick"],
@@ -217,7 +217,7 @@ def run_all(work: Path, quick: bool, repeats: int) -> None:
     wtxt = ",".join(f"{omega_of_k(k):.1f}" for k in K_VALUES)
     m1a = [MODE1, "--sweep", "amplitude", "--values", amp1, "--omega", "125.7", "--mach", "8", *steps]
     run(m1a, work, "mode1_amplitude", commands)
-    run([*m1a, "--variants", "A", "--a-baseline", "model"], work, "mode1_amplitude_A_own_q0", commands)
+    run([*m1a, "--variants", "A", "--a-baseline", "rom"], work, "mode1_amplitude_A_rom_baseline", commands)
     run([MODE3, "--sweep", "amplitude", "--values", amp3, "--omega", "251.4", "--mach", "8", *steps], work,
         "mode3_amplitude", commands)
     run([MODE1, "--sweep", "frequency", "--values", wtxt, "--amplitude", "40", "--mach", "8", *steps], work,
@@ -418,14 +418,20 @@ def compose(counts, multi, multi_ad, multi_simp, sweeps, ms_amp, ms_freq, figs, 
             f"{o} " + ", ".join(f"{v} {f2(_max_over(res, v, o))}" for v in res["variants"]) for o in ("cl", "cd", "cm"))
             + ".")
         L.append("")
-    own = sweeps["mode1_amplitude_A_own_q0"]
-    L += ["### Variant A's baseline", "", f"`{commands['mode1_amplitude_A_own_q0']}`", "",
-          "B's samples (builder) and A by default take y_nonlin = steady_simplified(M, q) - Q0_fom(M). The "
-          "third-order model's own Q0 differs from the full-order one, so at small amplitude f_c != 1 and A/B carry "
-          "a constant offset that dominates the L1 (cl 16% at amplitude 1 above). With the simplified model's own "
-          "undeformed value as baseline (`--a-baseline model`):", ""]
-    L += _sweep_rows(own, variants=["A"]) + [""]
-    L += ["This is a change the builder's B samples should make too (see the closing notes).", ""]
+    old = sweeps["mode1_amplitude_A_rom_baseline"]
+    m1_ = sweeps["mode1_amplitude"]
+    kl_ = m1_["rom"]["outputs"].index("cl")
+    L += ["### Variants A and B: the simplified model's own baseline", "",
+          "A and B take f_c from the simplified model's own deviation: y_nonlin = Q_s(M, d) - Q0_s(M) and y_lin "
+          "from its own settled unit responses at Ms (docs/decisions.md, \"Variant B's baseline\"; the builder runs "
+          "the steady solves). Before issue 5 both took the full-order Q0 and step responses as the simplified "
+          "model's baseline; third-order piston theory's Q0 and linear slope differ from full piston theory's, so "
+          "f_c != 1 at q = 0 and the ROM carried that difference, which dominates small amplitudes. A in that "
+          "form (`--a-baseline rom`), against the tables above:", "", f"`{commands['mode1_amplitude_A_rom_baseline']}`",
+          ""]
+    L += _sweep_rows(old, variants=["A"]) + [""]
+    L += [f"cl at amplitude 1: {f2(old['cases'][0]['l1']['A'][kl_])}% in that form against "
+          f"{f2(m1_['cases'][0]['l1']['A'][kl_])}% (A) and {f2(m1_['cases'][0]['l1']['B'][kl_])}% (B) now.", ""]
     L += [f"![mode 1 amplitude 40, cd]({figs['m1_hist']})", "",
           f"Mode 1 frequency test, worst and median drag cases (fig. 3.9: phase lag and peak error grow with k):", "",
           f"![mode 1 frequency, cd]({figs['m1_freq_hist']})", "",
@@ -484,10 +490,12 @@ def compose(counts, multi, multi_ad, multi_simp, sweeps, ms_amp, ms_freq, figs, 
           "amplitudes: f_c has a kink at q = 0 (y_lin is sign-aware) that one squared-exponential surface smooths "
           "over; the seed fitted separate positive and negative surfaces for exactly this. More points make it "
           "worse, not better (measured once, `--set sampling.n_lhs=60`: 61% at amplitude 1), so the fix is sign regions, not sampling.",
-          "6. **Variant A/B baseline**: with the full-order Q0 subtracted from the simplified model's steady values "
-          "(what the builder does for B), A and B are offset by Q0_simplified - Q0_fom and fail at small amplitude "
-          "(cl 16-20% at amplitude 1); the simplified model's own Q0 removes it (0.04%). Not in the seed (its "
-          "ROM B would have had the same issue only if piston theory and CFD disagreed on Q0).",
+          f"6. **Variant A/B baseline**: with the full-order Q0 and step responses as the simplified model's "
+          f"baseline (the form before issue 5, `--a-baseline rom`), A and B carried the simplified model's Q0 and "
+          f"slope error and failed at small amplitude (mode 1, cl {f2(old['cases'][0]['l1']['A'][kl_])}% at "
+          f"amplitude 1); with its own baseline cl is {f2(m1_['cases'][0]['l1']['A'][kl_])}% (A), "
+          f"{f2(m1_['cases'][0]['l1']['B'][kl_])}% (B). The seed does not say whose Q0 its ROM B subtracted "
+          "(piston theory against Euler: our reading, docs/decisions.md).",
           f"7. **Frequency** (fig. 3.8): errors grow with k as in the seed; cl and cm stay far under 5%, but cd "
           f"reaches {f2(m1f['cases'][-1]['l1']['C'][kd])}% at k = 0.7 for mode 1 (seed: under 5% everywhere). "
           "The steady f_c multiplies an unsteady y_conv (method.md sec. 8); the seed's proposed unsteady term is "

@@ -54,6 +54,8 @@ SETB_MSIM = {"sub": (0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9), "super": (1.1, 1.7, 2.0
 OMEGA_CH4 = (60.3, 350.0)  # table 4.6
 OMEGA_CH5 = (63.0, 350.0)  # table 5.1
 STUDIES = ("ch4", "setA", "setB", "range", "climb")
+COUNTS = {"full_model_runs": 0, "mos_runs": 0, "rom_runs": 0, "rom_steps": 0, "campaigns_built": 0,
+          "campaigns_cached": 0, "roms_built": 0, "roms_cached": 0}  # cases asked of each (cached or not)
 
 
 @dataclass(frozen=True)
@@ -146,9 +148,12 @@ def config_overrides(spec: RomSpec, plan: Plan) -> list[str]:
 def restrict_outputs(c):
     """The campaign with only ``OUTPUTS`` (cl, cd, cm): the seed's coefficients, half the kriging fits."""
     k = [c.outputs.index(o) for o in OUTPUTS]
+    base = {s: replace(b, q0_values=b.q0_values[:, k], unit_plus=b.unit_plus[..., k],
+                       unit_minus=None if b.unit_minus is None else b.unit_minus[..., k]) for s, b in c.baselines.items()}
     return replace(c, outputs=OUTPUTS, step_plus=c.step_plus[..., k],
                    step_minus=None if c.step_minus is None else c.step_minus[..., k],
-                   q0_values=c.q0_values[:, k], samples={s: (x, y[:, k]) for s, (x, y) in c.samples.items()})
+                   q0_values=c.q0_values[:, k], samples={s: (x, y[:, k]) for s, (x, y) in c.samples.items()},
+                   baselines=base)
 
 
 def campaign_for(name: str, plan: Plan, work: Path, log: Log):
@@ -161,7 +166,9 @@ def campaign_for(name: str, plan: Plan, work: Path, log: Log):
     key = _hash({"cfg": cfg.as_dict(), "outputs": OUTPUTS})
     folder = work / "campaigns" / f"{name}-{key}"
     if (folder / "campaign.json").exists():
+        COUNTS["campaigns_cached"] += 1
         return cfg, read_campaign(folder)
+    COUNTS["campaigns_built"] += 1
     t0 = time.perf_counter()
     c = restrict_outputs(run_campaign(cfg, progress=False, sources=("fom", "simplified")))
     write_campaign(c, folder)
@@ -189,10 +196,15 @@ def rom_for(label: str, campaign, cfg, work: Path, log: Log, *, n_points: int | 
         kr["region_edges"] = list(region_edges)
     key = _hash({"samples": {s: [_hash(x.tolist()), _hash(y.tolist())] for s, (x, y) in samples.items()},
                  "steps": _hash(campaign.step_plus.tolist()), "machs": campaign.step_machs.tolist(),
-                 "q0": _hash(campaign.q0_values.tolist()), "kriging": kr, "delta": cfg["rom"]["delta"]})
+                 "q0": _hash(campaign.q0_values.tolist()), "kriging": kr, "delta": cfg["rom"]["delta"],
+                 **({"baselines": {s: [_hash(b.q0_values.tolist()), _hash(b.unit_plus.tolist())]
+                                   for s, b in sorted(campaign.baselines.items()) if s in samples}}
+                    if any(s in samples for s in campaign.baselines) else {})})
     path = work / "roms" / f"{label}-{key}.arom"
     if path.exists():
+        COUNTS["roms_cached"] += 1
         return load_rom(path)
+    COUNTS["roms_built"] += 1
     t0 = time.perf_counter()
     rom = build_rom(replace(campaign, samples=samples), delta=cfg["rom"]["delta"], kriging=kr,
                     settle_tol=cfg["step_response"]["settle_tol"], seed=cfg["sampling"]["seed"],
@@ -235,25 +247,30 @@ def merged_samples(campaigns, source: str = "fom"):
 class SegmentsCorrection:
     """Variant A's ``fc_source``: f_c (eq. 2.10) from the Method of Segments' steady loads at every step.
 
-    The same numbers as ``build.direct.DirectCorrection`` (y_nonlin = MoS(M, q) - Q0_rom(M), y_lin from
-    the ROM's settled step responses), for a ROM with fewer outputs than the model, and with each case's
-    steady loads computed for all its rows at once (``prepare``; the MoS is quasi-steady, so its
-    ``simulate`` is its steady sum at every row).
+    The same numbers as ``build.direct.DirectCorrection`` (its default: the MoS's own deviation,
+    y_nonlin = MoS(M, q) - MoS(M, 0), y_lin from the MoS's own unit responses at each Ms), for a ROM with
+    fewer outputs than the model, and with each case's steady loads computed for all its rows at once
+    (``prepare``; the MoS is quasi-steady, so its ``simulate`` is its steady sum at every row).
     """
 
     def __init__(self, rom, mos):
-        from aerorom_service.build.builder import q0_at
-
-        self.rom, self.mos, self._q0_at = rom, mos, q0_at
+        self.rom, self.mos = rom, mos
         self.cols = [mos.info.outputs.index(o) for o in rom.outputs]
-        self.sp = rom.step_plus[:, :, -1, :]
-        self.sm = rom.step_minus[:, :, -1, :]
+        m = len(rom.modes)
+        mirrored = np.array_equal(rom.step_minus, -rom.step_plus)
+        self.sp = np.empty((rom.step_machs.size, m, len(rom.outputs)))
+        self.sm = np.empty_like(self.sp)
+        for s, ms in enumerate(rom.step_machs):
+            q0 = mos.steady({"mach": float(ms)}, np.zeros(m))[self.cols]
+            for i, e in enumerate(np.eye(m)):
+                self.sp[s, i] = mos.steady({"mach": float(ms)}, e)[self.cols] - q0
+                self.sm[s, i] = -self.sp[s, i] if mirrored else mos.steady({"mach": float(ms)}, -e)[self.cols] - q0
         self.delta = rom.delta
         self.table: dict[bytes, np.ndarray] = {}
 
     def y_nonlin_rows(self, mach: np.ndarray, q: np.ndarray) -> np.ndarray:
         y = self.mos.simulate({"mach": mach}, q)[:, self.cols]
-        return y - self._q0_at(self.rom.q0_machs, self.rom.q0_values, mach)
+        return y - self.mos.simulate({"mach": mach}, np.zeros_like(q))[:, self.cols]
 
     def prepare(self, mach: np.ndarray, q: np.ndarray) -> None:
         y = self.y_nonlin_rows(mach, q)
@@ -275,7 +292,9 @@ def truth(settings, cases, workers: int) -> list[np.ndarray]:
     from aerorom_service.fom import create_model
     from aerorom_service.validation import truth_runs
 
-    cols = [create_model(dict(settings)).info.outputs.index(o) for o in OUTPUTS]
+    model = create_model(dict(settings))
+    cols = [model.info.outputs.index(o) for o in OUTPUTS]
+    COUNTS["mos_runs" if model.kind == "agard-wing-segments" else "full_model_runs"] += len(cases)
     runs = truth_runs(settings, ("mach",), cases, workers=workers, cache_dir=default_cache_dir(), progress=False)
     return [np.ascontiguousarray(h[:, cols]) for h in runs]
 
@@ -284,6 +303,8 @@ def rom_runs(rom, cases, variant: str, *, blend: str = "1", mos=None) -> list[np
     from aerorom_service.online.evaluator import Simulation, SimulationOptions
 
     src = SegmentsCorrection(rom, mos) if variant == "A" else None
+    COUNTS["rom_runs"] += len(cases)
+    COUNTS["rom_steps"] += sum(c.n_steps for c in cases)
     out = []
     for c in cases:
         q = c.inputs(rom.dt)
@@ -418,6 +439,8 @@ def frequency_tests(plan: Plan, cache: dict) -> dict:
         for v in ("C", "B", "A", "D"):
             res["l1"][v] = l1_linf(rom_runs(r, cases, v, mos=create_model(cfg.simplified)), tr)[0].tolist()
         res["l1"]["quasi-steady"] = l1_linf(qs, tr)[0].tolist()
+        res["cd_swing"] = [float(np.ptp(t[:, 1])) for t in tr]
+        res["cd_swing_ratio"] = [float(np.ptp(t[:, 1]) / np.ptp(x[:, 1])) for t, x in zip(tr, qs)]
         out[side] = res
     return out
 
@@ -626,10 +649,11 @@ def ch4_figures(res: dict, examples: dict, figs: Path) -> None:
         picks = (("largest", int(np.nanargmax(l1c))), ("median", int(np.nanargmin(np.abs(l1c - np.nanmedian(l1c))))))
         for col, (label, i) in enumerate(picks):
             ax = axes[row, col]
-            tt = np.arange(cases[i].n_steps) * 1e-3
-            ax.plot(tt, tr[i][:, 1], "k", lw=2, label="full model")
+            n = min(cases[i].n_steps, 300)  # the first 0.3 s: the cycles stay readable
+            tt = np.arange(n) * 1e-3
+            ax.plot(tt, tr[i][:n, 1], "k", lw=2, label="full model")
             for v, st in zip("ABCD", ("-", "--", "-", ":")):
-                ax.plot(tt, hist[v][i][:, 1], st, lw=1,
+                ax.plot(tt, hist[v][i][:n, 1], st, lw=1,
                         label=f"{v} ({f1(res['sides'][side]['l1'][v][i][1])}%)")
             c = cases[i]
             ax.set_title(f"{side}, {label} C error: M {c.conditions[0]:.3f}, d {np.round(c.amplitudes, 1).tolist()}, "
@@ -947,33 +971,63 @@ def compose_ch4(r: dict, meta: dict, figdir: str, freq: dict | None = None) -> s
             for j, k in enumerate(f["k"]):
                 L.append(f"| {f['mach']:g} | {k:.3f} | " + " | ".join(
                     f2(f["l1"][v][j][c]) for c in range(3) for v in ("C", "A", "D", "quasi-steady")) + " |")
+        f9 = freq["sub"]
+        if "cd_swing" in f9:
+            L += ["", f"At Mach 0.9, C and B stay far above A in drag: mode 1 alone at d1 = 20 moves cd by only "
+                  f"{min(f9['cd_swing']):.1e}-{max(f9['cd_swing']):.1e}, of the order of the kriging error of the drag "
+                  "f_c at the edge of the Set A box (Mach 0.9), and L1 divides by that range; the seed met the same "
+                  "effect of small ranges (table 4.7, test 1). A, without kriging, follows the quasi-steady drag."]
         L += ["", "Seed (figs. 4.9-4.10, table 4.2: k 0.06-0.29 at Mach 0.9, 0.05-0.24 at 1.1): errors grow with "
               "frequency, drag the most, with a phase shift of the drag that grows with frequency (fig. 4.12); lift "
               "and moment stay small.", ""]
-    L += closing_ch4(r)
+    L += closing_ch4(r, freq)
     L += ["## Reproduce", "", "```", f"{meta['command_full']}", "```", "",
           "Campaigns and ROMs are cached under the work folder; full-order runs in the runner's cache "
           "(`$AEROROM_CACHE`, default `~/.cache/aerorom/runs`).", ""]
     return "\n".join(L)
 
 
-def closing_ch4(r: dict) -> list[str]:
+def closing_ch4(r: dict, freq: dict | None = None) -> list[str]:
     S = r["sides"]
 
     def m(v, o, metric="l1"):
         k = OUTPUTS.index(o)
         return float(np.nanmean(np.concatenate([np.array(S[s][metric][v])[:, k] for s in ("sub", "super")])))
 
+    spread = max(abs(m(a, "cd") - m(b, "cd")) for a in "ABC" for b in "ABC")
     L = ["## Closing notes: chapter 4 against the seed", ""]
-    L += [f"1. **Drag** (fig. 4.22): C {f2(m('C', 'cd'))}% mean L1 (seed: just over 7%), A {f2(m('A', 'cd'))}% "
-          f"(seed 9.8%), B {f2(m('B', 'cd'))}% (seed ~11.5%), linear D {f2(m('D', 'cd'))}% (seed ~32%); Linf "
-          f"C {f2(m('C', 'cd', 'linf'))}%, D {f2(m('D', 'cd', 'linf'))}% (seed ~99%).",
-          f"2. **Lift** (fig. 4.25): C {f2(m('C', 'cl'))}%, D {f2(m('D', 'cl'))}% (seed: C under 6%, D the best).",
-          f"3. **Moment**: C {f2(m('C', 'cm'))}%, D {f2(m('D', 'cm'))}% (seed: like lift, D a good predictor).", ""]
+    L += [f"1. **Linear drag** (fig. 4.22): D {f2(m('D', 'cd'))}% mean L1, Linf {f2(m('D', 'cd', 'linf'))}% (seed about "
+          "32% and 99%). The wing is symmetric, so its drag is even in the deformation and its settled step responses "
+          "are all but zero: D's drag is Q0(M). Matches.",
+          f"2. **Corrected drag** (fig. 4.22): C {f2(m('C', 'cd'))}%, A {f2(m('A', 'cd'))}%, B {f2(m('B', 'cd'))}% "
+          "(seed: C just over 7%, A 9.8%, B about 11.5%). **Does not match**: here the corrected ROMs are no better "
+          f"than the linear one. A, B and C lie within {f2(spread)} points of each other, so neither the kriging (the "
+          "error does not move with the number of points, see the sampling-point table) nor the Method of Segments (0.5% at steady points) "
+          "is the cause."]
+    if freq:
+        f = freq["sub"]
+        qs, a = np.array(f["l1"]["quasi-steady"])[:, 1], np.array(f["l1"]["A"])[:, 1]
+        L[-1] += (f" The frequency tests show what is: variant A equals the full model's quasi-steady drag "
+                  f"`steady(M, q(t))` to {f2(float(np.max(np.abs(a - qs))))} points at every frequency. For delta "
+                  "much larger than the loads, eq. C.4 gives y_corr = y_nonlin(M, q) + (y_conv - y_lin(q)) + "
+                  "O(1/delta): the quasi-steady nonlinear response plus the linear part's unsteady deviation. The "
+                  "drag's linear part is small (the drag is even in q), so the corrected drag is quasi-steady. The "
+                  "reference model's drag follows the lagged (Wagner-type) incidence squared: at Mach 0.9 its swing "
+                  f"is {f2(f['cd_swing_ratio'][0])} to {f2(f['cd_swing_ratio'][-1])} of the quasi-steady one for k "
+                  f"{f['k'][0]:.2f} to {f['k'][-1]:.2f}, and it lags; the quasi-steady drag is early and too large: "
+                  f"{f2(qs[0])}% error at k {f['k'][0]:.2f}, {f2(qs[-1])}% at {f['k'][-1]:.2f}. The seed's "
+                  "Euler drag lagged much less (its ROM C error, about 7%, is all of its error). This is a "
+                  "difference between our reference model and the seed's CFD, which the steady f_c cannot absorb; "
+                  "an unsteady f_c (method.md sec. 8) is the remedy to measure next.")
+    L += [f"3. **Lift** (fig. 4.25): C {f2(m('C', 'cl'))}%, D {f2(m('D', 'cl'))}% (seed: C under 6%, and the linear "
+          "D the best, the correction adding a small approximation error). Matches, with smaller errors: the "
+          "reference model's lift is nearly linear over the table 4.6 box.",
+          f"4. **Moment**: C {f2(m('C', 'cm'))}%, D {f2(m('D', 'cm'))}% (seed: like the lift, D a good predictor). "
+          "Matches.", ""]
     return L
 
 
-def compose_ch5(A, B, R, C, meta: dict, figdir: str) -> str:
+def compose_ch5(A, B, R, C, meta: dict, figdir: str, ch4: dict | None = None) -> str:
     L = ["# Seed chapter 5, reproduced: one wing from Mach 0.3 to 3.0", ""]
     L += [f"Generated by `{meta['command']}` (do not edit by hand; {meta['minutes']:.0f} min wall{meta['cpu_text']} for "
           "chapters 4 and 5 together on this 2-core machine shared with other jobs)." + (" **Quick smoke run: not the documented numbers.**"
@@ -1039,7 +1093,7 @@ def compose_ch5(A, B, R, C, meta: dict, figdir: str) -> str:
                         row.append(ms(stat(allv, k)))
                 L.append(f"| {side} | {m:g} | " + " | ".join(row) + " |")
         L += ["", "Seed: drag with Msim = Ms from just over 16% at Mach 0.3 to just under 5% at 0.9, about 3% "
-              "supersonic (fig. 5.16); with every Ms under 6% (fig. 5.17). Lift with Msim = Ms under 3% subsonic and "
+              "supersonic (fig. 5.16); with every Ms the same trends, supersonic means under 6% (fig. 5.17). Lift with Msim = Ms under 3% subsonic and "
               "1.5% supersonic (fig. 5.19), with every Ms up to about 7% and 3% (fig. 5.20), largest at the ends "
               "of each range.", ""]
     if R:
@@ -1074,54 +1128,210 @@ def compose_ch5(A, B, R, C, meta: dict, figdir: str) -> str:
         L += ["", "L1 is over the climb's whole output range, which for cd is dominated by the drag rise of Q0(M); "
               "the second group takes the range of the deformation's part alone. The seed ran no climb (it "
               "proposes one, sec. 5.4: 'Mach may change during a run').", ""]
-    L += closing_ch5(A, B, R, C)
+    L += counts_section(meta)
+    L += closing_ch5(A, B, R, C, ch4)
     L += ["## Reproduce", "", "```", f"{meta['command_full']}", "```", ""]
     return "\n".join(L)
 
 
-def closing_ch5(A, B, R, C) -> list[str]:
+def counts_section(meta: dict) -> list[str]:
+    """How much was run, against the seed's counts (the compute here is 2 shared cores, not a cluster)."""
+    p, c = meta["plan"], meta.get("counts") or {}
+    L = ["## Counts and cost", "",
+         "| | seed | ours |", "|---|---|---|",
+         f"| ch. 4 multi-mode cases | 100 | {2 * p['ch4_cases']} |",
+         f"| ch. 4 MoS-vs-CFD cases (table 4.4) | 80 | {2 * p['mos_cases']} |",
+         f"| Set A cases | 100 | {2 * p['a_cases']} |",
+         f"| Set B modal sets x Machs | 25 x 12 | {p['b_sets']} x 12 |",
+         f"| sec. 5.4 | 25 x 13 Machs x 2 methods | {p['b_sets']} x 13 x 2, for both step-Mach sets |",
+         f"| sampling points per ROM (ch. 4 / Set A sub / super) | 1,011 / 515 / 541 | "
+         f"{p['n_lhs'] + 11 + round(ROMS['ch4_sub'].adds * p['add_scale'])} / "
+         f"{p['n_lhs'] + 15 + round(ROMS['a_sub'].adds * p['add_scale'])} / "
+         f"{p['n_lhs'] + 41 + round(ROMS['a_super'].adds * p['add_scale'])} |",
+         f"| time steps per case | CFD, unknown | {p['n_steps']} (dt 1 ms) |"]
+    if c:
+        L += [f"| full-model / MoS test runs asked (cached after the first time) | - | {c['full_model_runs']} / {c['mos_runs']} |",
+              f"| campaigns built / from the cache; ROMs built / from the cache (this run) | - | "
+              f"{c.get('campaigns_built', '?')} / {c.get('campaigns_cached', '?')}; {c.get('roms_built', '?')} / "
+              f"{c.get('roms_cached', '?')} |",
+              f"| ROM runs | - | {c['rom_runs']} ({c['rom_steps'] / 1e6:.1f} M steps) |"]
+    st = meta.get("stages_s") or {}
+    L += [f"| wall time | - | {meta['seconds'] / 60:.0f} min"
+          + (f" ({meta['cpu_seconds'] / 60:.1f} CPU-min)" if meta.get("cpu_seconds") else "")
+          + (" by study: " + ", ".join(f"{k} {v / 60:.1f}" for k, v in st.items()) if st else "") + " |", ""]
+    return L
+
+
+def closing_ch5(A, B, R, C, ch4=None) -> list[str]:
     L = ["## Closing notes: chapters 4-5 against the seed, regime by regime", ""]
-    L += ["See `chapter4.md` for the transonic rows' details. Mean L1 in percent, ROM C, ours / seed.", ""]
-    return L + ["(filled by `regime_table`)", ""]
+    L += ["Mean L1 in percent, ROM C unless stated; the transonic rows are chapter 4's (`chapter4.md`).", ""]
+    L += regime_table(ch4, A, B, R) + [""]
+    notes = []
+    if B:
+        b = B["sub"]
+        cd_same = {m: stat(b["l1"][ms_key(m)][ms_key(m)], 1)[0] for m in b["msim"] if ms_key(m) in {ms_key(x) for x in b["ms"]}}
+        sup = B["super"]
+        cd_sup = {m: stat(sup["l1"][ms_key(m)][ms_key(m)], 1)[0] for m in sup["msim"]}
+        notes.append(
+            f"**Drag, subsonic**: {f2(cd_same[min(cd_same)])}% at Mach {min(cd_same):g} falling to "
+            f"{f2(cd_same[max(cd_same)])}% at {max(cd_same):g} (Set B, Msim = Ms; seed just over 16% to just under 5%). "
+            "The trend matches, the level does not: as in chapter 4 the steady f_c makes the drag quasi-steady, "
+            "and the reference model's drag lags (its memory is longest at low Mach, `docs/models.md` sec. 4), "
+            "so the error floor is the quasi-steady one. The linear ROM is no worse here (Set A table).")
+        notes.append(
+            f"**Drag, supersonic**: {f2(cd_sup[1.1])}% at Mach 1.1 (memory still 7.5 ms at the root), "
+            f"{f2(min(cd_sup.values()))}-{f2(max(v for k, v in cd_sup.items() if k > 1.1))}% from 1.7 to 3.0 "
+            "(seed about 3%); the linear ROM is 26-27% (Set A), so there the correction works as in the seed. "
+            "Above Mach 1.5 the reference model's memory is one to three steps and the quasi-steady drag is "
+            "close to the truth.")
+        cl_same = [stat(x["l1"][ms_key(m)][ms_key(m)], 0)[0] for x in (b, sup) for m in x["msim"]
+                   if ms_key(m) in {ms_key(y) for y in x["ms"]}]
+        notes.append(
+            f"**Lift with Msim = Ms**: {f2(min(cl_same))}-{f2(max(cl_same))}% (seed under 3% subsonic, 1.5% "
+            "supersonic). Better than the seed: the reference model's lift is nearly linear and the convolution "
+            "carries its memory exactly at Ms.")
+    if A:
+        a = A["sub"]
+        cl_ms = {m: stat(a["l1"][ms_key(m)]["C"], 0)[0] for m in a["ms"]}
+        sup = A["super"]
+        cl_sup = {m: stat(sup["l1"][ms_key(m)]["C"], 0)[0] for m in sup["ms"]}
+        best = min(cl_ms, key=cl_ms.get)
+        notes.append(
+            "**Lift against step Mach** (Set A, figs. 5.10-5.11): subsonic lowest at Ms "
+            f"{best:g} ({f2(cl_ms[best])}%), worst at Ms {max(cl_ms, key=cl_ms.get):g} ({f2(max(cl_ms.values()))}%); "
+            f"supersonic {f2(cl_sup[1.1])}% at Ms 1.1 dropping to {f2(cl_sup[1.7])}% at 1.7, then "
+            f"{f2(min(cl_sup.values()))}-{f2(max(v for k, v in cl_sup.items() if k > 1.1))}%. The seed's shape "
+            "(middle Ms best subsonic; a sharp drop from 1.1 to 1.7, then flat), with a larger penalty for a far Ms "
+            "subsonic: the reference model's memory halves between Mach 0.3 and 0.9 (tau_1 at the root 21.7 to "
+            "11.5 ms), and f_c, being steady, cannot correct a step response from the wrong memory.")
+        amp = max(max(abs(p[v][0][k] - p[v][-1][k]) for v in ("C", "B") for k in range(3))
+                  for x in (a, sup) for p in x["points"].values())
+        notes.append(
+            f"**Sampling points** (figs. 5.4-5.7, 5.12-5.15): from {a['levels'][0]} / {sup['levels'][0]} to "
+            f"{a['levels'][-1]} / {sup['levels'][-1]} points no mean error moves by more than {f2(amp)} points "
+            "(seed: about 2 points subsonic, up to 4.5 supersonic). The reference model's f_c surfaces are smooth "
+            "and the first 100 Latin-hypercube points already resolve them; the seed's 400 added points would "
+            "change nothing measurable here, so we added 200.")
+        mos_sub = np.mean([stat(a["l1"][ms_key(m)]["A"], 1)[0] for m in a["ms"]])
+        mos_sup = np.mean([stat(sup["l1"][ms_key(m)]["A"], 1)[0] for m in sup["ms"]])
+        notes.append(
+            f"**Method of Segments ROMs** (figs. 5.6-5.7): A's drag {f2(mos_sub)}% subsonic (seed over 24%), "
+            f"{f2(mos_sup)}% supersonic (seed about 10%; B about 15%). Close to the seed; B equals A within the "
+            "kriging error, because our MoS is smooth and cheap enough to sample densely.")
+    if R:
+        rows = {m: (stat(R["l1"]["table52"]["1"][ms_key(m)], 0)[0], stat(R["l1"]["table52"]["2"][ms_key(m)], 0)[0])
+                for m in R["msim"]}
+        m2_better = [m for m, (e1, e2) in rows.items() if e2 < e1 - 0.05]
+        sup = [m for m in R["msim"] if m > 1.1]
+        before = max(rows[m][0] for m in sup)
+        after = max(stat(R["l1"]["plus17"]["1"][ms_key(m)], 0)[0] for m in sup)
+        notes.append(
+            f"**Methods 1 and 2** (figs. 5.27-5.29): at Mach 0.6 the lift error is {f2(rows[0.6][0])}% with Method 1 "
+            f"and {f2(rows[0.6][1])}% with Method 2 (seed just over 2% and just above 8%): the same ratio, at a "
+            "higher level for the memory reason above. Method 2 is better at Mach "
+            + (", ".join(f"{m:g}" for m in m2_better) if m2_better else "none")
+            + ", where the nearer Ms alone beats a blend that gives weight to the far one (seed: Method 1 equal or "
+            f"better in most cases). Adding Ms 1.7 cuts the largest supersonic Method 1 lift error from {f2(before)}% "
+            f"to {f2(after)}% (seed: 'greatly reduces'). The drag does not depend on the method (seed: the same). "
+            f"No lift spike at Mach 1 ({f2(rows[1.0][0])}% / {f2(rows[1.0][1])}%; seed just over 5%): three step "
+            "Machs lie within 0.9-1.1 and the reference model's transonic region is regularized, without shocks.")
+    if C:
+        c1, c2 = C["methods"]["1"], C["methods"]["2"]
+        notes.append(
+            f"**The served climb** (no seed counterpart): Mach 0.3 to 3.0 in {C['steps']} steps, the served outputs "
+            f"{'bit-identical' if c1['bit_identical'] and c2['bit_identical'] else 'NOT bit-identical'} to the "
+            "in-process evaluator, the Method 1 "
+            f"weights moving at {c1['weights_max_moves']} steps and Method 2 switching {c2['weights_max_moves']} "
+            f"times; lift L1 {f2(c1['l1'][0])}% (Method 1) against {f2(c2['l1'][0])}% (Method 2).")
+    L += [f"{i + 1}. {n}" for i, n in enumerate(notes)] + [""]
+    L += ["**What remains open**: the corrected drag below Mach 1.5 is bounded by the quasi-steady drag of a "
+          "reference model whose drag lags more than the seed's CFD did. Either an unsteady correction factor "
+          "(method.md sec. 8) or a comparison against CFD drag (the OpenFOAM model of `docs/models.md` sec. 6, "
+          "for the airfoil) would tell how much of the gap is the method's and how much the reference model's.", ""]
+    return L
 
 
 def regime_table(ch4, A, B, R) -> list[str]:
-    """The closing table: our errors against the seed's, per Mach regime."""
+    """The closing table: our errors against the seed's, regime by regime (mean L1 %, ROM C unless stated)."""
     L = ["| regime | quantity | ours | seed |", "|---|---|---:|---|"]
+
+    def same(b, m, k):
+        return stat(b["l1"][ms_key(m)][ms_key(m)], k)[0]
+
+    def rng(vals):
+        return f"{f2(min(vals))}-{f2(max(vals))}"
+
     if B:
-        for m, seed_cd in ((0.3, "just over 16"), (0.9, "just under 5")):
-            e = B["sub"]["l1"][ms_key(m)].get(ms_key(m))
-            if e is not None:
-                L.append(f"| subsonic, Mach {m:g} | cd, Msim = Ms (Set B) | {f2(stat(e, 1)[0])} | {seed_cd} (fig. 5.16) |")
-        sup = [stat(B["super"]["l1"][ms_key(m)][ms_key(m)], 1)[0] for m in B["super"]["msim"] if ms_key(m) in {ms_key(x) for x in B["super"]["ms"]}]
-        if sup:
-            L.append(f"| supersonic 1.1-3.0 | cd, Msim = Ms (Set B), mean over Machs | {f2(np.mean(sup))} | ~3 (fig. 5.16) |")
-        subl = [stat(B["sub"]["l1"][ms_key(m)][ms_key(m)], 0)[0] for m in B["sub"]["msim"] if ms_key(m) in {ms_key(x) for x in B["sub"]["ms"]}]
-        supl = [stat(B["super"]["l1"][ms_key(m)][ms_key(m)], 0)[0] for m in B["super"]["msim"] if ms_key(m) in {ms_key(x) for x in B["super"]["ms"]}]
-        if subl:
-            L.append(f"| subsonic 0.3-0.9 | cl, Msim = Ms (Set B), largest mean | {f2(max(subl))} | < 3 (fig. 5.19) |")
-        if supl:
-            L.append(f"| supersonic 1.1-3.0 | cl, Msim = Ms (Set B), largest mean | {f2(max(supl))} | < 1.5 (fig. 5.19) |")
+        b = B["sub"]
+        L.append(f"| subsonic 0.3-0.9 | cd, Set B, Msim = Ms, Mach 0.3 / 0.9 | {f2(same(b, 0.3, 1))} / {f2(same(b, 0.9, 1))} "
+                 "| just over 16 / just under 5 (fig. 5.16) |")
+        allv = [stat([x for s_ in b["ms"] for x in b["l1"][ms_key(m)][ms_key(s_)]], 1)[0] for m in b["msim"]]
+        L.append(f"| subsonic 0.3-0.9 | cd, Set B, every Ms of the range, Mach 0.3 / 0.9 | {f2(allv[0])} / {f2(allv[-1])} "
+                 "| falling with Mach as in fig. 5.16 (fig. 5.17) |")
     if A:
-        for side, seed_txt in (("sub", "just over 10 (every Ms)"), ("super", "just under 10 at Ms 1.1, falling")):
-            for m in A[side]["ms"]:
-                L.append(f"| Set A {side}, Ms {m:g} | cd (fig. 5.3) | {f2(stat(A[side]['l1'][ms_key(m)]['C'], 1)[0])} | {seed_txt} |")
+        a = A["sub"]
+        L.append(f"| subsonic 0.3-0.9 | cd, Set A, over Ms (C / linear D) | "
+                 f"{rng([stat(a['l1'][ms_key(m)]['C'], 1)[0] for m in a['ms']])} / "
+                 f"{rng([stat(a['l1'][ms_key(m)]['D'], 1)[0] for m in a['ms']])} | just over 10 for every Ms (fig. 5.3) |")
+        L.append(f"| subsonic 0.3-0.9 | cd, Set A, MoS ROM A | {f2(np.mean([stat(a['l1'][ms_key(m)]['A'], 1)[0] for m in a['ms']]))} "
+                 "| over 24 (fig. 5.6) |")
+        L.append(f"| subsonic 0.3-0.9 | cl / cm, Set A, over Ms | {rng([stat(a['l1'][ms_key(m)]['C'], 0)[0] for m in a['ms']])} / "
+                 f"{rng([stat(a['l1'][ms_key(m)]['C'], 2)[0] for m in a['ms']])} | under 15 for most cases, middle Ms best (figs. 5.8-5.11) |")
+    if B:
+        L.append(f"| subsonic 0.3-0.9 | cl, Set B, Msim = Ms, largest | "
+                 f"{f2(max(same(B['sub'], m, 0) for m in B['sub']['ms']))} | under 3 (fig. 5.19) |")
+    if R:
+        L.append(f"| subsonic, Msim 0.6 | cl / cm, sec. 5.4, Method 1 vs 2 | "
+                 f"{f2(stat(R['l1']['table52']['1']['0.6'], 0)[0])} vs {f2(stat(R['l1']['table52']['2']['0.6'], 0)[0])} / "
+                 f"{f2(stat(R['l1']['table52']['1']['0.6'], 2)[0])} vs {f2(stat(R['l1']['table52']['2']['0.6'], 2)[0])} "
+                 "| just over 2 vs just above 8 / about 3 vs 9 (figs. 5.27, 5.29) |")
     if ch4:
         S = ch4["sides"]
-        for o, seed_txt in (("cd", "just over 7 (C); 32 linear"), ("cl", "< 6 (C), D best")):
-            k = OUTPUTS.index(o)
-            v = np.concatenate([np.array(S[s]["l1"]["C"])[:, k] for s in ("sub", "super")])
-            d = np.concatenate([np.array(S[s]["l1"]["D"])[:, k] for s in ("sub", "super")])
-            L.append(f"| transonic 0.9-1.1 | {o}, C (D) (fig. {'4.22' if o == 'cd' else '4.25'}) | {f2(np.nanmean(v))} ({f2(np.nanmean(d))}) | {seed_txt} |")
+
+        def c4(v, k, key="l1"):
+            return float(np.nanmean(np.concatenate([np.array(S[s_][key][v])[:, k] for s_ in ("sub", "super")])))
+
+        L.append(f"| transonic 0.9-1.1 | cd, C / A / B / linear D | {f2(c4('C', 1))} / {f2(c4('A', 1))} / {f2(c4('B', 1))} / "
+                 f"{f2(c4('D', 1))} | just over 7 / 9.8 / about 11.5 / about 32 (fig. 4.22) |")
+        L.append(f"| transonic 0.9-1.1 | cd Linf, C / D | {f2(c4('C', 1, 'linf'))} / {f2(c4('D', 1, 'linf'))} | best / about 99 |")
+        L.append(f"| transonic 0.9-1.1 | cl, C / D | {f2(c4('C', 0))} / {f2(c4('D', 0))} | under 6, D best (fig. 4.25) |")
+        mixed = [(s_, i) for s_ in ("sub", "super") for i, c in enumerate(S[s_]["cases"]) if 0.98 <= c["mach"] <= 1.0]
+        if mixed:
+            L.append("| transonic 0.98-1 (mixed flow) | cl / cd / cm, C | "
+                     + " / ".join(f2(np.nanmean([S[s_]["l1"]["C"][i][k] for s_, i in mixed])) for k in range(3))
+                     + " | 4.86 / 9.78 / 5.73 (table 4.8) |")
+        mos = [stat(S[s_]["mos"]["l1"], k)[0] for s_ in ("sub", "super") for k in (0, 1)]
+        L.append(f"| transonic 0.9-1 / 1-1.1 | MoS against the full model, cl / cd | {f2(mos[0])} / {f2(mos[1])}, "
+                 f"{f2(mos[2])} / {f2(mos[3])} | 4.18 / 5.60, 4.23 / 5.90 (table 4.4) |")
     if R:
-        for m in (0.6, 1.0):
-            for k, o in ((0, "cl"), (2, "cm")):
-                v = [f2(stat(R["l1"]["table52"][mth][ms_key(m)], k)[0]) for mth in ("1", "2")]
-                seed_txt = {(0.6, "cl"): "M1 just over 2, M2 just above 8", (0.6, "cm"): "M1 ~3, M2 ~9",
-                            (1.0, "cl"): "spike, just over 5", (1.0, "cm"): "spike, just over 5"}[(m, o)]
-                L.append(f"| sec. 5.4, Msim {m:g} | {o}, Method 1 / 2 (table 5.2 Ms) | {v[0]} / {v[1]} | {seed_txt} |")
-        sup = [stat(R["l1"]["table52"]["1"][ms_key(m)], 1)[0] for m in R["msim"] if m > 1.1]
-        L.append(f"| sec. 5.4, supersonic | cd, Method 1, mean over Msim > 1.1 | {f2(np.mean(sup))} | ~5 |")
+        L.append(f"| transonic, Msim 1.0 | cl / cm, sec. 5.4, Method 1 | {f2(stat(R['l1']['table52']['1']['1'], 0)[0])} / "
+                 f"{f2(stat(R['l1']['table52']['1']['1'], 2)[0])} | a spike, just over 5 (figs. 5.27, 5.29) |")
+    if B:
+        b = B["super"]
+        L.append(f"| supersonic 1.1-3.0 | cd, Set B, Msim = Ms, Mach 1.1 / 1.7-3.0 | {f2(same(b, 1.1, 1))} / "
+                 f"{rng([same(b, m, 1) for m in b['msim'] if m > 1.1])} | about 3 (fig. 5.16) |")
+        allv = [stat([x for s_ in b["ms"] for x in b["l1"][ms_key(m)][ms_key(s_)]], 1)[0] for m in b["msim"]]
+        L.append(f"| supersonic 1.1-3.0 | cd, Set B, every Ms of the range, over Msim | {rng(allv)} | under 6 (fig. 5.17) |")
+        L.append(f"| supersonic 1.1-3.0 | cl, Set B, Msim = Ms, largest | {f2(max(same(b, m, 0) for m in b['msim']))} "
+                 "| under 1.5 (fig. 5.19) |")
+    if A:
+        a = A["super"]
+        L.append(f"| supersonic 1.1-3.0 | cd, Set A, over Ms (C / linear D) | "
+                 f"{rng([stat(a['l1'][ms_key(m)]['C'], 1)[0] for m in a['ms']])} / "
+                 f"{rng([stat(a['l1'][ms_key(m)]['D'], 1)[0] for m in a['ms']])} | just under 10 at Ms 1.1, falling (fig. 5.3) |")
+        L.append(f"| supersonic 1.1-3.0 | cd, Set A, MoS ROM A / B | "
+                 f"{f2(np.mean([stat(a['l1'][ms_key(m)]['A'], 1)[0] for m in a['ms']]))} / "
+                 f"{f2(np.mean([stat(a['l1'][ms_key(m)]['B'], 1)[0] for m in a['ms']]))} | about 10 / about 15 (fig. 5.7) |")
+        L.append(f"| supersonic 1.1-3.0 | cl, Set A, Ms 1.1 / 1.7-3.0 | {f2(stat(a['l1']['1.1']['C'], 0)[0])} / "
+                 f"{rng([stat(a['l1'][ms_key(m)]['C'], 0)[0] for m in a['ms'] if m > 1.1])} | sharp drop from 1.1 to 1.7, "
+                 "then flat; under 5 for most (figs. 5.8, 5.10) |")
+    if R:
+        sup = [m for m in R["msim"] if m > 1.1]
+        L.append(f"| supersonic, Msim 1.7-3.0 | cd, sec. 5.4, Method 1 | "
+                 f"{rng([stat(R['l1']['table52']['1'][ms_key(m)], 1)[0] for m in sup])} | about 5 (fig. 5.28) |")
+        L.append(f"| supersonic, Msim 1.7-3.0 | cl, sec. 5.4, Method 1, without / with Ms 1.7, largest | "
+                 f"{f2(max(stat(R['l1']['table52']['1'][ms_key(m)], 0)[0] for m in sup))} / "
+                 f"{f2(max(stat(R['l1']['plus17']['1'][ms_key(m)], 0)[0] for m in sup))} | greatly reduced by 1.7 (fig. 5.27b) |")
     return L
 
 
@@ -1165,13 +1375,14 @@ def main(argv=None) -> int:
         cpu = sum(getattr(resource.getrusage(w), f) for w in (resource.RUSAGE_SELF, resource.RUSAGE_CHILDREN)
                   for f in ("ru_utime", "ru_stime"))
         results["meta"] = {"plan": asdict(plan), "quick": plan.quick, "stages_s": log.stages,
-                           "seconds": time.perf_counter() - log.t0, "cpu_seconds": cpu, "studies": chosen}
+                           "seconds": time.perf_counter() - log.t0, "cpu_seconds": cpu, "studies": chosen,
+                           "counts": dict(COUNTS)}
         results_path.write_text(json.dumps(results, indent=1))
     meta = dict(results["meta"])
     cmd = "python examples/chapter45_studies.py" + (" --quick" if plan.quick else "")
     cpu = meta.get("cpu_seconds")
     meta.update(command=cmd, minutes=meta["seconds"] / 60, command_full="nice -n 10 .venv/bin/" + cmd,
-                cpu_text=f", {cpu / 60:.0f} CPU-min" if cpu else "")
+                cpu_text=f", {cpu / 60:.1f} CPU-min" if cpu else "")
     rel = "figures"
     ch5_figures(results.get("setA"), results.get("setB"), results.get("range"), figs)
     docs.mkdir(parents=True, exist_ok=True)
@@ -1181,9 +1392,8 @@ def main(argv=None) -> int:
             freq_figure(freq, figs / "ch4_frequency.png")
         (docs / "chapter4.md").write_text(compose_ch4(results["ch4"], meta, rel, freq))
     if any(k in results for k in ("setA", "setB", "range", "climb")):
-        text = compose_ch5(results.get("setA"), results.get("setB"), results.get("range"), results.get("climb"), meta, rel)
-        text = text.replace("(filled by `regime_table`)", "\n".join(regime_table(results.get("ch4"), results.get("setA"),
-                                                                                   results.get("setB"), results.get("range"))))
+        text = compose_ch5(results.get("setA"), results.get("setB"), results.get("range"), results.get("climb"), meta, rel,
+                           results.get("ch4"))
         (docs / "chapter5.md").write_text(text)
     log(f"wrote {_rel(docs)}/chapter4.md, chapter5.md")
     return 0

@@ -36,9 +36,9 @@ COLOR = {"steady": "tab:red", "lagged": "tab:blue", "augmented": "tab:green"}
 
 RICCATI = "examples/riccati.toml"
 RICCATI_ALPHAS = (4.0, 2.0, 1.0, 0.5, 0.2, 0.1)
-RICCATI_AUG = ["unsteady.scheme='augmented'", "unsteady.omega=[0.1, 3.0]", "unsteady.n_runs=24",
+RICCATI_AUG = ["unsteady.scheme=augmented", "unsteady.omega=[0.1, 3.0]", "unsteady.n_runs=24",
                "unsteady.n_steps=3000", "unsteady.n_points=300"]
-HYP_AUG = ["unsteady.scheme='augmented'", "unsteady.omega=[30.0, 2400.0]"]
+HYP_AUG = ["unsteady.scheme=augmented", "unsteady.omega=[30.0, 2400.0]"]
 K_VALUES = (0.035, 0.07, 0.14, 0.21, 0.35, 0.5, 0.7)
 WING = "examples/agard_wing_subsonic.toml"
 WING_MACHS = (0.3, 0.6, 0.9)
@@ -177,6 +177,19 @@ def run_all(work: Path, quick: bool) -> dict:
     cases = sinusoid_cases(rom, 6 if quick else 24, omega=(150.0, 400.0), n_steps=n_w, seed=7)
     fam["wing_lhs"] = family("wing_lhs", WING, over, rom, camp, sec, cases,
                              [wing_k(c.conditions[0], max(c.omegas)) for c in cases], work)
+    # sensitivity of 'augmented' on the wing: without the anchor runs at the step Machs, with the rate of q_eff
+    res["sensitivity"] = {}
+    for tag, extra in (("no anchor runs", ["unsteady.anchor_runs=0"]),
+                       ("extra_inputs lag, rate, lagrate", ["unsteady.extra_inputs=['lag', 'rate', 'lagrate']"])):
+        rom, camp, sec = build(WING, [*over, *extra])
+        sens = {}
+        for mach in (0.3,):
+            cs = [make_case(rom, (mach,), WING_PEAKS, (w, w, w), n_w) for w in omegas]
+            sens[f"wing_sweep_M{mach}"] = family(f"sens_{len(res['sensitivity'])}_M{mach}", WING, [*over, *extra], rom,
+                                                 camp, sec, cs, [wing_k(mach, w) for w in omegas], work)
+        sens["wing_lhs"] = family(f"sens_{len(res['sensitivity'])}_lhs", WING, [*over, *extra], rom, camp, sec,
+                                  cases, [wing_k(c.conditions[0], max(c.omegas)) for c in cases], work)
+        res["sensitivity"][tag] = {"overrides": extra, "families": sens}
     res["seconds"] = time.perf_counter() - t_all
     (work / "results.json").write_text(json.dumps(res, indent=1))
     return res
@@ -314,7 +327,8 @@ def _title(name: str) -> str:
 
 
 def command(config, overrides) -> str:
-    return " ".join(shlex.quote(a) for a in ["aerorom", "build", config, *sum((["--set", o] for o in overrides), [])])
+    return " ".join(shlex.quote(a) for a in ["aerorom", "build", config, "-o", "rom.arom",
+                                              *sum((["--set", o] for o in overrides), [])])
 
 
 def target_check(res) -> list[str]:
@@ -347,6 +361,8 @@ def target_check(res) -> list[str]:
         base, aug = v["steady"], v["augmented"]
         if aug <= 0.5 * base:
             verdict = f"halved or better ({aug / base:.2f}x)"
+        elif aug <= base:
+            verdict = f"better, not halved ({aug / base:.2f}x)"
         elif aug <= 1.1 * base:
             verdict = f"within +10% ({aug / base:.2f}x)"
         else:
@@ -383,7 +399,7 @@ def compose(res, work) -> str:
           "single-mode ROMs of `examples/hypersonic_mode1.toml` / `hypersonic_mode3.toml` at Mach 8 (tables 3.1-3.2); "
           "multi-mode: the 105-point ROM of `examples/hypersonic_halfdiamond.toml` on the 45 table-3.3 cases of "
           "chapter 3 (seed 7) and on 16 cases at 1000-2100 rad/s (k up to 1.1 at Mach 5). 'augmented': 48 runs of "
-          "500 steps, 30-2400 rad/s, 400 residual points; build with "
+          "500 steps at 30-2400 rad/s plus 8 anchor runs at the step Mach 8, 400 residual points; build with "
           f"`{command('examples/hypersonic_halfdiamond.toml', HYP_AUG)}` (same overrides for the mode configs).", ""]
     L += table(res, ["hyp_mode1_frequency", "hyp_mode3_frequency", "hyp_multimode", "hyp_multimode_high"],
                ["cl", "cd", "cm"])
@@ -397,8 +413,8 @@ def compose(res, work) -> str:
           "The AGARD 445.6-like reference model (strip theory with Mach-dependent indicial memory, not CFD), dt 1e-3 s, "
           "1000 steps; ROM `examples/agard_wing_subsonic.toml`: step responses at Mach 0.3 and 0.9 (table 5.2's "
           "subsonic pair, Method 1 blend), 80 + 5 steady samples (fewer than `examples/agard_wing.toml`'s 100 + 11, "
-          "to keep the build affordable), 'augmented' from 48 runs of 500 steps at 20-450 rad/s, 400 residual points "
-          f"per step Mach; memory length L = {wing['memory_length']} steps. Sweeps: amplitudes (25, 17.5, 15) "
+          "to keep the build affordable), 'augmented' from 48 runs of 500 steps at 20-450 rad/s plus 8 anchor runs at each step Mach, "
+          f"400 residual points per step Mach; memory length L = {wing['memory_length']} steps. Sweeps: amplitudes (25, 17.5, 15) "
           "(half the box), all three modes at one frequency; LHS: 24 cases over the box, 150-400 rad/s. "
           f"Build: `{command(WING, [])}` ({wing['build_seconds']:.0f} s here).", ""]
     L += table(res, [f"wing_sweep_M{m}" for m in WING_MACHS] + ["wing_lhs"], ["cl", "cd", "cm"])
@@ -406,12 +422,23 @@ def compose(res, work) -> str:
         L += ["", f"{_title(f'wing_sweep_M{m}')}, L1 % per k (steady / lagged / augmented):", ""]
         L += sweep_table(fams[f"wing_sweep_M{m}"], ["cl", "cd", "cm"])
     L += ["", "![wing sweeps](figures/uc_wing_frequency.png)", "", "![wing history](figures/uc_wing_history.png)", ""]
+    if res.get("sensitivity"):
+        L += ["Sensitivity of 'augmented' on the wing (mean L1 %, same cases; 'steady' and 'lagged' do not depend on "
+              "these options):", "", "| build | family | cl | cd | cm |", "|---|---|---:|---:|---:|"]
+        rows = [("as above", {"wing_sweep_M0.3": fams["wing_sweep_M0.3"], "wing_lhs": fams["wing_lhs"]}, [])]
+        rows += [(tag, v["families"], v["overrides"]) for tag, v in res["sensitivity"].items()]
+        for tag, fs, ov in rows:
+            for key, rec in fs.items():
+                vals = " | ".join(f2(float(_mean(rec, "augmented")[rec["outputs"].index(o)])) for o in ("cl", "cd", "cm"))
+                L.append(f"| {tag}{' (`' + ' '.join(ov) + '`)' if ov else ''} | {_title(key)} | {vals} |")
+        L.append("")
     L += ["## 4. Against the target", "",
           "The issue's target: at least halve the seed-form error where it is worst (the circuit at alpha <= 0.5, the "
           "highest reduced frequencies), and no worse than 10% relative where the seed form is already good.", ""]
     L += target_check(res)
     L += ["", "## 5. Cost per step", "",
-          "Wall time of `Simulation.run` per step (best of 3, this machine, shared with other jobs), microseconds:", "",
+          "Wall time of `Simulation.run` per step (best of 3, this machine, shared with other jobs: the numbers scatter "
+          "by a factor of 2 between runs; compare within a row), microseconds:", "",
           "| ROM, case | memory L | " + " | ".join(LABEL[s] for s in SCHEMES) + " |", "|---|---:|" + "---:|" * 3]
     for name, rec in fams.items():
         if "us_per_step" in rec:
@@ -474,7 +501,8 @@ nonlinearity. Where the step responses have no lag past the impulse (piston theo
     f_c[s] = K_s(c, q_eff[s]) + E_s(z) - E_s(z0),   z = (c, q_eff[s], r[s], v),   z0 = (c, q_eff[s], 0, 0)
 
 with `r[s] = q - q_eff[s]` (the lag, per mode) and `v_i = (q_i[n] - q_i[n-1]) / dt` (the modal velocity, the
-seed's own suggestion in sec. 6.5). `E_s` is one kriging surface per output, step Mach and Mach region of the
+seed's own suggestion in sec. 6.5); `[unsteady] extra_inputs` chooses among these and the rate of `q_eff`
+(`"lagrate"`), default `["lag", "rate"]`. `E_s` is one kriging surface per output, step Mach and Mach region of the
 residual `(y_fom - Q0 + delta) / (y_conv[s] + delta) - K_s(c, q_eff[s])` along full-order sinusoidal runs: the
 `f_c` that would have made the ROM exact at that step, minus what `lagged` gives. The questions this raises, and
 the answers here:
@@ -482,8 +510,10 @@ the answers here:
 * *Sampling.* Velocities cannot be held, so there are no steady samples of them: the samples are the time steps
   of `n_runs` full-order runs with `q_i = d_i sin(omega_i t)` (or `d_i (1 - cos omega_i t) / 2`, a smooth ramp up and
   down, on one-sided modes), a Latin hypercube over the box, the amplitudes and `omega` in `[unsteady] omega`
-  (with its own seed, apart from any assessment case). Every step is a candidate; `n_points` per surface are taken
-  by farthest-point sampling in standardised `z`. Features are computed with the online classes themselves.
+  (with its own seed, apart from any assessment case), plus `anchor_runs` (8) more at each step-response Mach,
+  where the ROM's linear part is exact and the residual of a nearly linear output should vanish. Every step is a
+  candidate; `n_points` per surface are taken by farthest-point sampling in standardised `z`. Features are
+  computed with the online classes themselves.
 * *Steady state.* At `r = v = 0` the term `E_s(z) - E_s(z0)` is zero by construction, whatever `E_s` learned, so
   the steady behaviour is the seed's surface `K_s` and the steady samples keep their meaning; `E_s` only has to
   learn the unsteady part, not re-learn the steady one.
@@ -504,8 +534,12 @@ inputs), and a streamed run, a batch (`run`), a `step_many` batch and a served r
   from `Simulation` and `step_many` (`SimulationOptions.fc_scheme`: `None` = the ROM's own scheme, or `"steady"`,
   `"lagged"`, `"augmented"`). Run snapshots (`Simulation.state`, served-session snapshots) carry its state.
 * Offline: `service/build/unsteady.py`, build section `[unsteady]` (`docs/configuration.md`). The default scheme of a
-  new build is `"lagged"` (free, and never worse in the measurements below); `"augmented"` needs `omega` and its
-  training runs and is set per configuration (`examples/agard_wing_subsonic.toml`).
+  new build is `"lagged"`: it costs no full-order run, and in the measurements below it is better than the seed's
+  form or identical to it everywhere except the wing's lift at Mach 0.3 (0.027 -> 0.034% L1) and moment at Mach 0.6
+  (+4%). `"augmented"` is better still in almost every family but needs `omega` and its training runs, so it is
+  chosen per configuration (`examples/agard_wing_subsonic.toml` sets it; the studies below pass it with `--set`).
+  On ROMs whose step responses have no lag past the impulse (piston theory), `"lagged"` is the steady form and
+  the builder stores no scheme at all, so such ROMs keep their content hash.
 * ROM file: manifest key `unsteady_correction` and arrays `unsteady/...` (`docs/rom-file.md`). Files without the
   key, i.e. every file written before, load and run as the seed's steady form, with their content hash unchanged.
 """
@@ -523,12 +557,22 @@ CLOSING = r"""
 * **Velocity (the airfoil).** Piston theory has no memory past the one-step grid-velocity impulse, so `lagged` is
   the seed's form there (identical numbers). The seed's high-k drag error is the velocity entering the nonlinear
   pressure, `p(w_t + U w_x)`, which a steady `f_c(q)` cannot see; the modal velocity as a kriging dimension can.
-* **The wing.** Here the seed's lift and moment errors are mostly not `f_c` at all but the linear part: between
-  the step Machs 0.3 and 0.9 the blended step responses carry the wrong memory (the memory time depends on Mach),
-  and `lagged` cannot change `y_conv`. The residual of `augmented` is fitted against the ROM's own `y_conv[s]`, so it
-  corrects that too. At Mach 0.3 and 0.9 (the step Machs) lift is nearly linear and the seed's form is already
-  accurate; there a residual surface adds its own interpolation noise (the rows marked **worse** above, small in
-  absolute terms).
+* **The wing.** Drag is where the steady `f_c` fails: it goes as `alpha_e^2` of the lagged incidence, and at high k
+  the lag shrinks the true drag oscillation to a small range (see the history figure: 0.00504-0.00508 at Mach 0.3,
+  400 rad/s) that the seed's form over-shoots by several times. `lagged` halves that error (the lagged amplitude is
+  the right one for the circulatory part), `augmented` more; the rest is the modal-velocity part of `alpha_e`
+  (`q_dot R / U`, large at low speed), which neither reproduces fully. The seed's lift and moment errors between the
+  step Machs 0.3 and 0.9 (Mach 0.6, the LHS cases) are mostly not `f_c` at all but the linear part: the blended step
+  responses carry the wrong memory (the memory time depends on Mach), which `lagged` cannot change. The residual of
+  `augmented` is fitted against the ROM's own `y_conv[s]`, so it corrects that too. At Mach 0.3 and 0.9 themselves
+  lift is nearly linear and the seed's form is already accurate to 0.03-0.08% L1; there the residual surface adds
+  its own interpolation noise (0.25-0.7% L1, the rows marked **worse** in sec. 4). The anchor runs at the step
+  Machs halve that noise (sensitivity table); adding the rate of `q_eff` helps the LHS cases and hurts there.
+* **What the target check says.** Where the seed's form is worst (the circuit at alpha <= 0.5, the highest k on
+  the airfoil, the wing's drag) `augmented` cuts the error by 2x to 24x, and `lagged` by 2x to 8x on the circuit
+  and about 2x on the wing's drag. Not met: the airfoil's mode-3 drag (0.68% L1, flat in k: not an unsteady error, and `augmented` leaves it
+  at 0.65%), the wing's lift at Mach 0.6 (blend error, 0.78x), and the "no worse than +10%" rule for `augmented` on
+  the wing's lift and moment at the step Machs, where the seed's error is below 0.1%.
 
 ## 7. Reproduce
 

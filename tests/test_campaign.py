@@ -10,9 +10,17 @@ from aerorom_service.campaign.campaign import CampaignError, read_campaign, writ
 
 
 def rebuild(campaign, rom):
+    from dataclasses import replace
+
+    from aerorom_service.rom.file import content_hash
+
     prov = rom.provenance
-    return build_rom(campaign, delta=rom.delta.tolist()[0] if np.all(rom.delta == rom.delta[0]) else dict(zip(rom.outputs, rom.delta)),
-                     kriging=prov["kriging"], seed=prov["seed"], name=rom.name)
+    out = build_rom(campaign, delta=rom.delta.tolist()[0] if np.all(rom.delta == rom.delta[0]) else dict(zip(rom.outputs, rom.delta)),
+                    kriging=prov["kriging"], seed=prov["seed"], name=rom.name)
+    if rom.unsteady is None:
+        return out
+    out = replace(out, unsteady=rom.unsteady)  # build_from_config attaches the [unsteady] scheme after build_rom
+    return replace(out, content_hash=content_hash(out))
 
 
 @pytest.mark.parametrize("which", ["hypersonic_small", "riccati"])
@@ -25,7 +33,40 @@ def test_export_import_gives_the_same_rom(which, request, tmp_path):
     assert (again.step_minus is None) == (campaign.step_minus is None)
     for src, (x, y) in campaign.samples.items():
         assert again.samples[src][0].tobytes() == x.tobytes() and again.samples[src][1].tobytes() == y.tobytes()
+    assert sorted(again.baselines) == sorted(campaign.baselines)
+    for src, b in campaign.baselines.items():
+        for name in ("q0_machs", "q0_values", "unit_plus", "unit_minus"):
+            ours, theirs = getattr(b, name), getattr(again.baselines[src], name)
+            assert (ours is None and theirs is None) or ours.tobytes() == theirs.tobytes(), (src, name)
     assert rebuild(again, rom).content_hash == rebuild(campaign, rom).content_hash == rom.content_hash
+
+
+def test_campaign_folders_without_baselines_load_and_build_as_before(hypersonic_small, tmp_path):
+    """A folder written before issue 5 (no 'baselines'): B from the campaign's full-order Q0 and step responses."""
+    import json
+    from dataclasses import replace
+
+    from aerorom_service.build.builder import q0_at
+
+    rom, campaign = hypersonic_small
+    assert "simplified" in campaign.baselines
+    old = replace(campaign, baselines={})
+    folder = write_campaign(old, tmp_path / "old")
+    assert "baselines" not in json.loads((folder / "campaign.json").read_text())
+    assert sorted(p.name for p in folder.iterdir()) == ["campaign.json", "q0.csv", "samples_fom.csv",
+                                                         "samples_simplified.csv", "step_responses.csv"]
+    again = read_campaign(folder)
+    assert again.baselines == {}
+    rom_old = rebuild(again, rom)
+    assert rom_old.content_hash == rebuild(old, rom).content_hash != rebuild(campaign, rom).content_hash
+    assert "sample_baselines" not in rom_old.provenance
+    x, y = again.samples["simplified"]
+    s, n = 1, 6
+    qp, qm = np.maximum(x[:n, 1:], 0), np.maximum(-x[:n, 1:], 0)
+    y_lin = qp @ rom_old.step_plus[s, :, -1] + qm @ rom_old.step_minus[s, :, -1]
+    fc = (y[:n] - q0_at(again.q0_machs, again.q0_values, x[:n, 0]) + rom_old.delta) / (y_lin + rom_old.delta)
+    got = rom_old.corrections["simplified"].surfaces[s][0].predict(x[:n])
+    np.testing.assert_allclose(got, fc, rtol=1e-6)
 
 
 def test_build_is_deterministic(hypersonic_small):
@@ -65,6 +106,12 @@ def test_hand_written_campaign(tmp_path):
         ("step_responses.csv", "mach,mode,sign,step,cl,cd,cm,gaf1,gaf2,gaf3\n8.0,q9,+,0,0,0,0,0,0,0\n", r"row 2, column 'mode': 'q9'"),
         ("step_responses.csv", "mach,mode,sign,step,cl,cd,cm,gaf1,gaf2,gaf3\n8.0,q1,*,0,0,0,0,0,0,0\n", r"column 'sign'"),
         ("campaign.json", "{not json", "not valid JSON"),
+        ("unit_simplified.csv", "mach,mode,sign,cl,cd,cm,gaf1,gaf2,gaf3\n6.0,q1,+,x,0,0,0,0,0\n",
+         r"unit_simplified.csv, row 2, column 'cl': 'x' is not a number"),
+        ("unit_simplified.csv", "mach,mode,sign,cl,cd,cm,gaf1,gaf2,gaf3\n6.0,q1,+,0,0,0,0,0,0\n",
+         r"unit_simplified.csv: no '\+' unit response of mode q2 at mach 6.0"),
+        ("q0_simplified.csv", "mach,cl,cd,cm,gaf1,gaf2,gaf3\n5.0,0,0,0,0,0,0\n",
+         r"baseline 'simplified': q0 table lacks the step-response Mach\(s\) \[6.0, 8.0\]"),
     ],
 )
 def test_bad_campaign_files_name_file_row_and_column(hypersonic_small, tmp_path, file, text, match):
@@ -80,14 +127,15 @@ def test_missing_campaign_file(tmp_path):
         read_campaign(tmp_path)
 
 
-def test_written_manifest_validates_against_the_schema(riccati, tmp_path):
+@pytest.mark.parametrize("which", ["riccati", "hypersonic_small"])  # without and with a simplified baseline
+def test_written_manifest_validates_against_the_schema(which, request, tmp_path):
     import json
 
     import jsonschema
 
     from tests.conftest import ROOT
 
-    _, campaign = riccati
+    _, campaign = request.getfixturevalue(which)
     folder = write_campaign(campaign, tmp_path / "c")
     schema = json.loads((ROOT / "schemas" / "campaign.schema.json").read_text())
     jsonschema.validate(json.loads((folder / "campaign.json").read_text()), schema)

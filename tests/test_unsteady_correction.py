@@ -286,3 +286,31 @@ def test_lagged_more_than_halves_the_appendix_d_error_at_alpha_half(run_cache):
     seed = float(l1_error(Simulation(rom, fc_scheme="steady").run(None, x).outputs, truth)[0])
     lagged = float(l1_error(Simulation(rom).run(None, x).outputs, truth)[0])
     assert seed > 25.0 and lagged < 0.5 * seed, (seed, lagged)
+
+
+def test_a_served_session_snapshot_carries_the_scheme_state(riccati_augmented):
+    """--snapshot-dir resume: the session snapshot (msgpack) restores the lag filters too, bit for bit."""
+    from aerorom_client import protocol as P
+    from aerorom_service.serve.registry import RomEntry
+    from aerorom_service.serve.session import ServedSession
+
+    entry = RomEntry("riccati", riccati_augmented, "<test>")
+    opts = {"variant": "corrected", "blend": "1", "out_of_box": "clamp", "fc_variance": False}
+    x = appendix_d_input(1300)
+    a = ServedSession("s1", "c", entry, opts)
+    ref = [a.sim.step(None, v).outputs.tobytes() for v in x]
+    b = ServedSession("s2", "c", entry, opts)
+    for v in x[:800]:
+        b.sim.step(None, v)
+    c = ServedSession("s2", "c", entry, opts)
+    c.restore(P.decode(b.snapshot(), 1 << 30))
+    assert [c.sim.step(None, v).outputs.tobytes() for v in x[800:]] == ref[800:]
+
+
+def test_an_augmented_rom_runs_sets_without_residuals_lagged(lagging_multi_mach):
+    rom = lagging_multi_mach["augmented"]
+    only_fom = replace(rom, unsteady=replace(rom.unsteady, residuals={"fom": rom.unsteady.residuals["fom"]}))
+    assert Simulation(only_fom)._uc.scheme == "augmented"
+    assert Simulation(only_fom, variant="B")._uc.scheme == "lagged"
+    with pytest.raises(ValueError, match="correction set 'simplified'"):
+        Simulation(only_fom, variant="B", fc_scheme="augmented")

@@ -59,10 +59,10 @@ def riccati_with_simplified(n_lhs: int, run_cache):
 
 
 def test_variants_b_and_c_differ_only_through_their_samples(run_cache):
-    """Same samples under both keys -> bit-identical B and C; with their own samples B and C differ."""
+    """Same samples (and baseline) under both keys -> bit-identical B and C; with their own B and C differ."""
     rom, campaign, _ = riccati_with_simplified(8, run_cache)
     fom = campaign.samples["fom"]
-    twin = build_rom(replace(campaign, samples={"fom": fom, "simplified": fom}), delta=100.0,
+    twin = build_rom(replace(campaign, samples={"fom": fom, "simplified": fom}, baselines={}), delta=100.0,
                      kriging={"n_start": 1}, seed=1)
     t = (np.arange(1500) + 1) * 0.01
     x = (25 * (1 - np.cos(2 * np.pi * 0.1 * t)))[:, None]
@@ -90,21 +90,29 @@ def test_variant_a_is_the_limit_of_b_with_many_points(run_cache):
 
 
 def test_direct_correction_is_eq_2_10_with_the_builders_numbers(hypersonic_small):
-    """At a sampling point, A's f_c is exactly what the builder fitted B's surface to."""
+    """At a sampling point, A's f_c is exactly what the builder fitted B's surface to: the simplified model's
+    own deviation (its Q0 and unit responses, ``campaign.baselines``)."""
     rom, campaign = hypersonic_small
     simp = campaign.provenance["simplified"]["settings"]
-    src = DirectCorrection(rom, simp)
+    src, old = DirectCorrection(rom, simp), DirectCorrection(rom, simp, baseline="rom")
+    base = campaign.baselines["simplified"]
+    own_p, own_m = base.settled(campaign.step_machs, True)
     xs, ys = campaign.samples["simplified"]
-    out = np.empty(len(rom.outputs))
+    out, out_old = np.empty(len(rom.outputs)), np.empty(len(rom.outputs))
     for row, y in zip(xs[:5], ys[:5]):
         src(1, row, out)
-        y_nl = y - q0_at(rom.q0_machs, rom.q0_values, row[0])
         q = row[1:]
-        y_lin = np.maximum(q, 0) @ rom.step_plus[1, :, -1] + np.maximum(-q, 0) @ rom.step_minus[1, :, -1]
+        y_nl = y - q0_at(base.q0_machs, base.q0_values, row[0])
+        y_lin = np.maximum(q, 0) @ own_p[1] + np.maximum(-q, 0) @ own_m[1]
         np.testing.assert_allclose(out, (y_nl + rom.delta) / (y_lin + rom.delta), rtol=1e-14)
         # and the B surface, which interpolates these samples, agrees there
         fc_b = rom.corrections["simplified"].surfaces[1][0].predict(row[None])[0]
         np.testing.assert_allclose(fc_b, out, rtol=1e-6)
+        # baseline="rom": the form before issue 5, the ROM's Q0 table and settled step responses
+        old(1, row, out_old)
+        y_nl = y - q0_at(rom.q0_machs, rom.q0_values, row[0])
+        y_lin = np.maximum(q, 0) @ rom.step_plus[1, :, -1] + np.maximum(-q, 0) @ rom.step_minus[1, :, -1]
+        np.testing.assert_allclose(out_old, (y_nl + rom.delta) / (y_lin + rom.delta), rtol=1e-14)
 
 
 def test_direct_correction_refuses_a_mismatched_model(hypersonic_small):

@@ -48,8 +48,9 @@ def add_assess_parser(subparsers) -> argparse.ArgumentParser:
     a.add_argument("--mode", default=None, help="mode driven in a sweep (default: the first with a non-empty box)")
     a.add_argument("--mach", type=float, default=None, help="Mach of a sweep (default: the last step-response Mach)")
     a.add_argument("--amplitude", type=float, default=None, help="modal amplitude of a frequency sweep")
-    a.add_argument("--a-baseline", default="rom", choices=["rom", "model"],
-                   help="variant A's y_nonlin baseline: the ROM's Q0 (as B's samples) or the simplified model's own")
+    a.add_argument("--a-baseline", default="model", choices=["model", "rom"],
+                   help="variant A's baseline: the simplified model's own Q0 and unit responses (as B's samples), "
+                   "or the ROM's Q0 and step responses (the form before issue 5)")
     a.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a config value, e.g. sampling.n_lhs=40")
     a.add_argument("--workers", type=int, default=0, help="parallel full-order runs (default: the config's build.workers)")
     a.add_argument("-q", "--quiet", action="store_true", help="no progress bars or summary")
@@ -60,7 +61,7 @@ def add_assess_parser(subparsers) -> argparse.ArgumentParser:
 def _command(args) -> str:
     """The ``aerorom assess`` command line that reproduces ``args`` (defaults left out)."""
     parts = ["aerorom", "assess", args.target, "--out", args.out]
-    defaults = {"cases": 45, "against": "fom", "steps": 2500, "seed": 7, "convergence": 4, "a_baseline": "rom"}
+    defaults = {"cases": 45, "against": "fom", "steps": 2500, "seed": 7, "convergence": 4, "a_baseline": "model"}
     if args.sweep:
         defaults["cases"] = args.cases  # unused by sweeps
     for key, default in defaults.items():

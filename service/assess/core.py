@@ -135,7 +135,7 @@ class Assessment:
     n_steps: int
     seed: int
     omega: tuple[float, float] | None = None  # lhs frequency range
-    a_baseline: str = "rom"
+    a_baseline: str = "model"
     sweep: dict[str, Any] | None = None  # parameter, values, mode, mach, omega / amplitude, k
     convergence: dict[str, Any] | None = None  # variant -> {"n_points": [...], "l1_mean": [[p]...], ...}
     seconds: dict[str, float] = field(default_factory=dict)
@@ -229,7 +229,7 @@ def assess(
     mach: float | None = None,
     sweep_omega: float | None = None,
     amplitude: float | None = None,
-    a_baseline: str = "rom",
+    a_baseline: str = "model",
     progress: bool | None = None,
 ) -> Assessment:
     """Run the test cases through the truth model and every variant; see the module docstring.
@@ -239,9 +239,9 @@ def assess(
     records why the others were left out; naming a variant that cannot run is
     an error. ``convergence`` (lhs runs only) is the number of sample-count
     levels of the fig. 5.4 study, 0 to skip it. ``a_baseline`` is variant A's
-    ``y_nonlin`` baseline (:class:`..build.direct.DirectCorrection`): ``"rom"``
-    (the ROM's ``Q0``, what B's samples use) or ``"model"`` (the simplified
-    model's own undeformed value).
+    baseline (:class:`..build.direct.DirectCorrection`): ``"model"`` (the
+    simplified model's own ``Q0`` and unit responses, what B's samples use) or
+    ``"rom"`` (the ROM's ``Q0`` and step responses, the form before issue 5).
     """
     rom = target.rom
     t_start = time.perf_counter()

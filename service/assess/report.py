@@ -140,7 +140,8 @@ def write_report(a: Assessment, out: str | Path, *, command: str | None = None) 
                      + f", {fixed}, {a.n_steps} steps of {rom.dt:g} s (tables 3.1-3.2)")
         lines.append("")
     lines += ["## Variants", "", "| ROM | f_c | seed ch. 3 name |", "|---|---|---|"]
-    base = {"rom": "y_nonlin = steady - the ROM's Q0", "model": "y_nonlin = steady - the model's own steady at q = 0"}
+    base = {"rom": "y_nonlin = steady - the ROM's Q0, y_lin from the ROM's step responses",
+            "model": "the model's own deviation: its Q0 and unit responses"}
     lines += [f"| {v} | {VARIANT_TEXT[v]}" + (f" ({base[a.a_baseline]})" if v == "A" else "") + f" | {SEED_CH3_NAME[v]} |"
               for v in a.variants]
     for v, why in a.skipped.items():

@@ -6,10 +6,12 @@ the cached, parallel runner. ``build_rom(campaign, ...)`` is pure arithmetic
 plus kriging fits (step 6): step-response offsets ``H = Q - Q0(Ms)`` trimmed
 to their settled length, ``f_c = (y_nonlin + delta) / (y_lin + delta)`` at
 each sample (eq. 2.10) and one kriging surface per output, per step-response
-Mach and per Mach region. With ``[sampling] adaptive = true`` the sampling
-points come from :mod:`.adaptive` (sec. 2.6.1): the step responses and ``Q0``
-are run first, the oracle model picks the points, then the full-order model
-runs there.
+Mach and per Mach region. The simplified model's samples (variant B) are
+formed against its own ``Q0`` and its own settled unit responses (cheap steady
+runs, :class:`..campaign.campaign.SourceBaseline`) when the campaign has them.
+With ``[sampling] adaptive = true`` the sampling points come from
+:mod:`.adaptive` (sec. 2.6.1): the step responses and ``Q0`` are run first,
+the oracle model picks the points, then the full-order model runs there.
 """
 
 from __future__ import annotations
@@ -23,7 +25,7 @@ from typing import Any, Mapping
 import numpy as np
 
 from .. import __version__
-from ..campaign.campaign import Campaign
+from ..campaign.campaign import Campaign, SourceBaseline
 from ..campaign.runner import RunSpec, default_cache_dir, run_all
 from ..fom import create_model
 from ..rom.file import content_hash
@@ -125,6 +127,33 @@ def _sample_specs(cfg: BuildConfig, info, x: np.ndarray) -> list[RunSpec]:
     ]
 
 
+def _baseline_specs(cfg: BuildConfig, info, plan: dict[str, Any]) -> tuple[np.ndarray, list[RunSpec], list[RunSpec]]:
+    """A model's own baseline runs (:class:`..campaign.campaign.SourceBaseline`): ``Q0`` on the ``Q0`` grid plus
+    every sampling point's Mach (so ``y_nonlin = y(M, d) - Q0(M)`` there is exact, not interpolated), and one unit
+    of each mode (each step sign) held at each step-response Mach."""
+    m = len(info.modes)
+    method, ramp = cfg["sampling"]["method"], cfg["sampling"]["ramp_steps"]
+    cond = (lambda M: ((info.conditions[0], float(M)),)) if info.conditions else (lambda M: ())
+    machs = np.union1d(plan["q0_machs"], plan["x"][:, 0]) if info.conditions else plan["q0_machs"]
+    q0 = [RunSpec("steady", conditions=cond(M), q=(0.0,) * m, method=method, ramp_steps=ramp) for M in machs]
+    units = [
+        RunSpec("steady", conditions=cond(ms), q=tuple((1.0 if sg == "+" else -1.0) if k == i else 0.0 for k in range(m)),
+                method=method, ramp_steps=ramp)
+        for ms in plan["machs"] for i in range(m) for sg in cfg["step_response"]["signs"]
+    ]
+    return machs, q0, units
+
+
+def _own_baseline(cfg: BuildConfig, info, plan: dict[str, Any], machs: np.ndarray, q0: list[np.ndarray],
+                  units: list[np.ndarray]) -> SourceBaseline:
+    """The :class:`SourceBaseline` of a model from its runs of :func:`_baseline_specs`."""
+    signs = cfg["step_response"]["signs"]
+    u = np.array(units).reshape(plan["machs"].size, len(info.modes), len(signs), len(info.outputs))
+    return SourceBaseline(q0_machs=np.asarray(machs, dtype=np.float64), q0_values=np.array(q0),
+                          unit_plus=np.ascontiguousarray(u[:, :, 0]),
+                          unit_minus=np.ascontiguousarray(u[:, :, 1]) if len(signs) > 1 else None)
+
+
 def _adaptive_points(cfg: BuildConfig, info, plan: dict[str, Any], steps: list[np.ndarray], q0: np.ndarray,
                      kw: dict[str, Any]):
     """The adaptive sampling loop (sec. 2.6.1) on the oracle model, from the plan's initial points."""
@@ -205,9 +234,14 @@ def run_campaign(cfg: BuildConfig, *, progress: bool | None = None, sources: tup
                 stacks[sg][s, i, h.shape[0] :] = h[-1]
                 k += 1
     samples = {"fom": (plan["x"], y_fom)}
+    baselines = {}
     if "simplified" in sources and cfg.simplified is not None:  # cached already when it was the oracle
-        y_simp = np.array(run_all(cfg.simplified, plan["samples"], label="simplified-model runs", **kw))
-        samples["simplified"] = (plan["x"], y_simp)
+        # B's f_c comes from the simplified model's own deviation: its samples plus its own Q0 and unit responses
+        base_machs, base_q0, base_units = _baseline_specs(cfg, info, plan)
+        n, G = len(plan["samples"]), len(base_q0)
+        res_s = run_all(cfg.simplified, plan["samples"] + base_q0 + base_units, label="simplified-model runs", **kw)
+        samples["simplified"] = (plan["x"], np.array(res_s[:n]))
+        baselines["simplified"] = _own_baseline(cfg, info, plan, base_machs, res_s[n : n + G], res_s[n + G :])
     return Campaign(
         name=cfg["rom"]["name"],
         conditions=info.conditions,
@@ -222,6 +256,7 @@ def run_campaign(cfg: BuildConfig, *, progress: bool | None = None, sources: tup
         q0_machs=plan["q0_machs"],
         q0_values=q0,
         samples=samples,
+        baselines=baselines,
         provenance={"fom": model.provenance(), "fom_description": info.name,
                     "simplified": create_model(cfg.simplified).provenance() if cfg.simplified else None,
                     **({"adaptive": adaptive.summary()} if adaptive is not None else {})},
@@ -260,10 +295,14 @@ def build_rom(
     fits = {}
     for source, (x, y) in sorted(campaign.samples.items()):
         q = x[:, nc:]
-        y0 = q0_at(campaign.q0_machs, campaign.q0_values, x[:, 0]) if has_mach else campaign.q0_values[[0] * len(x)]
+        # a source with its own baseline (B) gives its own deviation; else the campaign's (full-order) Q0 and H[inf]
+        base = campaign.baselines.get(source)
+        q0m, q0v = (campaign.q0_machs, campaign.q0_values) if base is None else (base.q0_machs, base.q0_values)
+        sp, sm = (settled_p, settled_m) if base is None else base.settled(campaign.step_machs, has_mach)
+        y0 = q0_at(q0m, q0v, x[:, 0]) if has_mach else q0v[[0] * len(x)]
         y_nonlin = y - y0  # (n, p)
         qp, qm = np.maximum(q, 0.0), np.maximum(-q, 0.0)
-        y_lin = np.einsum("ni,sip->snp", qp, settled_p) + np.einsum("ni,sip->snp", qm, settled_m)  # (S, n, p)
+        y_lin = np.einsum("ni,sip->snp", qp, sp) + np.einsum("ni,sip->snp", qm, sm)  # (S, n, p)
         fits[source] = (x, y_nonlin, y_lin)
     if delta_arr is None:
         all_lin = np.concatenate([f[2].reshape(-1, len(campaign.outputs)) for f in fits.values()]) if fits else np.zeros((0, len(campaign.outputs)))
@@ -302,6 +341,8 @@ def build_rom(
         "numpy": np.__version__,
         "campaign": campaign.provenance,
         "sample_counts": {k: int(len(v[0])) for k, v in campaign.samples.items()},
+        **({"sample_baselines": {k: ("own" if k in campaign.baselines else "campaign") for k in campaign.samples}}
+           if campaign.baselines else {}),
         "memory_length": int(L),
         "kriging": {k: v for k, v in kr.items()},
         "seed": seed,

@@ -44,7 +44,8 @@ def declare_options(opts: Options) -> None:
     opts.declare("extra_inputs", ["lag", "rate"], types=list,
                  check=lambda v: len(v) > 0 and len(set(v)) == len(v) and set(v) <= set(EXTRA_INPUTS),
                  check_desc=f"must be distinct names from {list(EXTRA_INPUTS)}",
-                 desc="'augmented': per-mode unsteady kriging dimensions, 'lag' (q - q_eff) and/or 'rate' (dq/dt).")
+                 desc="'augmented': per-mode unsteady kriging dimensions among 'lag' (q - q_eff), 'rate' (dq/dt) and "
+                 "'lagrate' (dq_eff/dt).")
     opts.declare("omega", [], types=list,
                  check=lambda v: v == [] or (len(v) == 2 and all(isinstance(t, (int, float)) for t in v)
                                              and 0 < v[0] < v[1]),
@@ -91,7 +92,8 @@ def farthest_points(z: np.ndarray, n: int) -> np.ndarray:
 
 
 def run_features(rom: ReducedOrderModel, resolved, conditions: np.ndarray, q: np.ndarray):
-    """Online features along one run: ``y_conv`` ``(N, S, p)``, ``q_eff``, ``r`` ``(N, S, m)`` and ``v`` ``(N, m)``.
+    """Online features along one run: ``y_conv`` ``(N, S, p)``, ``q_eff``, ``r``, the rate of ``q_eff`` ``(N, S, m)``
+    and ``v`` ``(N, m)``.
 
     Computed step by step with :class:`SignedConvolution` and :class:`UnsteadyState` (clamp policy).
     """
@@ -101,12 +103,13 @@ def run_features(rom: ReducedOrderModel, resolved, conditions: np.ndarray, q: np
     st = UnsteadyState((resolved[0], resolved[1], resolved[2], None, ()), n_conditions=len(rom.conditions),
                        dt=rom.dt, lo=rom.box_lo, hi=rom.box_hi, extrapolate=False)
     N = q.shape[0]
-    yc, qe, r, v = np.empty((N, S, p)), np.empty((N, S, m)), np.empty((N, S, m)), np.empty((N, m))
+    yc, qe, r, qr, v = (np.empty((N, S, p)), np.empty((N, S, m)), np.empty((N, S, m)), np.empty((N, S, m)),
+                        np.empty((N, m)))
     for n in range(N):
         yc[n] = conv.push(q[n])
         st.push(q[n])
-        qe[n], r[n], v[n] = st.q_eff, st.r, st.rate
-    return yc, qe, r, v
+        qe[n], r[n], qr[n], v[n] = st.q_eff, st.r, st.lag_rate, st.rate
+    return yc, qe, r, qr, v
 
 
 def _training(rom, key, cases, histories, hp, hm, extra):
@@ -126,7 +129,7 @@ def _training(rom, key, cases, histories, hp, hm, extra):
         N = q.shape[0]
         cond = np.tile(np.asarray(case.conditions, dtype=np.float64), (N, 1))
         cond = np.clip(cond, rom.box_lo[:nc], rom.box_hi[:nc])
-        yc, qe, lag, v = run_features(rom, ("lagged", hp, hm), cond, q)
+        yc, qe, lag, lag_rate, v = run_features(rom, ("lagged", hp, hm), cond, q)
         if has_mach:
             mach = cond[:, mi]
             q0 = q0_at(rom.q0_machs, rom.q0_values, mach)
@@ -138,7 +141,7 @@ def _training(rom, key, cases, histories, hp, hm, extra):
             pts = np.concatenate([cond, qe[:, s]], axis=1)
             base = cs.surfaces[s][region].predict(pts)
             target = (y - q0 + rom.delta) / (yc[:, s] + rom.delta) - base
-            cols = [pts] + [lag[:, s] if e == "lag" else v for e in extra]
+            cols = [pts] + [{"lag": lag[:, s], "rate": v, "lagrate": lag_rate[:, s]}[e] for e in extra]
             Z[(s, region)].append(np.concatenate(cols, axis=1))
             T[(s, region)].append(target)
     return Z, T
@@ -151,11 +154,14 @@ def attach_unsteady(rom: ReducedOrderModel, cfg, *, progress: bool | None = None
     if scheme == "steady":
         return rom
     hp, hm = lag_functions(rom.step_plus, rom.step_minus)
+    if scheme == "lagged" and np.all(hp == 1.0) and np.all(hm == 1.0):
+        return rom  # no lag past the impulse (e.g. piston theory): 'lagged' is the steady form; the file says so
     residuals: dict[str, ResidualSet] = {}
     prov: dict[str, Any] = {"scheme": scheme}
     extra = tuple(opts["extra_inputs"]) if scheme == "augmented" else ()
     if scheme == "augmented":
-        from ..validation import sinusoid_cases, truth_runs
+        from ..campaign.runner import RunSpec, default_cache_dir, run_all
+        from ..validation import sinusoid_cases
         from .builder import _fit_all
 
         if not opts["omega"]:
@@ -171,8 +177,6 @@ def attach_unsteady(rom: ReducedOrderModel, cfg, *, progress: bool | None = None
                 cases += sinusoid_cases(rom, opts["anchor_runs"], omega=omega, n_steps=opts["n_steps"],
                                         amplitude_box=box, seed=opts["seed"] + 1 + s)
         b = cfg["build"]
-        from ..campaign.runner import default_cache_dir
-
         cache = (b["cache_dir"] or default_cache_dir()) if b["cache"] else None
         t0 = time.perf_counter()
         jobs, boxes = [], {}
@@ -180,8 +184,11 @@ def attach_unsteady(rom: ReducedOrderModel, cfg, *, progress: bool | None = None
             settings = cfg.fom if key == "fom" else cfg.simplified
             if key not in rom.corrections or settings is None:
                 continue
-            hist = truth_runs(settings, rom.conditions, cases, workers=b["workers"], cache_dir=cache,
-                              label=f"unsteady training runs ({key})", progress=progress)
+            specs = [RunSpec("sinusoid", conditions=tuple(zip(rom.conditions, c.conditions)), amplitudes=c.amplitudes,
+                             omegas=c.omegas, offsets=c.offsets, phases=c.phases, n_steps=c.n_steps) for c in cases]
+            executor = b.as_dict().get("executor", "")
+            hist = run_all(settings, specs, workers=b["workers"], cache_dir=cache, progress=progress,
+                           label=f"unsteady training runs ({key})", **({"executor": executor} if executor else {}))
             Z, T = _training(rom, key, cases, hist, hp, hm, extra)
             for sr in Z:
                 if not Z[sr]:
@@ -199,7 +206,7 @@ def attach_unsteady(rom: ReducedOrderModel, cfg, *, progress: bool | None = None
                       nugget=opts["nugget"], seed=opts["seed"])
         t1 = time.perf_counter()
         fitted = _fit_all(jobs, fit_kw, cfg["build"]["workers"])
-        S, R = rom.step_machs.size, None
+        S = rom.step_machs.size
         for key in boxes:
             R = rom.corrections[key].region_edges.size - 1
             residuals[key] = ResidualSet(

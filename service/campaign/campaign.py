@@ -7,7 +7,11 @@ Three kinds of result (seed app. A, steps 3-5):
 * ``Q0``: steady values of the undeformed body on a Mach grid;
 * correction-factor samples: settled outputs with all modal amplitudes held
   at once, at points ``(conditions, modes)`` of the sampled box; one set per
-  source (``"fom"``; ``"simplified"`` for ROM variant B).
+  source (``"fom"``; ``"simplified"`` for ROM variant B);
+* optionally, per non-full-order source, that source's own baseline
+  (:class:`SourceBaseline`: its ``Q0`` and its settled outputs at unit modal
+  amplitude at each step-response Mach), so B's ``f_c`` is formed from the
+  simplified model's own deviation (docs/decisions.md, "Variant B's baseline").
 
 All values are full values (``Q``, not ``Q - Q0``). A campaign is what a
 full-order model produces through :mod:`.runner`, and also what a user with
@@ -27,7 +31,8 @@ from typing import Any, Mapping
 
 import numpy as np
 
-__all__ = ["Campaign", "CampaignError", "write_campaign", "read_campaign", "CAMPAIGN_FORMAT", "CAMPAIGN_VERSION"]
+__all__ = ["Campaign", "CampaignError", "SourceBaseline", "write_campaign", "read_campaign", "CAMPAIGN_FORMAT",
+           "CAMPAIGN_VERSION"]
 
 CAMPAIGN_FORMAT = "aerorom-campaign"
 CAMPAIGN_VERSION = 1
@@ -35,6 +40,35 @@ CAMPAIGN_VERSION = 1
 
 class CampaignError(ValueError):
     """A campaign that is inconsistent, or campaign files that cannot be read; the message names file, row and column."""
+
+
+@dataclass(eq=False)
+class SourceBaseline:
+    """A sample source's own reference values, full values like the rest of a campaign.
+
+    ``q0_values`` is the source model's undeformed steady output on its
+    ``q0_machs`` grid (which must hold every step-response Mach);
+    ``unit_plus``/``unit_minus`` are its settled outputs with ``q = +e_i`` /
+    ``-e_i`` (one unit of mode ``i``, all others 0) held at each step-response
+    Mach, ``unit_minus`` None exactly when the campaign has no ``-`` steps.
+    The builder then forms that source's ``f_c`` from ``y_nonlin = y - Q0_src``
+    and ``y_lin = sum_i (d_i+ (unit+_i - Q0_src) + d_i- (unit-_i - Q0_src))``.
+    """
+
+    q0_machs: np.ndarray  # (G,)
+    q0_values: np.ndarray  # (G, p)
+    unit_plus: np.ndarray  # (S, m, p)
+    unit_minus: np.ndarray | None  # (S, m, p) or None
+
+    def settled(self, step_machs: np.ndarray, has_mach: bool) -> tuple[np.ndarray, np.ndarray]:
+        """The source's own settled unit responses ``(unit - Q0_src(Ms))``, plus and minus, each (S, m, p)."""
+        if has_mach:
+            q0_ms = np.stack([self.q0_values[int(np.flatnonzero(self.q0_machs == ms)[0])] for ms in step_machs])
+        else:
+            q0_ms = self.q0_values[[0] * step_machs.size]
+        plus = self.unit_plus - q0_ms[:, None, :]
+        minus = self.unit_minus - q0_ms[:, None, :] if self.unit_minus is not None else -plus
+        return plus, minus
 
 
 @dataclass(eq=False)
@@ -53,6 +87,7 @@ class Campaign:
     q0_values: np.ndarray  # (G, p)
     samples: dict[str, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict)  # source -> (x (n, d), y (n, p))
     provenance: dict[str, Any] = field(default_factory=dict)
+    baselines: dict[str, SourceBaseline] = field(default_factory=dict)  # source -> its own Q0 and unit responses
 
     @property
     def inputs(self) -> tuple[str, ...]:
@@ -75,6 +110,23 @@ class Campaign:
         arrays = [self.step_plus, self.q0_machs, self.q0_values, self.box_lo, self.box_hi]
         if self.step_minus is not None:
             arrays.append(self.step_minus)
+        for src, b in self.baselines.items():
+            if src == "fom":
+                raise CampaignError("baseline 'fom': the full-order baseline is the campaign's own q0 and step responses")
+            if b.q0_machs.ndim != 1 or b.q0_values.shape != (b.q0_machs.size, p) or b.q0_machs.size < 1:
+                raise CampaignError(f"baseline '{src}': q0 table has shape {b.q0_values.shape}, expected (G, {p})")
+            if self.conditions:
+                missing = [float(ms) for ms in self.step_machs if not np.any(b.q0_machs == ms)]
+                if missing:
+                    raise CampaignError(f"baseline '{src}': q0 table lacks the step-response Mach(s) {missing}")
+            elif b.q0_machs.size != 1:
+                raise CampaignError(f"baseline '{src}': without a condition the q0 table has exactly one row")
+            if b.unit_plus.shape != (S, m, p):
+                raise CampaignError(f"baseline '{src}': unit responses have shape {b.unit_plus.shape}, expected ({S}, {m}, {p})")
+            if (b.unit_minus is None) != (self.step_minus is None) or (
+                    b.unit_minus is not None and b.unit_minus.shape != b.unit_plus.shape):
+                raise CampaignError(f"baseline '{src}': '-' unit responses must be given exactly when '-' steps are")
+            arrays += [b.q0_machs, b.q0_values, b.unit_plus] + ([b.unit_minus] if b.unit_minus is not None else [])
         for a in arrays + [a for xy in self.samples.values() for a in xy]:
             if not np.all(np.isfinite(a)):
                 raise CampaignError("campaign holds NaN or infinite values (a diverged or failed full-order run?)")
@@ -107,6 +159,8 @@ def write_campaign(c: Campaign, folder: str | Path) -> Path:
         "samples": {src: f"samples_{src}.csv" for src in sorted(c.samples)},
         "provenance": c.provenance,
     }
+    if c.baselines:  # absent from campaigns without them, so those are written exactly as before
+        manifest["baselines"] = {src: {"q0": f"q0_{src}.csv", "unit": f"unit_{src}.csv"} for src in sorted(c.baselines)}
     (folder / "campaign.json").write_text(json.dumps(manifest, indent=1, sort_keys=True))
     blend = c.conditions[0] if has_mach else None
     with open(folder / "step_responses.csv", "w", newline="") as f:
@@ -130,6 +184,20 @@ def write_campaign(c: Campaign, folder: str | Path) -> Path:
             w.writerow([*c.inputs, *c.outputs])
             for xr, yr in zip(x, y):
                 w.writerow([*map(_fmt, xr), *map(_fmt, yr)])
+    for src, b in sorted(c.baselines.items()):
+        with open(folder / f"q0_{src}.csv", "w", newline="") as f:
+            w = csv.writer(f)
+            w.writerow(([blend] if blend else []) + list(c.outputs))
+            for ms, row in zip(b.q0_machs, b.q0_values):
+                w.writerow(([_fmt(ms)] if blend else []) + list(map(_fmt, row)))
+        with open(folder / f"unit_{src}.csv", "w", newline="") as f:
+            w = csv.writer(f)
+            w.writerow(([blend] if blend else []) + ["mode", "sign", *c.outputs])
+            for s, ms in enumerate(c.step_machs):
+                for i, mode in enumerate(c.modes):
+                    for sign, arr in (("+", b.unit_plus), ("-", b.unit_minus)):
+                        if arr is not None:
+                            w.writerow(([_fmt(ms)] if blend else []) + [mode, sign, *map(_fmt, arr[s, i])])
     return folder
 
 
@@ -260,6 +328,12 @@ def read_campaign(folder: str | Path) -> Campaign:
         y = np.array([[_float(path, k + 2, o, r[col[o]]) for o in outputs] for k, r in enumerate(body)]).reshape(-1, p)
         samples[src] = (x, y)
 
+    baselines = {}
+    for src, files in (manifest.get("baselines") or {}).items():
+        if not isinstance(files, Mapping) or not {"q0", "unit"} <= set(files):
+            raise CampaignError(f"{mpath}: baselines['{src}'] must name its 'q0' and 'unit' files")
+        baselines[src] = _read_baseline(folder, files, blend, modes, outputs, step_machs, signs)
+
     c = Campaign(
         name=str(manifest.get("name", folder.name)),
         conditions=conditions,
@@ -275,5 +349,48 @@ def read_campaign(folder: str | Path) -> Campaign:
         q0_values=np.array([t[1] for t in q0_rows]),
         samples=samples,
         provenance=dict(manifest.get("provenance") or {}),
+        baselines=baselines,
     )
     return c.validate()
+
+
+def _read_baseline(folder: Path, files: Mapping[str, Any], blend: str | None, modes: tuple[str, ...],
+                   outputs: tuple[str, ...], step_machs: np.ndarray, signs: list[str]) -> SourceBaseline:
+    """A source's ``q0_<source>.csv`` (as ``q0.csv``) and ``unit_<source>.csv`` (one row per step Mach, mode, sign)."""
+    qpath = folder / str(files["q0"])
+    header, body = _read_table(qpath, ([blend] if blend else []) + list(outputs))
+    col = {h: k for k, h in enumerate(header)}
+    rows = sorted(((_float(qpath, k + 2, blend, r[col[blend]]) if blend else 0.0,
+                    [_float(qpath, k + 2, o, r[col[o]]) for o in outputs]) for k, r in enumerate(body)),
+                  key=lambda t: t[0])
+    if not rows:
+        raise CampaignError(f"{qpath}: no rows")
+    q0_machs = np.array([t[0] for t in rows])
+    if blend and np.any(np.diff(q0_machs) <= 0):
+        raise CampaignError(f"{qpath}: {blend} values must be distinct")
+    upath = folder / str(files["unit"])
+    header, body = _read_table(upath, ([blend] if blend else []) + ["mode", "sign", *outputs])
+    col = {h: k for k, h in enumerate(header)}
+    got: dict[tuple[float, str, str], np.ndarray] = {}
+    for k, r in enumerate(body):
+        ms = _float(upath, k + 2, blend, r[col[blend]]) if blend else 0.0
+        mode, sign = r[col["mode"]].strip(), r[col["sign"]].strip()
+        if mode not in modes:
+            raise CampaignError(f"{upath}, row {k + 2}, column 'mode': {mode!r} is not one of {list(modes)}")
+        if sign not in signs:
+            raise CampaignError(f"{upath}, row {k + 2}, column 'sign': {sign!r} must be one of {signs}")
+        got[(ms, mode, sign)] = np.array([_float(upath, k + 2, o, r[col[o]]) for o in outputs])
+    units = {}
+    for sign in ("+", "-"):
+        if sign not in signs:
+            continue
+        arr = np.empty((step_machs.size, len(modes), len(outputs)))
+        for s, ms in enumerate(step_machs):
+            for i, mode in enumerate(modes):
+                v = got.get((float(ms), mode, sign))
+                if v is None:
+                    raise CampaignError(f"{upath}: no '{sign}' unit response of mode {mode}" + (f" at {blend} {ms}" if blend else ""))
+                arr[s, i] = v
+        units[sign] = arr
+    return SourceBaseline(q0_machs=q0_machs, q0_values=np.array([t[1] for t in rows]), unit_plus=units["+"],
+                          unit_minus=units.get("-"))

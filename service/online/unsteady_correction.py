@@ -24,13 +24,15 @@ that lags them (eq. C.4). The schemes here change only where, and with what,
 
 ``"augmented"`` (unsteady coordinates as extra kriging dimensions)
     ``f_c[s] = K_s(c, q_eff[s]) + E_s(z) - E_s(z0)``, ``z = (c, q_eff[s],
-    r[s], v)``, ``v_i = (q_i[n] - q_i[n-1]) / dt`` (modal velocity), ``z0`` the
-    same point with ``r = v = 0``; ``E_s`` is a kriging surface of
+    extra...)`` with the per-mode ``extra_inputs`` of the ROM among ``r[s]``
+    (``"lag"``), ``v_i = (q_i[n] - q_i[n-1]) / dt`` (``"rate"``, the modal
+    velocity) and ``(q_eff[n] - q_eff[n-1]) / dt`` (``"lagrate"``); ``z0`` the
+    same point with the extra inputs 0; ``E_s`` is a kriging surface of
     ``(y_fom - Q0 + delta) / (y_conv[s] + delta) - K_s(c, q_eff[s])`` sampled
     along full-order sinusoidal runs (``service/build/unsteady.py``).
 
 Steady limit: a held input makes every ``du`` in the last ``L - 1`` steps
-exactly zero, so ``r = 0.0`` and ``v = 0.0`` exactly, ``q_eff = q`` and
+exactly zero, so ``r``, ``v`` and the rate of ``q_eff`` are ``0.0``, ``q_eff = q`` and
 ``z = z0`` bit for bit: both schemes return the seed's ``f_c`` with the
 same bits. Equations, reasoning and measurements:
 ``docs/studies/unsteady-correction.md``.
@@ -60,7 +62,7 @@ __all__ = [
 #: correction-factor schemes, seed form first
 SCHEMES = ("steady", "lagged", "augmented")
 #: per-mode unsteady coordinates the "augmented" scheme can krige over
-EXTRA_INPUTS = ("lag", "rate")
+EXTRA_INPUTS = ("lag", "rate", "lagrate")
 MANIFEST_KEY = "unsteady_correction"
 _PREFIX = "unsteady"
 
@@ -265,6 +267,8 @@ class UnsteadyState:
         self.r = np.zeros((S, m))
         self.rate = np.zeros(m)
         self.q_eff = np.zeros((S, m))
+        self.lag_rate = np.zeros((S, m))  # (q_eff[n] - q_eff[n-1]) / dt
+        self._qe_old = np.zeros((S, m))
         self._prev = np.zeros(m)  # q[n-1]
         self._w = 0
         self._pt = np.zeros(n_conditions + m)
@@ -285,6 +289,7 @@ class UnsteadyState:
         self.r.fill(0.0)
         self.rate.fill(0.0)
         self.q_eff.fill(0.0)
+        self.lag_rate.fill(0.0)
         self._w = 0
 
     def push(self, q: np.ndarray) -> None:
@@ -313,9 +318,12 @@ class UnsteadyState:
             self._w = 0
         else:
             self._w = w + 1
+        np.copyto(self._qe_old, self.q_eff)
         np.subtract(prev[None, :], self.r, out=self.q_eff)
         if self._clip:
             np.clip(self.q_eff, self._lo, self._hi, out=self.q_eff)
+        np.subtract(self.q_eff, self._qe_old, out=self.lag_rate)
+        np.divide(self.lag_rate, self._dt, out=self.lag_rate)
 
     def point(self, s: int, xe: np.ndarray) -> np.ndarray:
         """The lookup row ``(c, q_eff[s])`` (a buffer, valid until the next call)."""
@@ -332,7 +340,7 @@ class UnsteadyState:
         k = d0
         m = self._m
         for e in self._extra:
-            z[k : k + m] = self.r[s] if e == "lag" else self.rate
+            z[k : k + m] = self.r[s] if e == "lag" else (self.rate if e == "rate" else self.lag_rate[s])
             k += m
         np.clip(z, self.residual.z_lo, self.residual.z_hi, out=z)
         np.clip(z0, self.residual.z_lo, self.residual.z_hi, out=z0)
@@ -355,21 +363,23 @@ class UnsteadyState:
     def state(self) -> dict[str, np.ndarray]:
         L = self._L
         return {"unsteady_lags": np.ascontiguousarray(self._acc[:, self._w : self._w + L]),
-                "unsteady_prev": self._prev.copy()}
+                "unsteady_prev": self._prev.copy(), "unsteady_qeff": self.q_eff.copy()}
 
     def load_state(self, state: Mapping[str, np.ndarray]) -> None:
-        if "unsteady_lags" not in state or "unsteady_prev" not in state:
-            raise ValueError("the state lacks the unsteady correction's arrays (unsteady_lags, unsteady_prev): "
+        if not {"unsteady_lags", "unsteady_prev", "unsteady_qeff"} <= set(state):
+            raise ValueError("the state lacks the unsteady correction's arrays (unsteady_lags, _prev, _qeff): "
                              "it was saved from a run with another correction-factor scheme")
         lags = np.asarray(state["unsteady_lags"], dtype=np.float64)
         prev = np.asarray(state["unsteady_prev"], dtype=np.float64)
-        if lags.shape != (self._m, self._L, self._S) or prev.shape != (self._m,):
-            raise ValueError(f"unsteady state has shapes {lags.shape}, {prev.shape}; expected "
-                             f"{(self._m, self._L, self._S)}, {(self._m,)}")
+        qeff = np.asarray(state["unsteady_qeff"], dtype=np.float64)
+        if lags.shape != (self._m, self._L, self._S) or prev.shape != (self._m,) or qeff.shape != (self._S, self._m):
+            raise ValueError(f"unsteady state has shapes {lags.shape}, {prev.shape}, {qeff.shape}; expected "
+                             f"{(self._m, self._L, self._S)}, {(self._m,)}, {(self._S, self._m)}")
         self._acc.fill(0.0)
         self._acc[:, : self._L] = lags
         self._w = 0
-        np.copyto(self._prev, prev)  # r, rate and q_eff are recomputed by the next push, before any lookup
+        np.copyto(self._prev, prev)  # r, the rates and q_eff are recomputed by the next push, before any lookup
+        np.copyto(self.q_eff, qeff)
 
 
 def fc_many(states: Sequence[UnsteadyState], s: int, region: int, surf: KrigingSurfaces, xe: np.ndarray) -> np.ndarray:
