@@ -133,7 +133,16 @@ def validate(rom, cfg, n_cases: int, n_steps: int, omega: tuple[float, float], w
     cfd_seconds = time.perf_counter() - t0
     cmp = compare(rom, cfg.fom, cases, variants=("C", "B", "D"), workers=workers, cache_dir=default_cache_dir(),
                   simplified=cfg.simplified)
-    return {"cases": cases, "truth": truth, "cmp": cmp, "cfd_seconds_wall": cfd_seconds}
+    scheme = rom.unsteady.scheme if getattr(rom, "unsteady", None) is not None else "steady"
+    if scheme != "steady":  # the seed's own steady f_c on the same surfaces, for the comparison with its tables
+        from aerorom_service.online.evaluator import Simulation, SimulationOptions
+        from aerorom_service.validation import errors
+
+        hist = [Simulation(rom, SimulationOptions(variant="C", fc_scheme="steady")).run(
+            np.tile(np.array(c.conditions), (c.n_steps, 1)), c.inputs(rom.dt)).outputs for c in cases]
+        cmp.rom["C-steady"] = hist
+        cmp.l1["C-steady"], cmp.linf["C-steady"] = errors(hist, truth)
+    return {"cases": cases, "truth": truth, "cmp": cmp, "cfd_seconds_wall": cfd_seconds, "scheme": scheme}
 
 
 def store_validation(folder: Path, rom, val: dict) -> None:
@@ -349,8 +358,11 @@ def report(path: Path, *, mesh, ramp, deform, cfg, rom, campaign, build_seconds,
         f"[{min(min(c.omegas) for c in cmp.cases):.0f}, {max(max(c.omegas) for c in cmp.cases):.0f}] rad/s, "
         f"{cmp.cases[0].n_steps} steps ({cmp.cases[0].n_steps * rom.dt * 1e3:.0f} ms) each. Our C is the seed's "
         "ROM A (CFD f_c), our B its ROM B (piston f_c at the same points), our D its ROM C (linear).", ""]
-    for v, label in (("C", "ROM C: f_c kriged from CFD"), ("B", "ROM B: f_c kriged from third-order piston theory"),
-                     ("D", "ROM D: linear, y_conv")):
+    labels = [("C", f"ROM C: f_c kriged from CFD (f_c scheme '{val['scheme']}', the build default)")]
+    if "C-steady" in cmp.l1:
+        labels.append(("C-steady", "ROM C with the seed's steady f_c lookup (same surfaces)"))
+    labels += [("B", "ROM B: f_c kriged from third-order piston theory"), ("D", "ROM D: linear, y_conv")]
+    for v, label in labels:
         lines += [f"**{label}**", ""] + _table(cmp.l1[v], cmp.linf[v], rom.outputs) + [""]
     lines += ["Seed (45 runs, CFL3D): c_d mean L1 under 3% for its ROMs A and B, the linear ROM far larger "
               "(its table 3.5 cases: 24.5% and 18.6% L1); c_l mean L1 under 2% for A and B (table 3.6 cases: "
@@ -410,7 +422,7 @@ def main(argv=None) -> int:
           flush=True)
     val = validate(rom, cfg, a.cases, a.steps, (320.0, 1000.0), a.workers, a.seed)
     rom_per_run = val["cmp"].rom_seconds["C"] / len(val["cases"])
-    for v in ("C", "B", "D"):
+    for v in val["cmp"].l1:
         print(f"ROM {v}:\n" + "\n".join(_table(val["cmp"].l1[v], val["cmp"].linf[v], rom.outputs)), flush=True)
     mesh = ramp = None  # after the campaign: its runs are the ones that matter most
     if not a.skip_mesh:
