@@ -91,18 +91,18 @@ def ramp_check(settings: dict, mach: float, n_steps: int, ramp: int, workers: in
 
 def deformation_check(settings: dict, mach: float, n_steps: int) -> dict:
     """Transpiration against mesh motion (rhoCentralDyMFoam) on one sinusoidal case, the study mesh."""
-    from aerorom_service.campaign.runner import sinusoid_inputs
-    from aerorom_service.fom import create_model
+    from aerorom_service.campaign.runner import RunSpec, default_cache_dir, run_all
 
-    q = sinusoid_inputs([40.0, 15.0, 10.0], [600.0, 350.0, 800.0], n_steps, 2e-5)
-    out: dict = {"mach": mach, "n_steps": n_steps, "amplitudes": [40.0, 15.0, 10.0], "omegas": [600.0, 350.0, 800.0]}
+    amps, omegas = (40.0, 15.0, 10.0), (600.0, 350.0, 800.0)
+    out: dict = {"mach": mach, "n_steps": n_steps, "amplitudes": list(amps), "omegas": list(omegas)}
+    spec = RunSpec("sinusoid", (("mach", mach),), amplitudes=amps, omegas=omegas, n_steps=n_steps)
     hist = {}
     for kind in ("openfoam-halfdiamond", "openfoam-halfdiamond-moving-mesh"):
-        model = create_model({"model": kind, **settings})
-        model.steady({"mach": mach}, np.zeros(3))  # the shared base flow, not timed
-        t0 = time.perf_counter()
-        hist[kind] = model.simulate({"mach": np.full(n_steps, mach)}, q)
-        out[f"{kind}_seconds"] = time.perf_counter() - t0
+        model = {"model": kind, **settings}
+        run_all(model, [RunSpec("steady", (("mach", mach),), q=(0.0, 0.0, 0.0))], cache_dir=default_cache_dir())
+        t0 = time.perf_counter()  # the base flow is shared and built first: not counted
+        hist[kind] = run_all(model, [spec], cache_dir=default_cache_dir(), label=kind)[0]
+        out[f"{kind}_seconds"] = time.perf_counter() - t0  # (0 when cached: then the first run's figure stands)
     a, b = hist["openfoam-halfdiamond"], hist["openfoam-halfdiamond-moving-mesh"]
     out["rms_difference"] = dict(zip(OUTPUTS, (np.sqrt(((a - b) ** 2).mean(0)) / (b.max(0) - b.min(0))).tolist()))
     out["transpiration"], out["moving_mesh"] = a.tolist(), b.tolist()
