@@ -145,6 +145,21 @@ def validate(rom, cfg, n_cases: int, n_steps: int, omega: tuple[float, float], w
     return {"cases": cases, "truth": truth, "cmp": cmp, "cfd_seconds_wall": cfd_seconds, "scheme": scheme}
 
 
+def cold_costs(folder: Path | None, measured: dict[str, float]) -> dict[str, float]:
+    """Wall times of the cold (uncached) runs: a rerun from the cache measures ~0, so the largest seen is kept.
+
+    Stored beside the campaign in ``cost.json``.
+    """
+    if folder is None:
+        return measured
+    path = folder / "cost.json"
+    old = json.loads(path.read_text()) if path.exists() else {}
+    merged = {k: max(float(measured.get(k, 0.0)), float(old.get(k, 0.0))) for k in {*measured, *old}}
+    folder.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(merged, indent=1, sort_keys=True) + "\n")
+    return merged
+
+
 def store_validation(folder: Path, rom, val: dict) -> None:
     """The OpenFOAM validation runs and the ROM's hash beside the campaign, so tests need no OpenFOAM."""
     from aerorom_service.rom.file import save_rom
@@ -440,6 +455,21 @@ def main(argv=None) -> int:
     made = figures(mesh, ramp, val, rom, out / "figures", deform)
     if campaign_dir is not None:
         store_validation(campaign_dir, rom, val)
+    measured = {"build_seconds": build_seconds, "cfd_validation_seconds": val["cfd_seconds_wall"]}
+    if mesh is not None:
+        measured.update({f"mesh_{k}_seconds": m.get("seconds", 0.0) for k, m in mesh["meshes"].items()})
+    if deform is not None:
+        measured.update({f"{k}_seconds": deform[f"{k}_seconds"] for k in ("openfoam-halfdiamond",
+                                                                            "openfoam-halfdiamond-moving-mesh")})
+    costs = cold_costs(campaign_dir, measured)
+    build_seconds, val["cfd_seconds_wall"] = costs["build_seconds"], costs["cfd_validation_seconds"]
+    if mesh is not None:
+        for k, m in mesh["meshes"].items():
+            if "seconds" in m:
+                m["seconds"] = costs.get(f"mesh_{k}_seconds", m["seconds"])
+    if deform is not None:
+        for k in ("openfoam-halfdiamond", "openfoam-halfdiamond-moving-mesh"):
+            deform[f"{k}_seconds"] = costs[f"{k}_seconds"]
     cmd = "python examples/openfoam_study.py" + "".join(f" {x}" for x in (argv or []))
     report(out / "openfoam.md", mesh=mesh, ramp=ramp, deform=deform, cfg=cfg, rom=rom, campaign=campaign,
            build_seconds=build_seconds, val=val, rom_per_run=rom_per_run, made=made, command=cmd)
