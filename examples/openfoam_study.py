@@ -363,7 +363,8 @@ def report(path: Path, *, mesh, ramp, deform, cfg, rom, campaign, build_seconds,
         f"{campaign.step_plus.shape[2]} steps), Q0 at {campaign.q0_machs.size} Mach numbers, "
         f"{samples} correction-factor points chosen by adaptive sampling (sec. 2.6.1, tol 0.01) on third-order "
         "piston theory and then solved with OpenFOAM (steady transpiration solves from the base flow). "
-        f"Build (CFD runs included, cold cache): {build_seconds:.0f} s wall on 2 cores shared with other work.",
+        f"Build wall time with its CFD runs: {build_seconds:.0f} s on 2 cores shared with other work (the runs "
+        "an interrupted first attempt had finished came from the cache, so the full campaign costs somewhat more).",
         f"Stored in `examples/campaigns/openfoam_halfdiamond/` (the campaign format of docs/campaign-format.md, "
         "provenance included): `aerorom build examples/openfoam_halfdiamond.toml --campaign-in "
         "examples/campaigns/openfoam_halfdiamond -o cfd.arom` rebuilds the ROM without OpenFOAM (tested bit for bit).",
