@@ -973,10 +973,11 @@ def compose_ch4(r: dict, meta: dict, figdir: str, freq: dict | None = None) -> s
                     f2(f["l1"][v][j][c]) for c in range(3) for v in ("C", "A", "D", "quasi-steady")) + " |")
         f9 = freq["sub"]
         if "cd_swing" in f9:
-            L += ["", f"At Mach 0.9, C and B stay far above A in drag: mode 1 alone at d1 = 20 moves cd by only "
-                  f"{min(f9['cd_swing']):.1e}-{max(f9['cd_swing']):.1e}, of the order of the kriging error of the drag "
-                  "f_c at the edge of the Set A box (Mach 0.9), and L1 divides by that range; the seed met the same "
-                  "effect of small ranges (table 4.7, test 1). A, without kriging, follows the quasi-steady drag."]
+            L += ["", f"At Mach 0.9, C and B stay far above A in drag. B differs from A only by kriging the same "
+                  "MoS f_c, so the gap is kriging error: mode 1 alone at d1 = 20 moves cd by only "
+                  f"{min(f9['cd_swing']):.1e}-{max(f9['cd_swing']):.1e}, L1 divides by that range, and Mach 0.9 is "
+                  "the edge of the Set A box. The seed met the same effect of small ranges (table 4.7, test 1). "
+                  "A, without kriging, follows the quasi-steady drag."]
         L += ["", "Seed (figs. 4.9-4.10, table 4.2: k 0.06-0.29 at Mach 0.9, 0.05-0.24 at 1.1): errors grow with "
               "frequency, drag the most, with a phase shift of the drag that grows with frequency (fig. 4.12); lift "
               "and moment stay small.", ""]
@@ -1210,8 +1211,8 @@ def closing_ch5(A, B, R, C, ch4=None) -> list[str]:
             f"**Sampling points** (figs. 5.4-5.7, 5.12-5.15): from {a['levels'][0]} / {sup['levels'][0]} to "
             f"{a['levels'][-1]} / {sup['levels'][-1]} points no mean error moves by more than {f2(amp)} points "
             "(seed: about 2 points subsonic, up to 4.5 supersonic). The reference model's f_c surfaces are smooth "
-            "and the first 100 Latin-hypercube points already resolve them; the seed's 400 added points would "
-            "change nothing measurable here, so we added 200.")
+            "and the first 100 Latin-hypercube points already resolve them, which is why we stopped at 200 added "
+            "points instead of the seed's 400.")
         mos_sub = np.mean([stat(a["l1"][ms_key(m)]["A"], 1)[0] for m in a["ms"]])
         mos_sup = np.mean([stat(sup["l1"][ms_key(m)]["A"], 1)[0] for m in sup["ms"]])
         notes.append(
