@@ -129,7 +129,7 @@ def validate(rom, cfg, n_cases: int, n_steps: int, omega: tuple[float, float], w
 
     cases = sinusoid_cases(rom, n_cases, omega=omega, n_steps=n_steps, seed=seed)
     t0 = time.perf_counter()
-    truth = truth_runs(cfg.fom, cases, workers=workers, cache_dir=default_cache_dir())
+    truth = truth_runs(cfg.fom, rom.conditions, cases, workers=workers, cache_dir=default_cache_dir(), label="OpenFOAM validation runs")
     cfd_seconds = time.perf_counter() - t0
     cmp = compare(rom, cfg.fom, cases, variants=("C", "B", "D"), workers=workers, cache_dir=default_cache_dir(),
                   simplified=cfg.simplified)
