@@ -440,17 +440,17 @@ def main(argv=None) -> int:
     rom_per_run = val["cmp"].rom_seconds["C"] / len(val["cases"])
     for v in val["cmp"].l1:
         print(f"ROM {v}:\n" + "\n".join(_table(val["cmp"].l1[v], val["cmp"].linf[v], rom.outputs)), flush=True)
+    deform = None
+    if not a.skip_mesh:
+        mesh_settings = {k: cfg.fom[k] for k in ("chord_cells", "normal_cells", "wall_cell")}
+        deform = deformation_check(mesh_settings, 8.0, 20 if a.quick else 200)
+        print("transpiration vs moving mesh, rms / range:", deform["rms_difference"], flush=True)
     mesh = ramp = None  # after the campaign: its runs are the ones that matter most
     if not a.skip_mesh:
         mesh = mesh_check(meshes, 8.0, n_mesh_steps, 0.05, a.workers)
         print("mesh check:", json.dumps({k: mesh[k] for k in ("meshes", "pairs", "chosen")}, indent=1), flush=True)
         ramp = ramp_check(next(iter(meshes.values())), 8.0, n_mesh_steps, 3, a.workers)
         print("ramp check:", ramp["max_difference"], flush=True)
-    deform = None
-    if not a.skip_mesh:
-        mesh_settings = {k: cfg.fom[k] for k in ("chord_cells", "normal_cells", "wall_cell")}
-        deform = deformation_check(mesh_settings, 8.0, 20 if a.quick else 200)
-        print("transpiration vs moving mesh, rms / range:", deform["rms_difference"], flush=True)
     if a.quick:
         return 0
     made = figures(mesh, ramp, val, rom, out / "figures", deform)
