@@ -189,7 +189,8 @@ def run_inprocess(quick: bool, fig_dir: Path) -> tuple[list[str], dict]:
     if cfd:
         r = cfd[0]
         lines += ["", f"Target ROM >= 1e4 x faster than OpenFOAM: {'met' if r['ratio'] >= 1e4 else 'not met'} "
-                  f"({r['ratio']:,.0f}x; OpenFOAM's base flow at this Mach took {r['base_flow_s']:.0f} s more)."]
+                  f"({r['ratio']:,.0f}x; " + (f"OpenFOAM's base flow at this Mach took {r['base_flow_s']:.0f} s more)."
+                  if r["base_flow_s"] >= 1 else "OpenFOAM's base flow at this Mach was already cached).")]
     else:
         lines += ["", "Target ROM >= 1e4 x faster than OpenFOAM: not measured in this run (OpenFOAM or the stored "
                   "campaign missing)."]
