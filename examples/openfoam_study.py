@@ -142,7 +142,8 @@ def validate(rom, cfg, n_cases: int, n_steps: int, omega: tuple[float, float], w
             np.tile(np.array(c.conditions), (c.n_steps, 1)), c.inputs(rom.dt)).outputs for c in cases]
         cmp.rom["C-steady"] = hist
         cmp.l1["C-steady"], cmp.linf["C-steady"] = errors(hist, truth)
-    return {"cases": cases, "truth": truth, "cmp": cmp, "cfd_seconds_wall": cfd_seconds, "scheme": scheme}
+    return {"cases": cases, "truth": truth, "cmp": cmp, "cfd_seconds_wall": cfd_seconds, "scheme": scheme,
+            "workers": workers}
 
 
 def cold_costs(folder: Path | None, measured: dict[str, float]) -> dict[str, float]:
@@ -188,11 +189,14 @@ def rom_from_stored_campaign(folder: Path = CAMPAIGN):
     from aerorom_service.build.config import load_config
     from aerorom_service.campaign.campaign import read_campaign
 
+    from aerorom_service.build.unsteady import attach_unsteady
+
     cfg = load_config(CONFIG)
-    return build_rom(read_campaign(folder), delta=cfg["rom"]["delta"], kriging=cfg["kriging"].as_dict(),
-                     settle_tol=cfg["step_response"]["settle_tol"], seed=cfg["sampling"]["seed"],
-                     name=cfg["rom"]["name"], workers=cfg["build"]["workers"],
-                     provenance={"config": cfg.as_dict(), "campaign_source": "examples/campaigns/openfoam_halfdiamond"})
+    rom = build_rom(read_campaign(folder), delta=cfg["rom"]["delta"], kriging=cfg["kriging"].as_dict(),
+                    settle_tol=cfg["step_response"]["settle_tol"], seed=cfg["sampling"]["seed"],
+                    name=cfg["rom"]["name"], workers=cfg["build"]["workers"],
+                    provenance={"config": cfg.as_dict(), "campaign_source": "examples/campaigns/openfoam_halfdiamond"})
+    return attach_unsteady(rom, cfg)
 
 
 def _table(l1: np.ndarray, linf: np.ndarray, outputs) -> list[str]:
@@ -322,7 +326,8 @@ def report(path: Path, *, mesh, ramp, deform, cfg, rom, campaign, build_seconds,
                   "", "| mesh | chord cells | normal cells | wall cell | cells | solver steps per ROM step | wall time s |",
                   "|---|---|---|---|---|---|---|"]
         for name, m in mesh["meshes"].items():
-            took = f"{m['seconds']:.0f}" if "seconds" in m else f"failed: {m['failed']}"
+            took = (f"failed: {m['failed']}" if "seconds" not in m else
+                    f"{m['seconds']:.0f}" if m["seconds"] >= 1 else "(the campaign's own step runs, cached)")
             lines.append(f"| {name} | {m['chord_cells']} | {m['normal_cells']} | {m['wall_cell']} | {m['cells']} | "
                          f"{m['substeps']} (max_co {m.get('max_co', 0.3)}) | {took} |")
         lines += ["", "Each mesh against the next finer one, relative to the finer mesh's largest response (whole "
@@ -333,9 +338,16 @@ def report(path: Path, *, mesh, ramp, deform, cfg, rom, campaign, build_seconds,
                          + " | ".join(f"{100 * p['difference'][y]:.1f}%" for y in OUTPUTS) + " | |")
             lines.append(f"| | settled | " + " | ".join(f"{100 * p['settled_difference'][y]:.1f}%" for y in OUTPUTS)
                          + f" | {'yes' if p['passes'] else 'no'} |")
-        lines += ["", f"Criterion: settled cl, cd, cm within {100 * mesh['tol']:.0f}% of the next finer mesh. "
-                  f"Chosen (the cheapest that passes, else the finest): **{mesh['chosen']}**; the campaign below uses "
-                  f"{cfg.fom['chord_cells']} chord cells.",
+        passing = [p["coarse"] for p in mesh["pairs"] if p["passes"]]
+        verdict = (f"the cheapest mesh that passes is **{passing[0]}**" if passing else
+                   "**no pair passes**: the settled responses to a unit step (a 2e-4-chord deflection, so pressure "
+                   "changes of a fraction of a percent) still move by several percent from the medium to the fine "
+                   "mesh. The campaign uses the medium mesh as the compromise (the fine one costs four times as much "
+                   "a ROM step); the ROM-against-CFD errors below compare a ROM with the CFD model it was built "
+                   "from and do not depend on this, but the CFD's own discretization uncertainty on the small "
+                   "increments is of that order")
+        lines += ["", f"Criterion: settled cl, cd, cm within {100 * mesh['tol']:.0f}% of the next finer mesh: "
+                  f"{verdict}. The campaign below uses {cfg.fom['chord_cells']} chord cells.",
                   "A 60 x 16 mesh was tried first and rejected: its undeformed flow never settles (a limit cycle of "
                   "about 5e-5 in cl, 2% of the value), so its base flow fails the steady check.", "",
                   "![mesh check](figures/openfoam_mesh_check.png)", ""]
@@ -356,13 +368,13 @@ def report(path: Path, *, mesh, ramp, deform, cfg, rom, campaign, build_seconds,
                   + f". Cost: transpiration {deform['openfoam-halfdiamond_seconds']:.0f} s, moving mesh "
                   f"{deform['openfoam-halfdiamond-moving-mesh_seconds']:.0f} s.", "",
                   "![transpiration vs mesh motion](figures/openfoam_transpiration_vs_moving.png)", ""]
-    cfd_per_run = val["cfd_seconds_wall"] / n if val["cfd_seconds_wall"] > 0 else float("nan")
+    cfd_per_run = val["cfd_seconds_wall"] * val["workers"] / n if val["cfd_seconds_wall"] > 0 else float("nan")
     lines += [
         "## The campaign", "",
         f"`{CONFIG.relative_to(ROOT)}`: step responses at Mach 8 (3 modes x 2 signs, "
         f"{campaign.step_plus.shape[2]} steps), Q0 at {campaign.q0_machs.size} Mach numbers, "
         f"{samples} correction-factor points chosen by adaptive sampling (sec. 2.6.1, tol 0.01) on third-order "
-        "piston theory and then solved with OpenFOAM (steady transpiration solves from the base flow). "
+        "piston theory and then solved with OpenFOAM (steady transpiration solves from freestream). "
         f"Build wall time with its CFD runs: {build_seconds:.0f} s on 2 cores shared with other work (the runs "
         "an interrupted first attempt had finished came from the cache, so the full campaign costs somewhat more).",
         f"Stored in `examples/campaigns/openfoam_halfdiamond/` (the campaign format of docs/campaign-format.md, "
@@ -385,10 +397,9 @@ def report(path: Path, *, mesh, ramp, deform, cfg, rom, campaign, build_seconds,
               "A 3.57/1.83%, B 3.44/1.26%, linear 5.72/4.41%).", "",
               "![errors](figures/openfoam_errors.png)", "", "![worst case](figures/openfoam_worst_case.png)", "",
               "## Cost: ROM against CFD, whole run against whole run", "",
-              f"OpenFOAM: {val['cfd_seconds_wall']:.0f} s wall for the {n} validation runs "
-              f"({cfd_per_run:.1f} s a run, two one-core runs at a time"
-              + (", from a cold cache" if val["cfd_seconds_wall"] > 1 else ", cached") + "). "
-              f"ROM C in-process: {1e3 * rom_per_run:.1f} ms a run -> ratio {cfd_per_run / rom_per_run:,.0f}x "
+              f"OpenFOAM: {val['cfd_seconds_wall']:.0f} s wall for the {n} validation runs, {val['workers']} one-core "
+              f"runs at a time: {cfd_per_run:.0f} s a run on one core. ROM C in-process on one core: "
+              f"{1e3 * rom_per_run:.1f} ms a run -> ratio {cfd_per_run / rom_per_run:,.0f}x "
               "(the seed reports about three orders of magnitude against CFL3D).", "",
               "## Not done here", "",
               "- steady solves on a pre-deformed mesh for the moving-mesh model (it ramps and holds instead);",

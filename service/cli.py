@@ -36,6 +36,9 @@ def _cmd_build(args) -> int:
             workers=cfg["build"]["workers"],
             provenance={"config": cfg.as_dict(), "campaign_source": str(args.campaign_in)},
         )
+        from .build.unsteady import attach_unsteady
+
+        rom = attach_unsteady(rom, cfg)  # the [unsteady] scheme, as a build from the model would have it
     else:
         rom, campaign = build_from_config(cfg, progress=None if not args.quiet else False)
     if args.campaign_out:

@@ -25,10 +25,13 @@ def cfd_rom():
     campaign = read_campaign(CAMPAIGN)
 
     def build():
-        return build_rom(campaign, delta=cfg["rom"]["delta"], kriging=cfg["kriging"].as_dict(),
+        from aerorom_service.build.unsteady import attach_unsteady
+
+        return attach_unsteady(build_rom(campaign, delta=cfg["rom"]["delta"], kriging=cfg["kriging"].as_dict(),
                          settle_tol=cfg["step_response"]["settle_tol"], seed=cfg["sampling"]["seed"],
                          name=cfg["rom"]["name"], workers=cfg["build"]["workers"],
-                         provenance={"config": cfg.as_dict(), "campaign_source": "examples/campaigns/openfoam_halfdiamond"})
+                         provenance={"config": cfg.as_dict(), "campaign_source": "examples/campaigns/openfoam_halfdiamond"}),
+                               cfg)
 
     return build, campaign
 
