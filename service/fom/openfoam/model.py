@@ -235,15 +235,20 @@ class OpenFoamHalfDiamond(FullOrderModel):
             write_boundary_data(case, self.geometry, np.arange(N + 1) * self.dt_nd, wall_velocity(
                 self.geometry, mach, w, w_x, w_t))
             run_program(case, "rhoCentralFoam")
-            t, p = read_probes(case)
-            rows = np.rint(t / self.dt_nd).astype(np.int64) - 1
-            keep = (rows >= 0) & (rows < N) & (np.abs(t / self.dt_nd - np.rint(t / self.dt_nd)) < 1e-6)
-            y = np.full((N, len(_OUTPUTS)), np.nan)
-            y[rows[keep]] = self._loads(mach, q[rows[keep]], p[keep])
-            if np.isnan(y).any():
-                raise OpenFoamRunError(f"{case}: the wall pressure was not sampled at every ROM step "
-                                       f"({int(np.isnan(y[:, 0]).sum())} of {N} missing)", case)
-            return y
+            return self._sampled_loads(case, mach, q)
+
+    def _sampled_loads(self, case: Path, mach: float, q: np.ndarray) -> np.ndarray:
+        """Outputs ``(N, p)`` of a time-accurate run: the wall pressures sampled at every ROM step ``t = (n+1) dt``."""
+        N = len(q)
+        t, p = read_probes(case)
+        rows = np.rint(t / self.dt_nd).astype(np.int64) - 1
+        keep = (rows >= 0) & (rows < N) & (np.abs(t / self.dt_nd - np.rint(t / self.dt_nd)) < 1e-6)
+        y = np.full((N, len(_OUTPUTS)), np.nan)
+        y[rows[keep]] = self._loads(mach, q[rows[keep]], p[keep])
+        if np.isnan(y).any():
+            raise OpenFoamRunError(f"{case}: the wall pressure was not sampled at every ROM step "
+                                   f"({int(np.isnan(y[:, 0]).sum())} of {N} missing)", case)
+        return y
 
     def _base_flow(self, mach: float) -> Path:
         """The converged undeformed flow at ``mach`` (a folder with the fields and ``q0.npy``), computed once."""

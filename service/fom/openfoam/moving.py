@@ -18,8 +18,8 @@ import numpy as np
 
 from ..halfdiamond import mode_shapes
 from .case import _foam, _time_name, _vector_list, wall_velocity
-from .model import OpenFoamHalfDiamond, _OUTPUTS
-from .solver import OpenFoamRunError, read_probes, run_program
+from .model import OpenFoamHalfDiamond
+from .solver import run_program
 
 __all__ = ["OpenFoamHalfDiamondMovingMesh"]
 
@@ -95,11 +95,4 @@ class OpenFoamHalfDiamondMovingMesh(OpenFoamHalfDiamond):
                 (d / "U").write_text(_vector_list(u))
                 (d / "pointDisplacement").write_text(_vector_list(disp))
             run_program(case, "rhoCentralDyMFoam")
-            t, p = read_probes(case)
-            rows = np.rint(t / self.dt_nd).astype(np.int64) - 1
-            keep = (rows >= 0) & (rows < N) & (np.abs(t / self.dt_nd - np.rint(t / self.dt_nd)) < 1e-6)
-            y = np.full((N, len(_OUTPUTS)), np.nan)
-            y[rows[keep]] = self._loads(mach, q[rows[keep]], p[keep])
-            if np.isnan(y).any():
-                raise OpenFoamRunError(f"{case}: the wall pressure was not sampled at every ROM step", case)
-            return y
+            return self._sampled_loads(case, mach, q)
