@@ -27,7 +27,6 @@ from tests.conftest import RICCATI
 EPS = 0.002  # a nearly linear circuit: f_c - 1 is small, so what B gets wrong about the baseline dominates
 
 
-@register_model
 class DistortedRiccati(RiccatiCircuit):
     """The Riccati circuit through a simplified model's typical errors: ``y_s = offset + y + (lin_scale - 1) k x``,
     ``k`` the circuit's settled response to a unit step (its linear part as the ROM sees it)."""
@@ -49,6 +48,16 @@ class DistortedRiccati(RiccatiCircuit):
 
     def steady(self, conditions, q):
         return self._distort(np.asarray(q, dtype=float).reshape(-1), super().steady(conditions, q))
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _distorted_model_registered():
+    """Registered for this module's tests only: the registry is global (docs/configuration.md lists it)."""
+    from aerorom_service.fom import MODELS
+
+    register_model(DistortedRiccati)
+    yield
+    MODELS.pop(DistortedRiccati.kind, None)
 
 
 def build(run_cache, **distortion):
