@@ -185,18 +185,11 @@ def store_validation(folder: Path, rom, val: dict) -> None:
 
 def rom_from_stored_campaign(folder: Path = CAMPAIGN):
     """``aerorom build examples/openfoam_halfdiamond.toml --campaign-in examples/campaigns/openfoam_halfdiamond``."""
-    from aerorom_service.build.builder import build_rom
+    from aerorom_service.build.builder import build_from_campaign
     from aerorom_service.build.config import load_config
     from aerorom_service.campaign.campaign import read_campaign
 
-    from aerorom_service.build.unsteady import attach_unsteady
-
-    cfg = load_config(CONFIG)
-    rom = build_rom(read_campaign(folder), delta=cfg["rom"]["delta"], kriging=cfg["kriging"].as_dict(),
-                    settle_tol=cfg["step_response"]["settle_tol"], seed=cfg["sampling"]["seed"],
-                    name=cfg["rom"]["name"], workers=cfg["build"]["workers"],
-                    provenance={"config": cfg.as_dict(), "campaign_source": "examples/campaigns/openfoam_halfdiamond"})
-    return attach_unsteady(rom, cfg)
+    return build_from_campaign(load_config(CONFIG), read_campaign(folder), "examples/campaigns/openfoam_halfdiamond")
 
 
 def _table(l1: np.ndarray, linf: np.ndarray, outputs) -> list[str]:

@@ -26,19 +26,11 @@ def _cmd_build(args) -> int:
         cfg["build"]["executor"] = args.executor
     t0 = time.perf_counter()
     if args.campaign_in:
-        from .build.builder import build_rom
+        from .build.builder import build_from_campaign
         from .campaign.campaign import read_campaign
 
         campaign = read_campaign(args.campaign_in)
-        rom = build_rom(
-            campaign, delta=cfg["rom"]["delta"], kriging=cfg["kriging"].as_dict(),
-            settle_tol=cfg["step_response"]["settle_tol"], seed=cfg["sampling"]["seed"], name=cfg["rom"]["name"],
-            workers=cfg["build"]["workers"],
-            provenance={"config": cfg.as_dict(), "campaign_source": str(args.campaign_in)},
-        )
-        from .build.unsteady import attach_unsteady
-
-        rom = attach_unsteady(rom, cfg)  # the [unsteady] scheme, as a build from the model would have it
+        rom = build_from_campaign(cfg, campaign, args.campaign_in)
     else:
         rom, campaign = build_from_config(cfg, progress=None if not args.quiet else False)
     if args.campaign_out:

@@ -17,21 +17,15 @@ pytestmark = pytest.mark.skipif(not (CAMPAIGN / "campaign.json").exists(), reaso
 
 @pytest.fixture(scope="module")
 def cfd_rom():
-    from aerorom_service.build.builder import build_rom
+    from aerorom_service.build.builder import build_from_campaign
     from aerorom_service.build.config import load_config
     from aerorom_service.campaign.campaign import read_campaign
 
     cfg = load_config(CONFIG)
     campaign = read_campaign(CAMPAIGN)
 
-    def build():
-        from aerorom_service.build.unsteady import attach_unsteady
-
-        return attach_unsteady(build_rom(campaign, delta=cfg["rom"]["delta"], kriging=cfg["kriging"].as_dict(),
-                         settle_tol=cfg["step_response"]["settle_tol"], seed=cfg["sampling"]["seed"],
-                         name=cfg["rom"]["name"], workers=cfg["build"]["workers"],
-                         provenance={"config": cfg.as_dict(), "campaign_source": "examples/campaigns/openfoam_halfdiamond"}),
-                               cfg)
+    def build():  # what `aerorom build CONFIG --campaign-in examples/campaigns/openfoam_halfdiamond` makes
+        return build_from_campaign(cfg, campaign, "examples/campaigns/openfoam_halfdiamond")
 
     return build, campaign
 

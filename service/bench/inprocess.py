@@ -300,7 +300,7 @@ def _openfoam_pair(n: int = 200, mach: float = 7.0) -> dict | None:
     """
     from pathlib import Path
 
-    from ..build.builder import build_rom
+    from ..build.builder import build_from_campaign
     from ..build.config import load_config
     from ..campaign.campaign import read_campaign
     from ..campaign.runner import sinusoid_inputs
@@ -312,9 +312,7 @@ def _openfoam_pair(n: int = 200, mach: float = 7.0) -> dict | None:
     if not openfoam_available() or not (folder / "campaign.json").exists():
         return None
     cfg = load_config(root / "examples" / "openfoam_halfdiamond.toml")
-    rom = build_rom(read_campaign(folder), delta=cfg["rom"]["delta"], kriging=cfg["kriging"].as_dict(),
-                    settle_tol=cfg["step_response"]["settle_tol"], seed=cfg["sampling"]["seed"], name=cfg["rom"]["name"],
-                    workers=1)
+    rom = build_from_campaign(cfg, read_campaign(folder), folder)
     fom = create_model(cfg.fom)
     t0 = time.perf_counter()
     fom.steady({"mach": mach}, np.zeros(3))  # the base flow

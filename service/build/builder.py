@@ -34,7 +34,7 @@ from .config import BuildConfig
 from .kriging import fit_surfaces
 from .sampling import sample_points
 
-__all__ = ["run_campaign", "build_rom", "build_from_config", "settled_length", "choose_delta", "q0_at"]
+__all__ = ["run_campaign", "build_rom", "build_from_config", "build_from_campaign", "settled_length", "choose_delta", "q0_at"]
 
 
 def q0_at(q0_machs: np.ndarray, q0_values: np.ndarray, mach: np.ndarray | float) -> np.ndarray:
@@ -407,3 +407,20 @@ def build_from_config(cfg: BuildConfig, *, progress: bool | None = None) -> tupl
     from .unsteady import attach_unsteady
 
     return attach_unsteady(rom, cfg, progress=progress), campaign
+
+
+def build_from_campaign(cfg: BuildConfig, campaign: Campaign, source: str, *,
+                        progress: bool | None = None) -> ReducedOrderModel:
+    """The ROM of ``cfg`` from a campaign read from files (``aerorom build --campaign-in``), ``source`` its folder.
+
+    The same ``[rom]``, ``[kriging]`` and ``[unsteady]`` settings as :func:`build_from_config`;
+    the config's ``[fom]`` is recorded as provenance only.
+    """
+    rom = build_rom(
+        campaign, delta=cfg["rom"]["delta"], kriging=cfg["kriging"].as_dict(),
+        settle_tol=cfg["step_response"]["settle_tol"], seed=cfg["sampling"]["seed"], name=cfg["rom"]["name"],
+        workers=cfg["build"]["workers"], provenance={"config": cfg.as_dict(), "campaign_source": str(source)},
+    )
+    from .unsteady import attach_unsteady
+
+    return attach_unsteady(rom, cfg, progress=progress)

@@ -204,7 +204,7 @@ def _field(cls: str, name: str, dims: str, internal: str, boundary: dict[str, st
 
 def write_case(case: Path, geom: CaseGeometry, mach: float, *, end_time: float, delta_t: float,
                adjustable: bool, max_co: float, write_every: int, probe_every: int,
-               initial: Path | None = None, transient_wall: bool = True) -> None:
+               initial: Path | None = None) -> None:
     """Every dictionary of a run at Mach ``mach``; ``initial`` is a folder of fields to start from.
 
     The airfoil patch takes ``U`` from ``constant/boundaryData`` (transpiration);

@@ -302,13 +302,9 @@ class OpenFoamHalfDiamond(FullOrderModel):
         root = self._work_dir() / "runs"
         root.mkdir(parents=True, exist_ok=True)
         case = Path(tempfile.mkdtemp(prefix="run-", dir=root))
-        try:
-            yield case
-        except BaseException:
-            raise  # a failed run's folder is kept for inspection (its path is in the error)
-        else:
-            if not self.options["keep_runs"]:
-                shutil.rmtree(case, ignore_errors=True)
+        yield case  # a failed run raises here and keeps its folder for inspection (its path is in the error)
+        if not self.options["keep_runs"]:
+            shutil.rmtree(case, ignore_errors=True)
 
     def _work_dir(self) -> Path:
         if self.options["work_dir"]:

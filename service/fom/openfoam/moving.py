@@ -26,9 +26,7 @@ __all__ = ["OpenFoamHalfDiamondMovingMesh"]
 _DYNAMIC_MESH = """dynamicFvMesh dynamicMotionSolverFvMesh;
 motionSolverLibs (fvMotionSolvers);
 motionSolver displacementLaplacian;
-solver displacementLaplacian;
 displacementLaplacianCoeffs { diffusivity uniform; }
-diffusivity uniform;
 """
 
 

@@ -83,9 +83,7 @@ def run_program(case: Path, program: str, *args: str, timeout: float | None = No
 
 def _tail(path: Path, n: int) -> str:
     try:
-        lines = [line for line in path.read_text(errors="replace").splitlines()
-                 if line.strip() and "PWD is not the cwd" not in line and "From function Foam::fileName" not in line
-                 and "in file POSIX.C" not in line and line.strip() != "--> FOAM Warning :"]
+        lines = [line for line in path.read_text(errors="replace").splitlines() if line.strip()]
     except OSError:
         return "(no log)"
     return "\n".join(lines[-n:])
