@@ -190,11 +190,11 @@ class AsyncService:
 
     async def open(self, rom: str, *, variant: str = "corrected", blend: str = "1", out_of_box: str = "clamp",
                    fc_variance: bool = False, convolution: str = "exact", realization_tol: float | None = None,
-                   realization_max_order: int | None = None, instance: str | None = None,
+                   realization_max_order: int | None = None, fc_scheme: str | None = None, instance: str | None = None,
                    timeout: float | None = None, retry_interval: float = 1.0, window: int = 32) -> AsyncSession:
         """As :meth:`aerorom_client.Service.open` (same options), awaited."""
         options = _open_options(variant, blend, out_of_box, fc_variance, convolution, realization_tol,
-                                realization_max_order)
+                                realization_max_order, fc_scheme)
         t = self.sync.timeout if timeout is None else timeout
         reply = await asyncio.to_thread(self.sync._open, rom, options, instance, t)
         s = AsyncSession(self, reply, options, t, retry_interval, window)

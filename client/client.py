@@ -206,10 +206,13 @@ def _floats(x, what: str) -> list:
 
 
 def _open_options(variant: str, blend, out_of_box: str, fc_variance: bool, convolution: str,
-                  realization_tol: float | None, realization_max_order: int | None) -> dict:
-    """The ``options`` of an open request; the convolution options only when not the defaults (so a default
-    open is the same message as before they existed)."""
+                  realization_tol: float | None, realization_max_order: int | None,
+                  fc_scheme: str | None = None) -> dict:
+    """The ``options`` of an open request; the convolution and scheme options only when not the defaults (so a
+    default open is the same message as before they existed)."""
     options = {"variant": variant, "blend": str(blend), "out_of_box": out_of_box, "fc_variance": fc_variance}
+    if fc_scheme is not None:
+        options["fc_scheme"] = fc_scheme
     if convolution != "exact":
         options["convolution"] = convolution
     if realization_tol is not None:
@@ -599,8 +602,9 @@ class Service:
     # -- sessions -------------------------------------------------------------
     def open(self, rom: str, *, variant: str = "corrected", blend: str = "1", out_of_box: str = "clamp",
              fc_variance: bool = False, convolution: str = "exact", realization_tol: float | None = None,
-             realization_max_order: int | None = None, instance: str | None = None, timeout: float | None = None,
-             retry_interval: float = 1.0, rpc: bool = False, window: int = 32, resume: str | None = None) -> Session:
+             realization_max_order: int | None = None, fc_scheme: str | None = None, instance: str | None = None,
+             timeout: float | None = None, retry_interval: float = 1.0, rpc: bool = False, window: int = 32,
+             resume: str | None = None) -> Session:
         """Open a session on ROM ``rom`` (id, name or content hash) on the least-loaded instance serving it.
 
         ``convolution="state-space"`` evaluates the convolution by an ERA
@@ -608,12 +612,15 @@ class Service:
         step-response error, at most ``realization_max_order`` states per mode and
         sign (None: the service's defaults, ``protocol.OPEN_OPTIONS``); one it cannot
         realize is refused (``OptionRejected``, code ``bad_option``).
+        ``fc_scheme``: the correction-factor scheme, one of ``protocol.FC_SCHEMES``
+        (``"steady"`` is the seed's form); ``None`` runs the ROM's own (the catalog's
+        ``fc_scheme``; its ``fc_schemes`` lists what the ROM can run).
         ``resume``: the id of a session lost with a restarted instance that keeps
         snapshots (``--snapshot-dir``); it comes back with its state and its
         ``next_seq`` (see :meth:`Session.resume`). The options are then the snapshot's.
         """
         options = _open_options(variant, blend, out_of_box, fc_variance, convolution, realization_tol,
-                                realization_max_order)
+                                realization_max_order, fc_scheme)
         t = self.timeout if timeout is None else timeout
         reply = self._open(rom, options, instance, t, resume)
         s = Session(self, reply, options, t, retry_interval, rpc=rpc, window=window)

@@ -126,10 +126,14 @@ ERROR_CODES: dict[str, tuple[str, str]] = {
 #: why the service closed a session (the ``closed`` event)
 CLOSE_REASONS = ("closed", "shutdown", "client_gone", "idle")
 
+#: correction-factor schemes a session can ask for (``fc_scheme``; ``None``: the ROM's own, see the catalog)
+FC_SCHEMES = ("steady", "lagged", "augmented")
+
 #: session options accepted by ``open`` and their defaults (``convolution``: ``"exact"`` FIR sum or
-#: ``"state-space"`` ERA realization within ``realization_tol``, at most ``realization_max_order`` states)
+#: ``"state-space"`` ERA realization within ``realization_tol``, at most ``realization_max_order`` states;
+#: ``fc_scheme``: one of ``FC_SCHEMES`` or ``None`` for the ROM's own)
 OPEN_OPTIONS = {"variant": "corrected", "blend": "1", "out_of_box": "clamp", "fc_variance": False,
-                "convolution": "exact", "realization_tol": 1e-6, "realization_max_order": 64}
+                "convolution": "exact", "realization_tol": 1e-6, "realization_max_order": 64, "fc_scheme": None}
 
 #: message name -> schema file in ``schemas/`` (``tests/test_protocol.py`` checks both ways)
 MESSAGES = (
@@ -457,6 +461,10 @@ def parse_open_request(msg: dict) -> tuple[str, str, dict]:
     if type(merged["realization_max_order"]) is not int:
         raise ProtocolError(ErrorCode.BAD_OPTION.value,
                             f"option 'realization_max_order' must be an integer, got {merged['realization_max_order']!r}")
+    if merged["fc_scheme"] is not None and merged["fc_scheme"] not in FC_SCHEMES:
+        raise ProtocolError(ErrorCode.BAD_OPTION.value,
+                            f"option 'fc_scheme' must be one of {list(FC_SCHEMES)} or nil (the ROM's own), "
+                            f"got {merged['fc_scheme']!r}")
     return rom, client, merged
 
 

@@ -67,10 +67,30 @@ def lagging_multi_mach(hypersonic_small):
         residuals[key] = ResidualSet(surfaces=tuple(tuple(surf for _ in range(R)) for _ in range(S)), z_lo=lo, z_hi=hi)
     lagged = replace(base, unsteady=UnsteadyCorrection("lagged", hp, hm))
     augmented = replace(base, unsteady=UnsteadyCorrection("augmented", hp, hm, ("lag", "rate"), residuals))
+    anchored = replace(base, unsteady=UnsteadyCorrection("augmented", hp, hm, ("lag", "rate"),
+                                                         anchored_residuals(residuals, rom, rng, p)))
     out = {}
-    for name, r in (("steady", base), ("lagged", lagged), ("augmented", augmented)):
+    for name, r in (("steady", base), ("lagged", lagged), ("augmented", augmented), ("anchored", anchored)):
         r = r.validate()
         out[name] = replace(r, content_hash=content_hash(r))
+    return out
+
+
+def anchored_residuals(residuals, rom, rng, p, B=None):
+    """``residuals`` in the anchored form: A surfaces (over z without Mach) at step Mach 6 for s = 0, so Mach 6
+    sees A only and Mach >= 7 (taper 0.25 of width 4) A + B; ``B`` replaces the B surfaces if given."""
+    out = {}
+    S = rom.step_machs.size
+    for key, rs in residuals.items():
+        R = len(rs.surfaces[0])
+        d_a = rs.z_lo.size - 1
+        za = rng.uniform(np.delete(rs.z_lo, 0), np.delete(rs.z_hi, 0), (30, d_a))
+        surf_a = refit_with_theta(np.full(d_a, 0.5), za, 1e-3 * rng.standard_normal((p, 30)))
+        am, aw = np.full((S, R), np.nan), np.full((S, R), np.nan)
+        am[0, :], aw[0, :] = 6.0, 4.0
+        out[key] = replace(rs, anchors=tuple(tuple(surf_a if s == 0 else None for _ in range(R)) for s in range(S)),
+                           anchor_mach=am, anchor_width=aw, anchor_taper=0.25, mach_index=0,
+                           **({} if B is None else {"surfaces": B}))
     return out
 
 
@@ -139,7 +159,7 @@ def test_held_inputs_on_a_multi_mach_rom_give_the_seed_fc(lagging_multi_mach):
     X = np.repeat(row, 60, axis=0)
     X[:20, 1:] *= np.linspace(0.0, 1.0, 20)[:, None]
     seed = Simulation(lagging_multi_mach["steady"]).run(X[:, :1], X[:, 1:])
-    for scheme in ("lagged", "augmented"):
+    for scheme in ("lagged", "augmented", "anchored"):
         res = Simulation(lagging_multi_mach[scheme]).run(X[:, :1], X[:, 1:])
         assert res.fc[-5:].tobytes() == seed.fc[-5:].tobytes(), scheme
         assert not np.array_equal(res.fc[:20], seed.fc[:20]), scheme
@@ -156,7 +176,7 @@ def test_a_linear_system_has_fc_one_under_every_scheme(riccati_linear, riccati_l
 
 # -- causality, streaming, batch, state -----------------------------------------------------------------
 @settings(max_examples=10, deadline=None)
-@given(seed=st.integers(0, 10_000), k=st.integers(1, 80), scheme=st.sampled_from(["lagged", "augmented"]))
+@given(seed=st.integers(0, 10_000), k=st.integers(1, 80), scheme=st.sampled_from(["lagged", "augmented", "anchored"]))
 def test_a_step_does_not_depend_on_later_inputs(lagging_multi_mach, seed, k, scheme):
     rng = np.random.default_rng(seed)
     X = hypersonic_rows(rng, 90)
@@ -179,8 +199,8 @@ def test_causal_on_the_circuit(riccati_augmented):
         assert a[:700].tobytes() == b[:700].tobytes() and not np.array_equal(a[700:], b[700:])
 
 
-@settings(max_examples=10, deadline=None)
-@given(B=st.integers(1, 6), seed=st.integers(0, 10_000), scheme=st.sampled_from(["lagged", "augmented"]),
+@settings(max_examples=15, deadline=None)
+@given(B=st.integers(1, 6), seed=st.integers(0, 10_000), scheme=st.sampled_from(["lagged", "augmented", "anchored"]),
        blend=st.sampled_from(["1", "2"]), policy=st.sampled_from(["clamp", "extrapolate"]))
 def test_streaming_equals_run_equals_batch_bit_for_bit(lagging_multi_mach, B, seed, scheme, blend, policy):
     rom = lagging_multi_mach[scheme]
@@ -314,3 +334,34 @@ def test_an_augmented_rom_runs_sets_without_residuals_lagged(lagging_multi_mach)
     assert Simulation(only_fom, variant="B")._uc.scheme == "lagged"
     with pytest.raises(ValueError, match="correction set 'simplified'"):
         Simulation(only_fom, variant="B", fc_scheme="augmented")
+
+
+def test_anchored_residuals_see_only_the_anchor_surface_at_the_step_mach(lagging_multi_mach):
+    """E = A + psi B: at the step Mach (psi = 0) the B surfaces do not matter; from the taper on they do, fully."""
+    rom = lagging_multi_mach["anchored"]
+    rng = np.random.default_rng(11)
+    p = rom.step_plus.shape[-1]
+    rs = rom.unsteady.residuals["fom"]
+    d_z = rs.z_lo.size
+    z = rng.uniform(rs.z_lo, rs.z_hi, (30, d_z))
+    other_b = refit_with_theta(np.full(d_z, 0.5), z, 1e-2 * rng.standard_normal((p, 30)))
+    grid = tuple(tuple(other_b for _ in row) for row in rs.surfaces)
+    swapped = replace(rom, unsteady=replace(rom.unsteady, residuals={
+        k: replace(v, surfaces=grid) for k, v in rom.unsteady.residuals.items()}))
+    X = hypersonic_rows(rng, 80)
+    for mach, same in ((6.0, True), (6.5, False), (7.0, False)):
+        X[:, 0] = mach
+        a = Simulation(rom, blend="2").run(X[:, :1], X[:, 1:]).fc
+        b = Simulation(swapped, blend="2").run(X[:, :1], X[:, 1:]).fc
+        assert np.array_equal(a, b) == same, mach  # on step Mach 6 only s = 0 is evaluated
+    assert rs.taper(0, 0, 6.0) == 0.0 and rs.taper(0, 0, 7.0) == 1.0 and rs.taper(0, 0, 5.0) == 1.0
+    assert 0.0 < rs.taper(0, 0, 6.5) < 1.0
+
+
+def test_anchored_residuals_survive_the_rom_file_bit_for_bit(lagging_multi_mach):
+    rom = lagging_multi_mach["anchored"]
+    back = rom_from_bytes(rom_bytes(rom))
+    assert back.content_hash == rom.content_hash and back.unsteady.residuals["fom"].anchors[1][0] is None
+    X = hypersonic_rows(np.random.default_rng(5), 60)
+    assert Simulation(back).run(X[:, :1], X[:, 1:]).outputs.tobytes() == \
+        Simulation(rom).run(X[:, :1], X[:, 1:]).outputs.tobytes()

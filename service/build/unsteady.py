@@ -31,7 +31,7 @@ from ..online.unsteady_correction import EXTRA_INPUTS, SCHEMES, ResidualSet, Uns
 from ..options import Options
 from ..rom.model import ReducedOrderModel
 
-__all__ = ["declare_options", "attach_unsteady", "run_features", "farthest_points"]
+__all__ = ["declare_options", "attach_unsteady", "run_features", "farthest_points", "anchored_regions"]
 
 
 def declare_options(opts: Options) -> None:
@@ -56,6 +56,12 @@ def declare_options(opts: Options) -> None:
     opts.declare("anchor_runs", 8, types=int, check=lambda v: v >= 0, check_desc="must be >= 0",
                  desc="'augmented': further training runs at each step-response Mach (where the ROM's linear part is "
                  "exact and the residual should vanish), Latin hypercube over amplitudes and omega.")
+    opts.declare("anchor_taper", 0.25, types=float, check=lambda v: 0.0 <= v <= 1.0,
+                 check_desc="must be in [0, 1]",
+                 desc="'augmented': anchored residuals. Where a Mach region has a step Mach as an edge, its residual "
+                 "is A + psi B: A fitted on the anchor runs at that Mach only (where the linear part is exact), B on "
+                 "what the region's other runs leave, psi rising smoothly from 0 at the step Mach to 1 at this "
+                 "fraction of the region's width. 0: one surface over the whole region.")
     opts.declare("n_steps", 500, types=int, check=lambda v: v >= 2, check_desc="must be >= 2",
                  desc="'augmented': steps per training run.")
     opts.declare("n_points", 400, types=int, check=lambda v: v >= 2, check_desc="must be >= 2",
@@ -112,8 +118,13 @@ def run_features(rom: ReducedOrderModel, resolved, conditions: np.ndarray, q: np
     return yc, qe, r, qr, v
 
 
-def _training(rom, key, cases, histories, hp, hm, extra):
-    """Candidate coordinates and residual targets per (step Mach, region)."""
+def _training(rom, key, cases, histories, hp, hm, extra, anchor_of):
+    """Candidate coordinates, residual targets and anchor flags per (step Mach, region).
+
+    ``anchor_of[j]`` is the step Mach index case ``j`` was run at as an anchor
+    (or ``None``); an anchor case contributes to every region that has its step
+    Mach as an edge, each with that region's seed surface.
+    """
     from .builder import q0_at
 
     nc = len(rom.conditions)
@@ -122,9 +133,10 @@ def _training(rom, key, cases, histories, hp, hm, extra):
     R = cs.region_edges.size - 1
     Z = {(s, r): [] for s in range(S) for r in range(R)}
     T = {(s, r): [] for s in range(S) for r in range(R)}
+    A = {(s, r): [] for s in range(S) for r in range(R)}
     has_mach = rom.blend_condition is not None
     mi = rom.conditions.index(rom.blend_condition) if has_mach else None
-    for case, y in zip(cases, histories):
+    for j, (case, y) in enumerate(zip(cases, histories)):
         q = case.inputs(rom.dt)
         N = q.shape[0]
         cond = np.tile(np.asarray(case.conditions, dtype=np.float64), (N, 1))
@@ -133,18 +145,28 @@ def _training(rom, key, cases, histories, hp, hm, extra):
         if has_mach:
             mach = cond[:, mi]
             q0 = q0_at(rom.q0_machs, rom.q0_values, mach)
-            region = int(cs.region_of(float(mach[0])))
+            regions = {int(cs.region_of(float(mach[0])))}
+            if anchor_of[j] is not None:
+                regions |= set(anchored_regions(cs.region_edges, float(rom.step_machs[anchor_of[j]])))
         else:
             q0 = np.broadcast_to(rom.q0_values[0], y.shape)
-            region = 0
+            regions = {0}
         for s in range(S):
             pts = np.concatenate([cond, qe[:, s]], axis=1)
-            base = cs.surfaces[s][region].predict(pts)
-            target = (y - q0 + rom.delta) / (yc[:, s] + rom.delta) - base
             cols = [pts] + [{"lag": lag[:, s], "rate": v, "lagrate": lag_rate[:, s]}[e] for e in extra]
-            Z[(s, region)].append(np.concatenate(cols, axis=1))
-            T[(s, region)].append(target)
-    return Z, T
+            z = np.concatenate(cols, axis=1)
+            for region in sorted(regions):
+                base = cs.surfaces[s][region].predict(pts)
+                Z[(s, region)].append(z)
+                T[(s, region)].append((y - q0 + rom.delta) / (yc[:, s] + rom.delta) - base)
+                A[(s, region)].append(np.full(N, anchor_of[j] == s))
+    return Z, T, A
+
+
+def anchored_regions(edges: np.ndarray, mach: float) -> list[int]:
+    """Regions with ``mach`` as one of their (finite) edges."""
+    return [r for r in range(edges.size - 1) if mach in (float(edges[r]), float(edges[r + 1]))
+            and np.isfinite(edges[r]) and np.isfinite(edges[r + 1])]
 
 
 def attach_unsteady(rom: ReducedOrderModel, cfg, *, progress: bool | None = None) -> ReducedOrderModel:
@@ -168,18 +190,23 @@ def attach_unsteady(rom: ReducedOrderModel, cfg, *, progress: bool | None = None
             raise ValueError("[unsteady] scheme 'augmented' needs omega = [lo, hi] (rad/s) for its training runs")
         omega = tuple(map(float, opts["omega"]))
         cases = sinusoid_cases(rom, opts["n_runs"], omega=omega, n_steps=opts["n_steps"], seed=opts["seed"])
+        anchor_of: list[int | None] = [None] * len(cases)
         if rom.blend_condition is not None and opts["anchor_runs"] > 0:
             for s, ms in enumerate(rom.step_machs):
                 lo, hi = rom.box()[rom.blend_condition]
                 if not lo <= ms <= hi:
                     continue
                 box = {rom.blend_condition: (float(ms), float(ms))}
-                cases += sinusoid_cases(rom, opts["anchor_runs"], omega=omega, n_steps=opts["n_steps"],
-                                        amplitude_box=box, seed=opts["seed"] + 1 + s)
+                more = sinusoid_cases(rom, opts["anchor_runs"], omega=omega, n_steps=opts["n_steps"],
+                                      amplitude_box=box, seed=opts["seed"] + 1 + s)
+                cases += more
+                anchor_of += [s] * len(more)
+        taper = float(opts["anchor_taper"])
+        mi = rom.conditions.index(rom.blend_condition) if rom.blend_condition is not None else -1
         b = cfg["build"]
         cache = (b["cache_dir"] or default_cache_dir()) if b["cache"] else None
         t0 = time.perf_counter()
-        jobs, boxes = [], {}
+        jobs, boxes, anchor_jobs, pending = [], {}, [], {}
         for key in opts["sources"]:
             settings = cfg.fom if key == "fom" else cfg.simplified
             if key not in rom.corrections or settings is None:
@@ -189,14 +216,28 @@ def attach_unsteady(rom: ReducedOrderModel, cfg, *, progress: bool | None = None
             executor = b.as_dict().get("executor", "")
             hist = run_all(settings, specs, workers=b["workers"], cache_dir=cache, progress=progress,
                            label=f"unsteady training runs ({key})", **({"executor": executor} if executor else {}))
-            Z, T = _training(rom, key, cases, hist, hp, hm, extra)
+            Z, T, A = _training(rom, key, cases, hist, hp, hm, extra, anchor_of)
+            edges = rom.corrections[key].region_edges
             for sr in Z:
                 if not Z[sr]:
                     raise ValueError(f"[unsteady] no training run falls in Mach region {sr[1]}; raise n_runs")
-                z, t = np.concatenate(Z[sr]), np.concatenate(T[sr])
-                idx = farthest_points(z, opts["n_points"])
-                jobs.append(((key, *sr), z[idx], np.ascontiguousarray(t[idx].T)))
-                lo, hi = z[idx].min(axis=0), z[idx].max(axis=0)
+                z, t, is_anchor = np.concatenate(Z[sr]), np.concatenate(T[sr]), np.concatenate(A[sr])
+                anchored = taper > 0.0 and is_anchor.any() and (~is_anchor).any() \
+                    and sr[1] in anchored_regions(edges, float(rom.step_machs[sr[0]]))
+                if anchored:
+                    za, ta = z[is_anchor], t[is_anchor]
+                    ia = farthest_points(np.delete(za, mi, axis=1), opts["n_points"])
+                    anchor_jobs.append(((key, *sr), np.delete(za, mi, axis=1)[ia], np.ascontiguousarray(ta[ia].T)))
+                    z, t = z[~is_anchor], t[~is_anchor]
+                    ib = farthest_points(z, opts["n_points"])
+                    pending[(key, *sr)] = (z[ib], t[ib], mi)
+                    zs = [za[ia], z[ib]]
+                else:
+                    idx = farthest_points(z, opts["n_points"])
+                    jobs.append(((key, *sr), z[idx], np.ascontiguousarray(t[idx].T)))
+                    zs = [z[idx]]
+                zc = np.concatenate(zs)
+                lo, hi = zc.min(axis=0), zc.max(axis=0)
                 d0 = len(rom.conditions) + len(rom.modes)
                 lo[d0:], hi[d0:] = np.minimum(lo[d0:], 0.0), np.maximum(hi[d0:], 0.0)
                 old = boxes.get(key)
@@ -205,18 +246,39 @@ def attach_unsteady(rom: ReducedOrderModel, cfg, *, progress: bool | None = None
         fit_kw = dict(corr="squar_exp", poly=opts["poly"], n_start=opts["n_start"], hyper_opt="Cobyla",
                       nugget=opts["nugget"], seed=opts["seed"])
         t1 = time.perf_counter()
-        fitted = _fit_all(jobs, fit_kw, cfg["build"]["workers"])
+        workers = cfg["build"]["workers"]
+        anchors_fit = _fit_all(anchor_jobs, fit_kw, workers) if anchor_jobs else {}
+        for k, (zb, tb, col) in pending.items():
+            # B learns what the anchor surface A (fitted at the step Mach) leaves, in the region's other runs;
+            # z is clipped to the box as online
+            zc = np.clip(zb, boxes[k[0]][0], boxes[k[0]][1])
+            tb = tb - anchors_fit[k].predict(np.delete(zc, col, axis=1))
+            jobs.append((k, zb, np.ascontiguousarray(tb.T)))
+        fitted = _fit_all(jobs, fit_kw, workers)
         S = rom.step_machs.size
         for key in boxes:
-            R = rom.corrections[key].region_edges.size - 1
+            edges = rom.corrections[key].region_edges
+            R = edges.size - 1
+            kw: dict[str, Any] = {}
+            if any((key, s, r) in anchors_fit for s in range(S) for r in range(R)):
+                am = np.full((S, R), np.nan)
+                aw = np.full((S, R), np.nan)
+                for s in range(S):
+                    for r in range(R):
+                        if (key, s, r) in anchors_fit:
+                            am[s, r] = float(rom.step_machs[s])
+                            aw[s, r] = float(edges[r + 1] - edges[r])
+                kw = dict(anchors=tuple(tuple(anchors_fit.get((key, s, r)) for r in range(R)) for s in range(S)),
+                          anchor_mach=am, anchor_width=aw, anchor_taper=taper, mach_index=mi)
             residuals[key] = ResidualSet(
                 surfaces=tuple(tuple(fitted[(key, s, r)] for r in range(R)) for s in range(S)),
-                z_lo=boxes[key][0].astype(np.float64), z_hi=boxes[key][1].astype(np.float64))
+                z_lo=boxes[key][0].astype(np.float64), z_hi=boxes[key][1].astype(np.float64), **kw)
         if not residuals:
             raise ValueError("[unsteady] scheme 'augmented': none of the sources "
                              f"{opts['sources']} has a correction set and a model to run")
         prov.update(extra_inputs=list(extra), n_runs=len(cases), n_steps=opts["n_steps"],
                     omega=list(opts["omega"]), n_points=opts["n_points"], nugget=opts["nugget"], seed=opts["seed"],
+                    anchor_taper=taper,
                     sources=sorted(residuals), feature_seconds=round(features_s, 2),
                     fit_seconds=round(time.perf_counter() - t1, 2))
     uc = UnsteadyCorrection(scheme=scheme, lag_plus=hp, lag_minus=hm, extra_inputs=extra, residuals=residuals)

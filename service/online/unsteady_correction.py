@@ -107,11 +107,36 @@ def _lag_one(step: np.ndarray, scale: np.ndarray, keep: np.ndarray) -> np.ndarra
 
 @dataclass(frozen=True, eq=False)
 class ResidualSet:
-    """The "augmented" scheme's surfaces ``E[s][r]`` for one correction set, and the box ``z`` is clipped to."""
+    """The "augmented" scheme's surfaces ``E[s][r]`` for one correction set, and the box ``z`` is clipped to.
+
+    Anchored form (``anchors[s][r]`` not ``None``; region ``r`` has the step
+    Mach ``M_s`` as an edge): ``E = A(z') + psi(phi) B(z)``, where ``A`` was
+    fitted on runs *at* ``M_s`` only (``z'`` is ``z`` without the Mach column),
+    where the ROM's linear part is exact, and ``B`` on the rest of what the runs
+    in the region leave, ``phi = |M - M_s| / anchor_width`` and ``psi`` the
+    smoothstep of ``phi / anchor_taper`` (0 at ``M_s``, 1 from
+    ``anchor_taper``). At the step Mach the residual is what runs there
+    showed, not an interpolation through the blend error of the neighbours.
+    """
 
     surfaces: tuple[tuple[KrigingSurfaces, ...], ...]
     z_lo: np.ndarray  # (d_z,): conditions, q_eff, then the extra inputs per mode
     z_hi: np.ndarray
+    anchors: tuple[tuple[KrigingSurfaces | None, ...], ...] | None = None
+    anchor_mach: np.ndarray | None = None  # (S, R) M_s where anchored, NaN elsewhere
+    anchor_width: np.ndarray | None = None  # (S, R) region width where anchored
+    anchor_taper: float = 0.25
+    mach_index: int = -1  # column of the blend condition in z (-1: none)
+
+    def anchor(self, s: int, r: int) -> KrigingSurfaces | None:
+        return None if self.anchors is None else self.anchors[s][r]
+
+    def taper(self, s: int, r: int, mach: np.ndarray | float):
+        """``psi(phi)`` of the anchored form of ``(s, r)`` at ``mach`` (scalar or array)."""
+        t = np.abs(np.asarray(mach, dtype=np.float64) - self.anchor_mach[s, r]) / (
+            self.anchor_width[s, r] * self.anchor_taper)
+        t = np.minimum(t, 1.0)
+        return t * t * (3.0 - 2.0 * t)
 
 
 @dataclass(frozen=True, eq=False)
@@ -152,6 +177,24 @@ class UnsteadyCorrection:
                     if surf.theta.shape != (p, d_z):
                         raise ValueError(f"unsteady residual surface of {key!r} is over {surf.theta.shape[1]} inputs "
                                          f"for {surf.theta.shape[0]} outputs, expected {d_z} and {p}")
+            if rs.anchors is not None:
+                if rs.mach_index < 0 or rs.mach_index >= len(rom.conditions) or rs.anchor_mach is None \
+                        or rs.anchor_width is None or not rs.anchor_taper > 0.0:
+                    raise ValueError(f"unsteady anchored residuals of {key!r} need a Mach column, the step Machs, "
+                                     "region widths and a taper > 0")
+                if len(rs.anchors) != S or any(len(row) != R for row in rs.anchors) \
+                        or rs.anchor_mach.shape != (S, R) or rs.anchor_width.shape != (S, R):
+                    raise ValueError(f"unsteady anchor surfaces of {key!r} must be {S} step Machs x {R} regions")
+                for s_, row in enumerate(rs.anchors):
+                    for r_, surf in enumerate(row):
+                        if surf is None:
+                            continue
+                        if surf.theta.shape != (p, d_z - 1):
+                            raise ValueError(f"unsteady anchor surface of {key!r} must be over {d_z - 1} inputs "
+                                             f"for {p} outputs")
+                        if not (np.isfinite(rs.anchor_mach[s_, r_]) and rs.anchor_width[s_, r_] > 0.0):
+                            raise ValueError(f"unsteady anchor surface of {key!r} at ({s_}, {r_}) has no step Mach "
+                                             "or width")
             for a in (rs.z_lo, rs.z_hi):
                 if not isinstance(a, np.ndarray) or a.shape != (d_z,) or not np.all(np.isfinite(a)):
                     raise ValueError(f"unsteady residual box of {key!r} must be finite of shape ({d_z},)")
@@ -166,6 +209,13 @@ class UnsteadyCorrection:
             rs = self.residuals[key]
             res[key] = {"surfaces": [[f"{_PREFIX}/residual/{key}/s{s}/r{r}" for r in range(len(row))]
                                      for s, row in enumerate(rs.surfaces)]}
+            if rs.anchors is not None:
+                res[key].update(
+                    anchors=[[None if a is None else f"{_PREFIX}/residual/{key}/s{s}/a{r}" for r, a in enumerate(row)]
+                             for s, row in enumerate(rs.anchors)],
+                    anchor_mach=[[None if not np.isfinite(v) else float(v) for v in row] for row in rs.anchor_mach],
+                    anchor_width=[[None if not np.isfinite(v) else float(v) for v in row] for row in rs.anchor_width],
+                    anchor_taper=float(rs.anchor_taper), mach_index=int(rs.mach_index))
         return {"scheme": self.scheme, "extra_inputs": list(self.extra_inputs), "residuals": res}
 
     def to_arrays(self) -> dict[str, np.ndarray]:
@@ -174,10 +224,12 @@ class UnsteadyCorrection:
             rs = self.residuals[key]
             arrays[f"{_PREFIX}/residual/{key}/z_lo"] = rs.z_lo
             arrays[f"{_PREFIX}/residual/{key}/z_hi"] = rs.z_hi
-            for s, row in enumerate(entry["surfaces"]):
-                for r, sp in enumerate(row):
-                    for name, a in rs.surfaces[s][r].to_arrays().items():
-                        arrays[f"{sp}/{name}"] = np.asarray(a)
+            for grid, surfs in ((entry["surfaces"], rs.surfaces), (entry.get("anchors"), rs.anchors)):
+                for s, row in enumerate(grid or ()):
+                    for r, sp in enumerate(row):
+                        if sp is not None:
+                            for name, a in surfs[s][r].to_arrays().items():
+                                arrays[f"{sp}/{name}"] = np.asarray(a)
         return arrays
 
     @classmethod
@@ -190,16 +242,33 @@ class UnsteadyCorrection:
         if not isinstance(extra, list) or not all(isinstance(e, str) for e in extra) or not isinstance(res_spec, dict):
             raise ValueError("manifest field 'unsteady_correction' has malformed 'extra_inputs' or 'residuals'")
         residuals = {}
+        def surface(sp):
+            if sp is None:
+                return None
+            if not isinstance(sp, str):
+                raise ValueError("manifest field 'unsteady_correction' names a surface with a non-string")
+            return KrigingSurfaces.from_arrays({n[len(sp) + 1 :]: a for n, a in arrays.items() if n.startswith(sp + "/")})
+
+        def grid_of(v):
+            if v is None:
+                return np.full((0, 0), np.nan)
+            return np.array([[np.nan if x is None else float(x) for x in row] for row in v], dtype=np.float64)
+
         for key, spec in res_spec.items():
-            grid = spec["surfaces"]
-            surfaces = tuple(
-                tuple(KrigingSurfaces.from_arrays({n[len(sp) + 1 :]: a for n, a in arrays.items() if n.startswith(sp + "/")})
-                      for sp in row)
-                for row in grid
-            )
+            surfaces = tuple(tuple(surface(sp) for sp in row) for row in spec["surfaces"])
+            if any(a is None for row in surfaces for a in row):
+                raise ValueError("manifest field 'unsteady_correction' lacks a residual surface")
+            extra_kw = {}
+            if spec.get("anchors") is not None:
+                extra_kw = dict(anchors=tuple(tuple(surface(sp) for sp in row) for row in spec["anchors"]),
+                                anchor_mach=grid_of(spec.get("anchor_mach")),
+                                anchor_width=grid_of(spec.get("anchor_width")),
+                                anchor_taper=float(spec.get("anchor_taper", 0.0)),
+                                mach_index=int(spec.get("mach_index", -1)))
             residuals[key] = ResidualSet(surfaces=surfaces,
                                          z_lo=np.asarray(arrays[f"{_PREFIX}/residual/{key}/z_lo"], dtype=np.float64),
-                                         z_hi=np.asarray(arrays[f"{_PREFIX}/residual/{key}/z_hi"], dtype=np.float64))
+                                         z_hi=np.asarray(arrays[f"{_PREFIX}/residual/{key}/z_hi"], dtype=np.float64),
+                                         **extra_kw)
         return cls(scheme=entry["scheme"], lag_plus=np.asarray(arrays[f"{_PREFIX}/lag_plus"]),
                    lag_minus=np.asarray(arrays[f"{_PREFIX}/lag_minus"]), extra_inputs=tuple(extra),
                    residuals=residuals)
@@ -279,9 +348,14 @@ class UnsteadyState:
             p = self.residual.surfaces[0][0].n_outputs
             self._res_a, self._res_b = np.zeros(p), np.zeros(p)
             self._work = {}
-            for row in self.residual.surfaces:
-                for surf in row:
-                    self._work[id(surf)] = surf.workspace()
+            for grid in (self.residual.surfaces, self.residual.anchors or ()):
+                for row in grid:
+                    for surf in row:
+                        if surf is not None:
+                            self._work[id(surf)] = surf.workspace()
+            if self.residual.anchors is not None:
+                self._keep = np.delete(np.arange(d_z), self.residual.mach_index)
+                self._za, self._za0 = np.zeros(d_z - 1), np.zeros(d_z - 1)
 
     def reset(self) -> None:
         self._acc.fill(0.0)
@@ -358,6 +432,16 @@ class UnsteadyState:
         res.predict_into(self._z, a, wk)
         res.predict_into(self._z0, b, wk)
         np.subtract(a, b, out=a)
+        anc = self.residual.anchor(s, region)
+        if anc is not None:
+            np.multiply(a, float(self.residual.taper(s, region, pt[self.residual.mach_index])), out=a)
+            np.add(fc, a, out=fc)
+            wk = self._work[id(anc)]
+            np.take(self._z, self._keep, out=self._za)
+            np.take(self._z0, self._keep, out=self._za0)
+            anc.predict_into(self._za, a, wk)
+            anc.predict_into(self._za0, b, wk)
+            np.subtract(a, b, out=a)
         np.add(fc, a, out=fc)
 
     def state(self) -> dict[str, np.ndarray]:
@@ -396,5 +480,13 @@ def fc_many(states: Sequence[UnsteadyState], s: int, region: int, surf: KrigingS
         st._coords(s, pts[j], Z[j], Z0[j])
     a = res.predict(Z)
     np.subtract(a, res.predict(Z0), out=a)
+    rs = first.residual
+    anc = rs.anchor(s, region)
+    if anc is not None:
+        np.multiply(a, rs.taper(s, region, pts[:, rs.mach_index])[:, None], out=a)
+        np.add(fc, a, out=fc)
+        keep = first._keep
+        a = anc.predict(Z[:, keep])
+        np.subtract(a, anc.predict(Z0[:, keep]), out=a)
     np.add(fc, a, out=fc)
     return fc

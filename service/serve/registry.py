@@ -35,6 +35,14 @@ def variants_of(rom: ReducedOrderModel) -> list[str]:
     return out
 
 
+def fc_schemes_of(rom: ReducedOrderModel) -> list[str]:
+    """The correction-factor schemes a session of ``rom`` can ask for ('augmented' needs residual surfaces)."""
+    out = ["steady", "lagged"]
+    if rom.unsteady is not None and rom.unsteady.residuals:
+        out.append("augmented")
+    return out
+
+
 @dataclass(frozen=True)
 class RomEntry:
     id: str
@@ -56,6 +64,8 @@ class RomEntry:
             "step_machs": [finite_or_none(float(m)) for m in rom.step_machs] if rom.conditions else [],
             "memory_length": int(rom.memory_length),
             "variants": variants_of(rom),
+            "fc_scheme": rom.unsteady.scheme if rom.unsteady is not None else "steady",
+            "fc_schemes": fc_schemes_of(rom),
         }
 
 

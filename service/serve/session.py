@@ -57,6 +57,7 @@ def make_simulation(entry: RomEntry, options: dict) -> Simulation:
             fc_variance=options["fc_variance"], convolution=options.get("convolution", "exact"),
             realization_tol=options.get("realization_tol", 1e-6),
             realization_max_order=options.get("realization_max_order", 64),
+            fc_scheme=options.get("fc_scheme"),
         )
         return Simulation(entry.rom, opts)
     except RealizationError as e:
