@@ -30,15 +30,16 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 DOC = ROOT / "docs" / "studies" / "unsteady-correction.md"
 FIG = ROOT / "docs" / "studies" / "figures"
-SCHEMES = ("steady", "lagged", "augmented")
-LABEL = {"steady": "seed (steady)", "lagged": "lagged", "augmented": "augmented"}
-COLOR = {"steady": "tab:red", "lagged": "tab:blue", "augmented": "tab:green"}
+SCHEMES = ("steady", "lagged", "augmented", "default")  # "default": the ROM's own (per output, as built)
+LABEL = {"steady": "seed (steady)", "lagged": "lagged", "augmented": "augmented", "default": "default (per output)"}
+COLOR = {"steady": "tab:red", "lagged": "tab:blue", "augmented": "tab:green", "default": "k"}
+STYLE = {"steady": "-", "lagged": "-", "augmented": "-", "default": ":"}
 
 RICCATI = "examples/riccati.toml"
 RICCATI_ALPHAS = (4.0, 2.0, 1.0, 0.5, 0.2, 0.1)
-RICCATI_AUG = ["unsteady.scheme=augmented", "unsteady.omega=[0.1, 3.0]", "unsteady.n_runs=24",
-               "unsteady.n_steps=3000", "unsteady.n_points=300"]
-HYP_AUG = ["unsteady.scheme=augmented", "unsteady.omega=[30.0, 2400.0]"]
+RICCATI_AUG: list[str] = []  # examples/riccati.toml and the hypersonic configs carry their [unsteady] section
+HYP_AUG: list[str] = []
+OPENFOAM = "examples/openfoam_halfdiamond.toml"
 K_VALUES = (0.035, 0.07, 0.14, 0.21, 0.35, 0.5, 0.7)
 WING = "examples/agard_wing_subsonic.toml"
 WING_MACHS = (0.3, 0.6, 0.9)
@@ -56,13 +57,13 @@ def build(config: str, overrides: list[str]):
     return rom, campaign, time.perf_counter() - t0
 
 
-def evaluate(rom, settings, cases, keep=()):
+def evaluate(rom, settings, cases, keep=(), truth=None):
     """L1/Linf ``(n_cases, p)`` per scheme, and the histories of the cases in ``keep``."""
     from aerorom_service.metrics import l1_error, linf_error
     from aerorom_service.online.evaluator import Simulation
     from aerorom_service.validation import truth_runs
 
-    truth = truth_runs(settings, rom.conditions, cases, progress=False)
+    truth = truth_runs(settings, rom.conditions, cases, progress=False) if truth is None else truth
     out = {"l1": {s: [] for s in SCHEMES}, "linf": {s: [] for s in SCHEMES}}
     hist = {}
     for i, (c, tr) in enumerate(zip(cases, truth)):
@@ -71,7 +72,10 @@ def evaluate(rom, settings, cases, keep=()):
         if i in keep:
             hist[i] = {"truth": tr}
         for s in SCHEMES:
-            y = Simulation(rom, fc_scheme=s).run(cond, q).outputs
+            try:
+                y = Simulation(rom, fc_scheme=None if s == "default" else s).run(cond, q).outputs
+            except ValueError:  # 'augmented' on a ROM without residual surfaces
+                y = np.full_like(tr, np.nan)
             out["l1"][s].append(l1_error(y, tr).tolist())
             out["linf"][s].append(linf_error(y, tr).tolist())
             if i in keep:
@@ -89,7 +93,7 @@ def per_step_us(rom, case, repeats: int = 3) -> dict[str, float]:
     for s in SCHEMES:
         best = np.inf
         for _ in range(repeats):
-            sim = Simulation(rom, fc_scheme=s)
+            sim = Simulation(rom, fc_scheme=None if s == "default" else s)
             t0 = time.perf_counter()
             sim.run(cond, q)
             best = min(best, time.perf_counter() - t0)
@@ -102,8 +106,8 @@ def save_hist(work: Path, name: str, hist: dict) -> None:
         np.savez(work / f"{name}_case{i}.npz", **h)  # plain float arrays: no pickle
 
 
-def family(name, config, overrides, rom, campaign, seconds, cases, ks, work, keep=(), timing_case=None):
-    ev, hist = evaluate(rom, campaign.provenance["fom"]["settings"], cases, keep)
+def family(name, config, overrides, rom, campaign, seconds, cases, ks, work, keep=(), timing_case=None, truth=None):
+    ev, hist = evaluate(rom, None if campaign is None else campaign.provenance["fom"]["settings"], cases, keep, truth)
     save_hist(work, name, hist)
     rec = {"name": name, "config": config, "overrides": overrides, "outputs": list(rom.outputs),
            "cases": [{"conditions": list(c.conditions), "peaks": list(c.peaks), "omegas": list(c.omegas),
@@ -114,6 +118,25 @@ def family(name, config, overrides, rom, campaign, seconds, cases, ks, work, kee
         rec["us_per_step"] = per_step_us(rom, cases[timing_case])
     print(f"  {name}: {len(cases)} cases", flush=True)
     return rec
+
+
+def openfoam_family(work: Path) -> dict:
+    """The OpenFOAM ROM of the stored campaign on its 20 stored OpenFOAM validation runs (no CFD run here)."""
+    sys.path.insert(0, str(ROOT / "examples"))
+    from openfoam_study import CAMPAIGN, rom_from_stored_campaign
+
+    from aerorom_service.validation import SinusoidCase
+
+    t0 = time.perf_counter()
+    rom = rom_from_stored_campaign()
+    sec = time.perf_counter() - t0
+    data = np.load(CAMPAIGN / "validation.npz", allow_pickle=False)
+    truth = list(data["truth"])
+    n = data["truth"].shape[1]
+    cases = [SinusoidCase(tuple(c), tuple(a), tuple(w), n, tuple(o) if any(o) else (), tuple(p) if any(p) else ())
+             for c, a, w, o, p in zip(*(data[k].tolist() for k in ("conditions", "amplitudes", "omegas", "offsets",
+                                                                   "phases")))]
+    return family("openfoam", OPENFOAM, [], rom, None, sec, cases, [None] * len(cases), work, truth=truth)
 
 
 def hyp_k(mach: float, omega: float) -> float:
@@ -177,10 +200,14 @@ def run_all(work: Path, quick: bool) -> dict:
     cases = sinusoid_cases(rom, 6 if quick else 24, omega=(150.0, 400.0), n_steps=n_w, seed=7)
     fam["wing_lhs"] = family("wing_lhs", WING, over, rom, camp, sec, cases,
                              [wing_k(c.conditions[0], max(c.omegas)) for c in cases], work)
-    # sensitivity of 'augmented' on the wing: without the anchor runs at the step Machs, with the rate of q_eff
+    fam["openfoam"] = openfoam_family(work)
+    # sensitivity of 'augmented' on the wing: one residual surface per region (no anchored form), without the
+    # anchor runs at the step Machs, with the rate of q_eff
     res["sensitivity"] = {}
-    for tag, extra in (("no anchor runs", ["unsteady.anchor_runs=0"]),
-                       ("extra_inputs lag, rate, lagrate", ["unsteady.extra_inputs=['lag', 'rate', 'lagrate']"])):
+    for tag, extra in (("one surface per region (`unsteady.anchor_taper=0`)", ["unsteady.anchor_taper=0.0"]),
+                       ("no anchor runs (`unsteady.anchor_runs=0`)", ["unsteady.anchor_runs=0"]),
+                       ("extra_inputs lag, rate, lagrate (`unsteady.extra_inputs=['lag', 'rate', 'lagrate']`)",
+                        ["unsteady.extra_inputs=['lag', 'rate', 'lagrate']"])):
         rom, camp, sec = build(WING, [*over, *extra])
         sens = {}
         for mach in (0.3,):
@@ -218,7 +245,7 @@ def fig_riccati(res, path):
                             (axes[1], "lhs", "8 one-sided sinusoids, 0.02-0.3 Hz (mean)")):
         for s in SCHEMES:
             y = [_mean(fams[f"riccati_{kind}_{a}"], s)[0] for a in alphas]
-            ax.plot(alphas, y, "o-", color=COLOR[s], label=LABEL[s])
+            ax.plot(alphas, y, "o" + STYLE[s], color=COLOR[s], label=LABEL[s], mfc="none" if s == "default" else None)
         ax.set_xscale("log")
         ax.set_yscale("log")
         ax.invert_xaxis()
@@ -245,7 +272,7 @@ def fig_history(work, name, res, outputs, path, title, dt, window=None):
         k = rec["outputs"].index(o)
         ax.plot(t[sl], h["truth"][sl, k], "k-", lw=2.2, label="full-order")
         for s in SCHEMES:
-            ax.plot(t[sl], h[s][sl, k], "-", color=COLOR[s], lw=1.1, label=LABEL[s])
+            ax.plot(t[sl], h[s][sl, k], STYLE[s], color=COLOR[s], lw=1.1, label=LABEL[s])
         ax.set_xlabel("t, s")
         ax.set_ylabel(o)
         ax.grid(alpha=0.3)
@@ -267,7 +294,8 @@ def fig_sweeps(res, names, outputs, path, titles):
             ax = axes[row][col]
             j = rec["outputs"].index(o)
             for s in SCHEMES:
-                ax.plot(k, np.asarray(rec["l1"][s])[:, j], "o-", color=COLOR[s], label=LABEL[s])
+                ax.plot(k, np.asarray(rec["l1"][s])[:, j], "o" + STYLE[s], color=COLOR[s], label=LABEL[s],
+                        mfc="none" if s == "default" else None)
             ax.set_xlabel("reduced frequency k")
             ax.set_ylabel(f"L1 of {o}, %")
             ax.set_title(f"{titles[row]}: {o}", fontsize=9)
@@ -286,8 +314,8 @@ def f2(v) -> str:
 def table(res, names, outputs, label="family") -> list[str]:
     fams = res["families"]
     head = f"| {label} | output | " + " | ".join(f"{LABEL[s]} L1 / Linf" for s in SCHEMES) + \
-        " | lagged / seed (L1) | augmented / seed (L1) |"
-    L = [head, "|---|---|" + "---:|" * (len(SCHEMES) + 2)]
+        " | lagged / seed | augmented / seed | default / seed |"
+    L = [head, "|---|---|" + "---:|" * (len(SCHEMES) + 3)]
     for name in names:
         rec = fams[name]
         for o in outputs:
@@ -295,7 +323,8 @@ def table(res, names, outputs, label="family") -> list[str]:
             l1 = {s: float(_mean(rec, s)[j]) for s in SCHEMES}
             li = {s: float(_mean(rec, s, "linf")[j]) for s in SCHEMES}
             cells = " | ".join(f"{f2(l1[s])} / {f2(li[s])}" for s in SCHEMES)
-            ratio = " | ".join(f2(l1[s] / l1["steady"]) if l1["steady"] > 0 else "n/a" for s in ("lagged", "augmented"))
+            ratio = " | ".join(f2(l1[s] / l1["steady"]) if l1["steady"] > 0 else "n/a"
+                               for s in ("lagged", "augmented", "default"))
             L.append(f"| {_title(name)} | {o} | {cells} | {ratio} |")
     return L
 
@@ -314,7 +343,8 @@ def _title(name: str) -> str:
          "hyp_mode3_frequency": "hypersonic mode 3, amplitude 10, Mach 8, k 0.035-0.7",
          "hyp_multimode": "hypersonic multi-mode, table 3.3, 100-1000 rad/s",
          "hyp_multimode_high": "hypersonic multi-mode, 1000-2100 rad/s",
-         "wing_lhs": "wing, Mach 0.3-0.9, 150-400 rad/s (LHS)"}
+         "wing_lhs": "wing, Mach 0.3-0.9, 150-400 rad/s (LHS)",
+         "openfoam": "OpenFOAM half-diamond, the 20 stored validation runs"}
     if name in t:
         return t[name]
     if name.startswith("riccati_appd_"):
@@ -348,7 +378,7 @@ def target_check(res) -> list[str]:
     for name, o in worst:
         rec = fams[name]
         rows.append((_title(name), o, {s: float(_mean(rec, s)[0]) for s in SCHEMES}))
-    for name in [n for n in fams if n.startswith("wing_") or n.startswith("hyp_multimode")]:
+    for name in [n for n in fams if n.startswith("wing_") or n.startswith("hyp_multimode") or n == "openfoam"]:
         rec = fams[name]
         for o in ("cl", "cd", "cm"):
             j = rec["outputs"].index(o)
@@ -356,9 +386,9 @@ def target_check(res) -> list[str]:
     for name in [n for n in fams if n.startswith("riccati_") and float(n.split("_")[-1]) > 0.5]:
         rows.append((_title(name), "y", {s: float(_mean(fams[name], s)[0]) for s in SCHEMES}))
     L = ["| case family (mean L1 over its cases, or the one case) | output | seed L1 % | lagged | augmented | "
-         "verdict (augmented) |", "|---|---|---:|---:|---:|---|"]
+         "default | verdict (default) |", "|---|---|---:|---:|---:|---:|---|"]
     for title, o, v in rows:
-        base, aug = v["steady"], v["augmented"]
+        base, aug = v["steady"], v["default"]
         if aug <= 0.5 * base:
             verdict = f"halved or better ({aug / base:.2f}x)"
         elif aug <= base:
@@ -367,8 +397,29 @@ def target_check(res) -> list[str]:
             verdict = f"within +10% ({aug / base:.2f}x)"
         else:
             verdict = f"**worse** ({aug / base:.2f}x)"
-        L.append(f"| {title} | {o} | {f2(base)} | {f2(v['lagged'])} | {f2(aug)} | {verdict} |")
+        L.append(f"| {title} | {o} | {f2(base)} | {f2(v['lagged'])} | {f2(v['augmented'])} | {f2(aug)} | {verdict} |")
     return L
+
+
+def selection_table(res) -> list[str]:
+    """Per ROM and output: the held-out check runs' mean L1 of each scheme and the scheme the build stored."""
+    L = ["### 3.5 What each ROM chose per output", "",
+         "With `[unsteady] select` (default) an 'augmented' build runs `check_runs` (12) held-out sinusoidal runs plus "
+         "`check_anchor_runs` (3) at each step Mach, with their own seed, and stores per output the scheme of lowest "
+         "mean L1 on them (ties: the simpler); that is the 'default' column above. Mean L1 % on the check runs:", "",
+         "| ROM | output | steady | lagged | augmented | chosen |", "|---|---|---:|---:|---:|---|"]
+    seen = set()
+    for name, rec in res["families"].items():
+        sel = rec.get("unsteady", {}).get("selection")
+        key = (rec["config"], tuple(rec["overrides"]))
+        if not sel or key in seen:
+            continue
+        seen.add(key)
+        lab = rec["config"] + (" " + " ".join(o for o in rec["overrides"] if o.startswith("fom.")) if rec["overrides"] else "")
+        for k, o in enumerate(rec["outputs"]):
+            vals = " | ".join(f2(sel["mean_l1"][s][k]) for s in ("steady", "lagged", "augmented"))
+            L.append(f"| {lab} | {o} | {vals} | {sel['output_schemes'][k]} |")
+    return L + [""]
 
 
 def compose(res, work) -> str:
@@ -382,12 +433,13 @@ def compose(res, work) -> str:
     L += INTRO.splitlines()
     L += ["", "## 3. Results", "",
           "Mean L1 / Linf (eqs. 2.19-2.20, percent of the truth's range) over each family's cases; every ROM was "
-          "built once and run with the three schemes, so the columns differ in nothing but the scheme. The last "
-          "two columns are the mean L1 of the scheme over the seed's (below 1: better).", "",
+          "built once and run with the three schemes and with its own per-output choice ('default', sec. 3.5), so the "
+          "columns differ in nothing but the scheme. The last three columns are the mean L1 of the scheme over the "
+          "seed's (below 1: better).", "",
           "### 3.1 The appendix D circuit across memory lengths", "",
           "`y' + alpha y + 0.01 y^2 = x(t)`, dt 0.01 s, 3000 steps (30 s), the ROM of `examples/riccati.toml` "
           "(25 + 1 steady samples, box x in [0, 50]) for each alpha; 'augmented' trained on 24 runs of 3000 steps, "
-          "one-sided sinusoids of 0.1-3 rad/s, 300 residual points. Build: "
+          "one-sided sinusoids of 0.1-3 rad/s, 300 residual points, 12 check runs. Build: "
           f"`{command(RICCATI, ric_over)}`.", ""]
     L += table(res, [f"riccati_appd_{a}" for a in alphas] + [f"riccati_lhs_{a}" for a in alphas], ["y"])
     mem = ", ".join(f"{a:g}: {fams[f'riccati_appd_{a}']['memory_length']}" for a in alphas)
@@ -399,12 +451,13 @@ def compose(res, work) -> str:
           "single-mode ROMs of `examples/hypersonic_mode1.toml` / `hypersonic_mode3.toml` at Mach 8 (tables 3.1-3.2); "
           "multi-mode: the 105-point ROM of `examples/hypersonic_halfdiamond.toml` on the 45 table-3.3 cases of "
           "chapter 3 (seed 7) and on 16 cases at 1000-2100 rad/s (k up to 1.1 at Mach 5). 'augmented': 48 runs of "
-          "500 steps at 30-2400 rad/s plus 8 anchor runs at the step Mach 8, 400 residual points; build with "
-          f"`{command('examples/hypersonic_halfdiamond.toml', HYP_AUG)}` (same overrides for the mode configs).", ""]
+          "500 steps at 30-2400 rad/s plus 8 anchor runs at the step Mach 8, 400 residual points, 12 + 3 check runs "
+          "(Mach 8 is inside the Mach region [5, 9], not an edge, so no anchored form); build with "
+          f"`{command('examples/hypersonic_halfdiamond.toml', HYP_AUG)}` (likewise the mode configs).", ""]
     L += table(res, ["hyp_mode1_frequency", "hyp_mode3_frequency", "hyp_multimode", "hyp_multimode_high"],
                ["cl", "cd", "cm"])
     for name in ("hyp_mode1_frequency", "hyp_mode3_frequency"):
-        L += ["", f"{_title(name)}, L1 % per k (steady / lagged / augmented):", ""]
+        L += ["", f"{_title(name)}, L1 % per k (steady / lagged / augmented / default):", ""]
         L += sweep_table(fams[name], ["cl", "cd", "cm"])
     L += ["", "![hypersonic sweeps](figures/uc_hypersonic_frequency.png)", "",
           "![hypersonic history](figures/uc_hypersonic_history.png)", ""]
@@ -414,14 +467,25 @@ def compose(res, work) -> str:
           "1000 steps; ROM `examples/agard_wing_subsonic.toml`: step responses at Mach 0.3 and 0.9 (table 5.2's "
           "subsonic pair, Method 1 blend), 80 + 5 steady samples (fewer than `examples/agard_wing.toml`'s 100 + 11, "
           "to keep the build affordable), 'augmented' from 48 runs of 500 steps at 20-450 rad/s plus 8 anchor runs at each step Mach, "
-          f"400 residual points per step Mach; memory length L = {wing['memory_length']} steps. Sweeps: amplitudes (25, 17.5, 15) "
+          f"400 residual points per surface (anchored form at both step Machs), 12 + 2 x 3 check runs; memory length L = {wing['memory_length']} steps. Sweeps: amplitudes (25, 17.5, 15) "
           "(half the box), all three modes at one frequency; LHS: 24 cases over the box, 150-400 rad/s. "
           f"Build: `{command(WING, [])}` ({wing['build_seconds']:.0f} s here).", ""]
     L += table(res, [f"wing_sweep_M{m}" for m in WING_MACHS] + ["wing_lhs"], ["cl", "cd", "cm"])
     for m in WING_MACHS:
-        L += ["", f"{_title(f'wing_sweep_M{m}')}, L1 % per k (steady / lagged / augmented):", ""]
+        L += ["", f"{_title(f'wing_sweep_M{m}')}, L1 % per k (steady / lagged / augmented / default):", ""]
         L += sweep_table(fams[f"wing_sweep_M{m}"], ["cl", "cd", "cm"])
     L += ["", "![wing sweeps](figures/uc_wing_frequency.png)", "", "![wing history](figures/uc_wing_history.png)", ""]
+    if "openfoam" in fams:
+        of = fams["openfoam"]
+        L += ["### 3.4 The OpenFOAM half-diamond (CFD)", "",
+              "The ROM `aerorom build examples/openfoam_halfdiamond.toml --campaign-in "
+              "examples/campaigns/openfoam_halfdiamond` (rhoCentralFoam, `docs/studies/openfoam.md`) on the 20 stored "
+              f"OpenFOAM validation runs ({of['cases'][0]['n_steps']} steps, 333-995 rad/s). It has the default scheme of a "
+              "build without training frequencies, 'lagged' for every output: a CFD training and check campaign for "
+              "'augmented' was not run (about 1 h of OpenFOAM per 20 runs here), so 'augmented' is n/a.", ""]
+        L += table(res, ["openfoam"], list(of["outputs"]))
+        L.append("")
+    L += selection_table(res)
     if res.get("sensitivity"):
         L += ["Sensitivity of 'augmented' on the wing (mean L1 %, same cases; 'steady' and 'lagged' do not depend on "
               "these options):", "", "| build | family | cl | cd | cm |", "|---|---|---:|---:|---:|"]
@@ -430,7 +494,7 @@ def compose(res, work) -> str:
         for tag, fs, ov in rows:
             for key, rec in fs.items():
                 vals = " | ".join(f2(float(_mean(rec, "augmented")[rec["outputs"].index(o)])) for o in ("cl", "cd", "cm"))
-                L.append(f"| {tag}{' (`' + ' '.join(ov) + '`)' if ov else ''} | {_title(key)} | {vals} |")
+                L.append(f"| {tag} | {_title(key)} | {vals} |")
         L.append("")
     L += ["## 4. Against the target", "",
           "The issue's target: at least halve the seed-form error where it is worst (the circuit at alpha <= 0.5, the "
@@ -439,13 +503,16 @@ def compose(res, work) -> str:
     L += ["", "## 5. Cost per step", "",
           "Wall time of `Simulation.run` per step (best of 3, this machine, shared with other jobs: the numbers scatter "
           "by a factor of 2 between runs; compare within a row), microseconds:", "",
-          "| ROM, case | memory L | " + " | ".join(LABEL[s] for s in SCHEMES) + " |", "|---|---:|" + "---:|" * 3]
+          "| ROM, case | memory L | " + " | ".join(LABEL[s] for s in SCHEMES) + " |",
+          "|---|---:|" + "---:|" * len(SCHEMES)]
     for name, rec in fams.items():
         if "us_per_step" in rec:
             L.append(f"| {_title(name)} | {rec['memory_length']} | "
                      + " | ".join(f"{rec['us_per_step'][s]:.0f}" for s in SCHEMES) + " |")
-    L += ["", "Build cost of 'augmented' (training runs, features, residual fits):", "",
-          "| ROM | training runs x steps | residual points | feature s | fit s |", "|---|---:|---:|---:|---:|"]
+    L += ["", "Build cost of 'augmented' (training runs, features, residual fits; the check runs of `select` come on "
+          "top):", "",
+          "| ROM | training runs x steps | check runs | residual points | feature s | fit s |",
+          "|---|---:|---:|---:|---:|---:|"]
     seen = set()
     for name, rec in fams.items():
         u = rec.get("unsteady", {})
@@ -454,7 +521,8 @@ def compose(res, work) -> str:
             continue
         seen.add(key)
         lab = rec["config"] + (" " + " ".join(o for o in rec["overrides"] if o.startswith("fom.")) if rec["overrides"] else "")
-        L.append(f"| {lab} | {u['n_runs']} x {u['n_steps']} | {u['n_points']} | {u['feature_seconds']} | "
+        n_check = u.get("selection", {}).get("check_runs", 0)
+        L.append(f"| {lab} | {u['n_runs']} x {u['n_steps']} | {n_check} | {u['n_points']} | {u['feature_seconds']} | "
                  f"{u['fit_seconds']} |")
     L += CLOSING.splitlines()
     return "\n".join(L) + "\n"
@@ -465,8 +533,8 @@ The seed's correction factor is steady: `f_c` is looked up at the instantaneous 
 a convolution output that lags them (eq. C.4), so its error grows with reduced frequency and with the memory of
 the system (sec. 6.2: phase shift and peak over-prediction; appendix D: past 80% L1 for long memories). Its first
 recommendation for future work (sec. 6.5) is an unsteady term in the correction factor. This study adds two, each
-causal and O(memory) per step, each selectable per ROM and per run, and measures them against the seed's form on
-the seed's own test setups.
+causal and O(memory) per step, each selectable per ROM, per output and per run, and measures them against the
+seed's form on the seed's own test setups.
 
 ## 1. The schemes
 
@@ -522,6 +590,24 @@ the answers here:
 * *Cost.* `n_runs` extra full-order runs (the seed's CFD would pay for these; each gives `n_steps` samples) and
   one more kriging surface per step Mach and region. Online: two more kriging evaluations per step and step Mach.
 
+* *The step Machs (anchored form).* Between two step Machs the residual also carries the blend error of the
+  linear part, which is zero at a step Mach and grows away from it; one kriging surface over the whole region
+  smears that error onto the step Machs, where the seed's form is often already exact to 0.03%. Where a Mach
+  region has a step Mach `M_s` as an edge, the residual is therefore fitted in two parts,
+
+      E_s(z) = A_s(z') + psi(phi) B_s(z),   phi = |M - M_s| / (region width),   psi = smoothstep(phi / anchor_taper)
+
+  `A_s` over `z' = z` without Mach, fitted on the anchor runs at `M_s` only (where the linear part is exact), `B_s`
+  on what `A_s` leaves in the region's other runs, `psi` rising from 0 at `M_s` to 1 at `anchor_taper` (0.25) of
+  the region. At `M_s` the residual is what runs at `M_s` showed; `E(z) - E(z0)` is still zero at rest, term by
+  term. Two more kriging evaluations per step Mach online.
+* *Per output (`select`).* Which scheme wins depends on the output (lift is nearly linear; drag is not), so an
+  'augmented' build also runs `check_runs` (12) held-out sinusoidal runs plus `check_anchor_runs` (3) at each step
+  Mach, with their own seed, scores the three schemes on them (mean L1, eq. 2.19) and stores per output the one
+  that scores lowest (ties: the simpler) as the ROM's default (manifest `output_schemes`). Online the outputs that
+  chose 'steady' take the seed surface at `q`, those that chose 'lagged' drop the residual (a 0/1 mask: the same
+  bits as a run of that scheme); a run or session that asks for a scheme (`fc_scheme`) gets it for every output.
+
 **Steady limit, both schemes.** A held input makes every `du` of the last `L - 1` steps exactly `0.0`, so
 `r = 0.0`, `v = 0.0`, `q_eff = q` and `z = z0` bit for bit; `f_c` is then the seed's value with the same bits
 (`tests/test_unsteady_correction.py` checks it on a held input after any ramp, and `f_c = 1` for a linear
@@ -533,13 +619,17 @@ inputs), and a streamed run, a batch (`run`), a `step_many` batch and a served r
 * Online: `service/online/unsteady_correction.py` (lag functions, per-run state, lookups); the evaluator calls it
   from `Simulation` and `step_many` (`SimulationOptions.fc_scheme`: `None` = the ROM's own scheme, or `"steady"`,
   `"lagged"`, `"augmented"`). Run snapshots (`Simulation.state`, served-session snapshots) carry its state.
-* Offline: `service/build/unsteady.py`, build section `[unsteady]` (`docs/configuration.md`). The default scheme of a
-  new build is `"lagged"`: it costs no full-order run, and in the measurements below it is better than the seed's
-  form or identical to it everywhere except the wing's lift at Mach 0.3 (0.027 -> 0.034% L1) and moment at Mach 0.6
-  (+4%). `"augmented"` is better still in almost every family but needs `omega` and its training runs, so it is
-  chosen per configuration (`examples/agard_wing_subsonic.toml` sets it; the studies below pass it with `--set`).
-  On ROMs whose step responses have no lag past the impulse (piston theory), `"lagged"` is the steady form and
-  the builder stores no scheme at all, so such ROMs keep their content hash.
+* Offline: `service/build/unsteady.py`, build section `[unsteady]` (`docs/configuration.md`). A build without
+  training frequencies (`omega`) gets `"lagged"`: it costs no full-order run, and in the measurements below it is
+  better than the seed's form or the same in most families (not everywhere: sec. 4). With `omega`,
+  `scheme = "augmented"` adds the training and check runs and chooses per output. The shipped configurations use
+  'augmented' where the measurements below show it winning: `examples/riccati.toml`, the chapter-3 default ROM
+  (`examples/hypersonic_halfdiamond.toml`, served by `make demo`), `hypersonic_mode1/3.toml` and
+  `agard_wing_subsonic.toml`; `agard_wing.toml` (Mach 0.3-3, not measured here) and the OpenFOAM configuration
+  (no CFD training runs) stay 'lagged'. On ROMs whose step responses have no lag past the impulse (piston theory),
+  `"lagged"` is the steady form and the builder stores no scheme at all, so such ROMs keep their content hash.
+* Served: the catalog lists each ROM's `fc_scheme`, `fc_schemes` and `fc_output_schemes`; an open may ask for any
+  of `fc_schemes` (`Service.open(..., fc_scheme="steady")`, `docs/protocol.md`).
 * ROM file: manifest key `unsteady_correction` and arrays `unsteady/...` (`docs/rom-file.md`). Files without the
   key, i.e. every file written before, load and run as the seed's steady form, with their content hash unchanged.
 """
@@ -580,7 +670,8 @@ CLOSING = r"""
     nice -n 10 python examples/unsteady_correction_study.py --compose-only   # the document and figures again
 
 Per ROM: `aerorom build CONFIG -o rom.arom [--set ...]` with the overrides quoted above, then runs with
-`Simulation(rom, fc_scheme="steady" | "lagged" | "augmented")`.
+`Simulation(rom, fc_scheme="steady" | "lagged" | "augmented")`, or `Simulation(rom)` for the ROM's own choice per
+output (the 'default' column).
 """
 
 

@@ -44,7 +44,8 @@ def hypersonic_small(run_cache):
     """A quick hypersonic ROM with two step-response Machs (for blending) and few samples."""
     rom, campaign = build(
         HYPERSONIC,
-        ["sampling.n_lhs=24", "q0.num=9", "step_response.machs=[6.0, 8.0]", "build.workers=1", "kriging.n_start=1"],
+        ["sampling.n_lhs=24", "q0.num=9", "step_response.machs=[6.0, 8.0]", "build.workers=1", "kriging.n_start=1",
+         "unsteady.scheme='lagged'"],  # piston theory has no lag: the seed's form, no training runs
         run_cache,
     )
     return rom, campaign
@@ -52,6 +53,7 @@ def hypersonic_small(run_cache):
 
 @pytest.fixture(scope="session")
 def riccati(run_cache):
+    """examples/riccati.toml as shipped (alpha 1, the 'augmented' scheme chosen per output): (rom, campaign)."""
     rom, campaign = build(RICCATI, [], run_cache)
     return rom, campaign
 
@@ -59,7 +61,7 @@ def riccati(run_cache):
 @pytest.fixture(scope="session")
 def riccati_linear(run_cache):
     """eps = 0: a linear system, so the ROM is exact and f_c = 1."""
-    rom, campaign = build(RICCATI, ["fom.eps=0.0", "rom.delta=100.0"], run_cache)
+    rom, campaign = build(RICCATI, ["fom.eps=0.0", "rom.delta=100.0", "unsteady.scheme='lagged'"], run_cache)
     return rom, campaign
 
 

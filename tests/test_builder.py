@@ -12,7 +12,7 @@ from aerorom_service.campaign import runner
 from aerorom_service.online.evaluator import Simulation
 from tests.conftest import HYPERSONIC, RICCATI
 
-QUICK = ["sampling.n_lhs=12", "sampling.n_zero=3", "q0.num=5", "kriging.n_start=1"]
+QUICK = ["sampling.n_lhs=12", "sampling.n_zero=3", "q0.num=5", "kriging.n_start=1", "unsteady.scheme='lagged'"]
 
 
 def test_overrides_reach_every_section():

@@ -83,7 +83,7 @@ def test_results_converge_in_delta_once_it_exceeds_the_range(run_cache, delta_pa
     x = appendix_d_input(600)
     outs = []
     for delta in delta_pair:
-        rom, _ = build(RICCATI, [f"rom.delta={delta}"], run_cache)
+        rom, _ = build(RICCATI, [f"rom.delta={delta}", "unsteady.scheme='lagged'"], run_cache)  # the seed's surfaces
         outs.append(Simulation(rom).run(None, x).outputs)
     span = np.ptp(outs[0])
     assert np.abs(outs[0] - outs[1]).max() < 0.5 * span * (span / delta_pair[0])
@@ -107,7 +107,7 @@ def test_held_inputs_settle_onto_the_sampled_steady_values(run_cache):
     """Sec. 2.3: at a sampling point, held, the corrected ROM returns the full-order steady value."""
     from tests.conftest import RICCATI, build
 
-    rom, campaign = build(RICCATI, ["rom.delta=1e4"], run_cache)
+    rom, campaign = build(RICCATI, ["rom.delta=1e4", "unsteady.scheme='lagged'"], run_cache)
     x, y = campaign.samples["fom"]
     span = np.ptp(y)
     for xi, yi in zip(x[::5], y[::5]):

@@ -126,7 +126,7 @@ def schema(name: str) -> dict:
 ENTRY = {"id": "r", "name": "r", "content_hash": "sha256:" + "0" * 64, "conditions": ["mach"], "modes": ["q1"],
          "outputs": ["cl"], "dt": 2e-5, "box": {"mach": [5.0, 9.0], "q1": [-1.0, 1.0]}, "step_machs": [8.0],
          "memory_length": 10, "variants": ["corrected", "linear"],
-         "fc_scheme": "lagged", "fc_schemes": ["steady", "lagged"]}
+         "fc_scheme": "lagged", "fc_schemes": ["steady", "lagged"], "fc_output_schemes": {"cl": "lagged"}}
 KEYS = P.Keys()
 EXAMPLES = {
     "catalog_request": P.catalog_request(),

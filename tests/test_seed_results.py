@@ -67,7 +67,7 @@ def test_appendix_d_error_grows_with_memory_length(run_cache):
     t = (np.arange(n) + 1) * 0.01
     x = (25 * (1 - np.cos(2 * np.pi * 0.1 * t)))[:, None]
     for alpha in alphas:
-        rom, campaign = build(RICCATI, [f"fom.alpha={alpha}"], run_cache)
+        rom, campaign = build(RICCATI, [f"fom.alpha={alpha}", "unsteady.scheme='lagged'"], run_cache)
         truth = create_model(campaign.provenance["fom"]["settings"]).simulate({}, x)
         # the seed's steady f_c (our ROMs default to the lag-consistent one: tests/test_unsteady_correction.py)
         errors.append(float(l1_error(Simulation(rom, fc_scheme="steady").run(None, x).outputs, truth)[0]))

@@ -1,7 +1,8 @@
 """The correction-factor scheme over the wire: the catalog names a ROM's own and what it can run, an open may ask for
 another (``fc_scheme``) and then gets the in-process bits of that scheme, bad ones are ``bad_option`` at open.
 
-A service process serves the riccati ROM (appendix D), whose own scheme is 'lagged' (the default of new builds).
+A service process serves the riccati ROM of examples/riccati.toml (appendix D; its own scheme 'augmented', chosen per
+output at build time) and a linear circuit ROM with the 'lagged' scheme only (no residual surfaces).
 Every wait is bounded; no test asserts a timing.
 """
 
@@ -31,12 +32,16 @@ def bits(a) -> bytes:
 
 
 @pytest.fixture(scope="module")
-def served_riccati(riccati, tmp_path_factory):
-    from aerorom_service.rom.file import save_rom
+def served_riccati(riccati, riccati_linear, tmp_path_factory):
+    from dataclasses import replace
 
-    path = tmp_path_factory.mktemp("riccati-rom-fc") / "riccati.arom"
-    save_rom(riccati[0], path)
-    with ServiceProcess([path]) as proc:
+    from aerorom_service.rom.file import content_hash, save_rom
+
+    folder = tmp_path_factory.mktemp("riccati-rom-fc")
+    save_rom(riccati[0], folder / "riccati.arom")
+    lin = replace(riccati_linear[0], name="riccati-linear")
+    save_rom(replace(lin, content_hash=content_hash(lin)), folder / "riccati-linear.arom")
+    with ServiceProcess([folder / "riccati.arom", folder / "riccati-linear.arom"]) as proc:
         yield proc
 
 
@@ -52,19 +57,24 @@ def test_fc_scheme_is_nil_by_default_and_checked_by_the_protocol():
 
 
 def test_the_catalog_names_the_rom_s_own_scheme_and_those_it_can_run(served_riccati, riccati):
-    assert riccati[0].unsteady is not None and riccati[0].unsteady.scheme == "lagged"
+    assert riccati[0].unsteady.scheme == "augmented"
     with connect(served_riccati.endpoint) as service:
-        (entry,) = service.catalog()
-    assert entry["fc_scheme"] == "lagged" and entry["fc_schemes"] == ["steady", "lagged"]
+        entries = {e["id"]: e for e in service.catalog()}
+    assert entries["riccati"]["fc_scheme"] == "augmented"
+    assert entries["riccati"]["fc_schemes"] == ["steady", "lagged", "augmented"]
+    assert entries["riccati"]["fc_output_schemes"] == {"y": riccati[0].unsteady.output_schemes[0]}
+    assert entries["riccati-linear"]["fc_scheme"] == "lagged"
+    assert entries["riccati-linear"]["fc_schemes"] == ["steady", "lagged"]
+    assert entries["riccati-linear"]["fc_output_schemes"] == {"y": "lagged"}
 
 
-@pytest.mark.parametrize("scheme", [None, "steady", "lagged"])
+@pytest.mark.parametrize("scheme", [None, "steady", "lagged", "augmented"])
 def test_a_session_runs_the_scheme_it_asked_for_with_the_in_process_bits(served_riccati, riccati, scheme):
     rom = riccati[0]
     q = inputs(400)
     cond = np.zeros((len(q), 0))
     ref = Simulation(rom, fc_scheme=scheme).run(cond, q)
-    other = Simulation(rom, fc_scheme="lagged" if scheme == "steady" else "steady").run(cond, q)
+    other = Simulation(rom, fc_scheme="lagged" if scheme in ("steady", "augmented") else "steady").run(cond, q)
     assert bits(ref.outputs) != bits(other.outputs)  # the schemes differ on this input, so the test can fail
     with connect(served_riccati.endpoint) as service, service.open("riccati", fc_scheme=scheme) as session:
         assert session.options.get("fc_scheme") == scheme
@@ -74,9 +84,10 @@ def test_a_session_runs_the_scheme_it_asked_for_with_the_in_process_bits(served_
     assert bits(outputs) == bits(ref.outputs)
 
 
-@pytest.mark.parametrize("scheme, word", [("augmented", "residual surfaces"), ("seed", "fc_scheme")])
-def test_a_scheme_the_rom_cannot_run_is_bad_option_at_open(served_riccati, scheme, word):
+@pytest.mark.parametrize("rom, scheme, word", [("riccati-linear", "augmented", "residual surfaces"),
+                                                ("riccati", "seed", "fc_scheme")])
+def test_a_scheme_the_rom_cannot_run_is_bad_option_at_open(served_riccati, rom, scheme, word):
     with connect(served_riccati.endpoint) as service:
         with pytest.raises(OptionRejected) as e:
-            service.open("riccati", fc_scheme=scheme)
+            service.open(rom, fc_scheme=scheme)
     assert e.value.code == "bad_option" and word in str(e.value)

@@ -21,7 +21,7 @@ from tests.conftest import RICCATI, build
 
 SMALL_AUGMENTED = ["unsteady.scheme='augmented'", "unsteady.omega=[0.2, 3.0]", "unsteady.n_runs=6",
                    "unsteady.n_steps=400", "unsteady.n_points=60", "sampling.n_lhs=10", "kriging.n_start=1",
-                   "unsteady.n_start=1"]
+                   "unsteady.n_start=1", "unsteady.select=false"]
 
 
 def appendix_d_input(n: int, amplitude: float = 25.0) -> np.ndarray:
@@ -69,11 +69,16 @@ def lagging_multi_mach(hypersonic_small):
     augmented = replace(base, unsteady=UnsteadyCorrection("augmented", hp, hm, ("lag", "rate"), residuals))
     anchored = replace(base, unsteady=UnsteadyCorrection("augmented", hp, hm, ("lag", "rate"),
                                                          anchored_residuals(residuals, rom, rng, p)))
+    per_output = replace(anchored, unsteady=replace(anchored.unsteady, output_schemes=PER_OUTPUT[:p]))
     out = {}
-    for name, r in (("steady", base), ("lagged", lagged), ("augmented", augmented), ("anchored", anchored)):
+    for name, r in (("steady", base), ("lagged", lagged), ("augmented", augmented), ("anchored", anchored),
+                    ("per_output", per_output)):
         r = r.validate()
         out[name] = replace(r, content_hash=content_hash(r))
     return out
+
+
+PER_OUTPUT = ("augmented", "steady", "lagged", "augmented", "lagged", "steady")
 
 
 def anchored_residuals(residuals, rom, rng, p, B=None):
@@ -159,7 +164,7 @@ def test_held_inputs_on_a_multi_mach_rom_give_the_seed_fc(lagging_multi_mach):
     X = np.repeat(row, 60, axis=0)
     X[:20, 1:] *= np.linspace(0.0, 1.0, 20)[:, None]
     seed = Simulation(lagging_multi_mach["steady"]).run(X[:, :1], X[:, 1:])
-    for scheme in ("lagged", "augmented", "anchored"):
+    for scheme in ("lagged", "augmented", "anchored", "per_output"):
         res = Simulation(lagging_multi_mach[scheme]).run(X[:, :1], X[:, 1:])
         assert res.fc[-5:].tobytes() == seed.fc[-5:].tobytes(), scheme
         assert not np.array_equal(res.fc[:20], seed.fc[:20]), scheme
@@ -176,7 +181,8 @@ def test_a_linear_system_has_fc_one_under_every_scheme(riccati_linear, riccati_l
 
 # -- causality, streaming, batch, state -----------------------------------------------------------------
 @settings(max_examples=10, deadline=None)
-@given(seed=st.integers(0, 10_000), k=st.integers(1, 80), scheme=st.sampled_from(["lagged", "augmented", "anchored"]))
+@given(seed=st.integers(0, 10_000), k=st.integers(1, 80),
+       scheme=st.sampled_from(["lagged", "augmented", "anchored", "per_output"]))
 def test_a_step_does_not_depend_on_later_inputs(lagging_multi_mach, seed, k, scheme):
     rng = np.random.default_rng(seed)
     X = hypersonic_rows(rng, 90)
@@ -200,7 +206,7 @@ def test_causal_on_the_circuit(riccati_augmented):
 
 
 @settings(max_examples=15, deadline=None)
-@given(B=st.integers(1, 6), seed=st.integers(0, 10_000), scheme=st.sampled_from(["lagged", "augmented", "anchored"]),
+@given(B=st.integers(1, 6), seed=st.integers(0, 10_000), scheme=st.sampled_from(["lagged", "augmented", "anchored", "per_output"]),
        blend=st.sampled_from(["1", "2"]), policy=st.sampled_from(["clamp", "extrapolate"]))
 def test_streaming_equals_run_equals_batch_bit_for_bit(lagging_multi_mach, B, seed, scheme, blend, policy):
     rom = lagging_multi_mach[scheme]
@@ -250,8 +256,8 @@ def test_a_snapshot_resumes_bit_for_bit(riccati_augmented):
 
 
 # -- selection, files, configuration ----------------------------------------------------------------
-def test_scheme_selection_and_its_errors(riccati, riccati_augmented):
-    rom, _ = riccati
+def test_scheme_selection_and_its_errors(riccati_linear, riccati_augmented):
+    rom, _ = riccati_linear
     with pytest.raises(ValueError, match="fc_scheme"):
         SimulationOptions(fc_scheme="unsteady")
     with pytest.raises(ValueError, match="residual surfaces for correction set 'fom'"):
@@ -291,16 +297,19 @@ def test_a_manifest_scheme_that_does_not_fit_is_refused(riccati_augmented):
 
 def test_augmented_needs_its_training_frequencies():
     with pytest.raises(ConfigError, match="omega"):
-        load_config(RICCATI, ["unsteady.scheme='augmented'"])
+        load_config(RICCATI, ["unsteady.scheme='augmented'", "unsteady.omega=[]"])
     with pytest.raises(ConfigError, match="omega"):
         load_config(RICCATI, ["unsteady.omega=[3.0, 1.0]"])
-    assert load_config(RICCATI)["unsteady"]["scheme"] == "lagged"
+    assert load_config(RICCATI)["unsteady"]["scheme"] == "augmented"  # the shipped config
+    from tests.conftest import EXAMPLES
+
+    assert load_config(EXAMPLES / "agard_wing.toml")["unsteady"]["scheme"] == "lagged"  # the default: no runs
 
 
 # -- what it is for ---------------------------------------------------------------------------------
 def test_lagged_more_than_halves_the_appendix_d_error_at_alpha_half(run_cache):
     """App. D: alpha = 0.5, the seed's form is past 30% L1; the lag-consistent lookup cuts it by more than half."""
-    rom, campaign = build(RICCATI, ["fom.alpha=0.5"], run_cache)
+    rom, campaign = build(RICCATI, ["fom.alpha=0.5", "unsteady.scheme='lagged'"], run_cache)
     x = appendix_d_input(3000)
     truth = create_model(campaign.provenance["fom"]["settings"]).simulate({}, x)
     seed = float(l1_error(Simulation(rom, fc_scheme="steady").run(None, x).outputs, truth)[0])
@@ -365,3 +374,37 @@ def test_anchored_residuals_survive_the_rom_file_bit_for_bit(lagging_multi_mach)
     X = hypersonic_rows(np.random.default_rng(5), 60)
     assert Simulation(back).run(X[:, :1], X[:, 1:]).outputs.tobytes() == \
         Simulation(rom).run(X[:, :1], X[:, 1:]).outputs.tobytes()
+
+
+# -- per-output schemes ---------------------------------------------------------------------------------
+def test_each_output_gets_the_bits_of_its_own_scheme(lagging_multi_mach):
+    rom = lagging_multi_mach["per_output"]
+    chosen = rom.unsteady.output_schemes
+    assert len(set(chosen)) == 3
+    X = hypersonic_rows(np.random.default_rng(9), 70)
+    got = Simulation(rom).run(X[:, :1], X[:, 1:])
+    for k, sch in enumerate(chosen):
+        ref = Simulation(rom, fc_scheme=sch).run(X[:, :1], X[:, 1:])
+        assert got.outputs[:, k].tobytes() == ref.outputs[:, k].tobytes(), (k, sch)
+        assert got.fc[:, k].tobytes() == ref.fc[:, k].tobytes(), (k, sch)
+    assert rom_from_bytes(rom_bytes(rom)).unsteady.output_schemes == chosen
+    # without residual surfaces for the set (variant B here), 'augmented' outputs run 'lagged'
+    only_fom = replace(rom, unsteady=replace(rom.unsteady, residuals={"fom": rom.unsteady.residuals["fom"]}))
+    assert Simulation(only_fom, variant="B")._uc.output_schemes == tuple(
+        "lagged" if c == "augmented" else c for c in chosen)
+    with pytest.raises(ValueError, match="output schemes"):
+        replace(rom, unsteady=replace(rom.unsteady, output_schemes=("augmented",))).validate()
+
+
+def test_the_build_chooses_per_output_on_held_out_runs(run_cache):
+    over = [o for o in SMALL_AUGMENTED if not o.startswith("unsteady.select")] + ["fom.alpha=0.5",
+                                                                                 "unsteady.check_runs=3"]
+    rom, _ = build(RICCATI, over, run_cache)
+    sel = rom.provenance["unsteady"]["selection"]
+    mean = np.array([sel["mean_l1"][s] for s in ("steady", "lagged", "augmented")])
+    assert sel["check_runs"] == 3 and mean.shape == (3, 1)
+    best = ("steady", "lagged", "augmented")[int(np.argmin(mean[:, 0]))]
+    assert sel["output_schemes"] == [best] and mean[0, 0] > min(mean[1, 0], mean[2, 0])  # memory: steady loses
+    assert rom.unsteady.scheme == "augmented"
+    x = appendix_d_input(800)
+    assert Simulation(rom).run(None, x).outputs.tobytes() == Simulation(rom, fc_scheme=best).run(None, x).outputs.tobytes()

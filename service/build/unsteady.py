@@ -74,6 +74,15 @@ def declare_options(opts: Options) -> None:
     opts.declare("poly", "constant", values=("constant", "linear"), desc="'augmented': kriging regression model.")
     opts.declare("seed", 101, types=int, desc="'augmented': seed of the training-run Latin hypercube and fits "
                  "(keep it apart from assessment cases).")
+    opts.declare("select", True, types=bool,
+                 desc="'augmented': choose per output, on held-out full-order runs (check_runs, check_anchor_runs), "
+                 "the scheme with the lowest mean L1 among 'steady', 'lagged' and 'augmented' (ties: the simpler), "
+                 "and store it as the ROM's default (a run or session may still ask for any scheme).")
+    opts.declare("check_runs", 12, types=int, check=lambda v: v >= 1, check_desc="must be >= 1",
+                 desc="'augmented' with select: held-out sinusoidal runs (Latin hypercube, own seed) judging the "
+                 "schemes.")
+    opts.declare("check_anchor_runs", 3, types=int, check=lambda v: v >= 0, check_desc="must be >= 0",
+                 desc="'augmented' with select: further held-out runs at each step-response Mach.")
     opts.declare("sources", ["fom"], types=list, check=lambda v: len(v) > 0 and set(v) <= {"fom", "simplified"},
                  check_desc="must list 'fom' and/or 'simplified'",
                  desc="'augmented': correction sets that get residual surfaces, each from its own model's runs.")
@@ -169,6 +178,62 @@ def anchored_regions(edges: np.ndarray, mach: float) -> list[int]:
             and np.isfinite(edges[r]) and np.isfinite(edges[r + 1])]
 
 
+def training_cases(rom: ReducedOrderModel, n_runs: int, anchor_runs: int, omega: tuple[float, float], n_steps: int,
+                   seed: int):
+    """``n_runs`` Latin-hypercube sinusoid cases over the box and ``omega``, then ``anchor_runs`` at each step Mach
+    in the box; and, per case, the index of the step Mach it anchors (``None`` for the others)."""
+    from ..validation import sinusoid_cases
+
+    cases = sinusoid_cases(rom, n_runs, omega=omega, n_steps=n_steps, seed=seed)
+    anchor_of: list[int | None] = [None] * len(cases)
+    if rom.blend_condition is not None and anchor_runs > 0:
+        lo, hi = rom.box()[rom.blend_condition]
+        for s, ms in enumerate(rom.step_machs):
+            if not lo <= ms <= hi:
+                continue
+            more = sinusoid_cases(rom, anchor_runs, omega=omega, n_steps=n_steps,
+                                  amplitude_box={rom.blend_condition: (float(ms), float(ms))}, seed=seed + 1 + s)
+            cases += more
+            anchor_of += [s] * len(more)
+    return cases, anchor_of
+
+
+def _runs(cfg, settings, rom, cases, progress, label):
+    """Full-order histories of ``cases`` through the cached runner (and the build's executor)."""
+    from ..campaign.runner import RunSpec, default_cache_dir, run_all
+
+    b = cfg["build"]
+    cache = (b["cache_dir"] or default_cache_dir()) if b["cache"] else None
+    specs = [RunSpec("sinusoid", conditions=tuple(zip(rom.conditions, c.conditions)), amplitudes=c.amplitudes,
+                     omegas=c.omegas, offsets=c.offsets, phases=c.phases, n_steps=c.n_steps) for c in cases]
+    executor = b.as_dict().get("executor", "")
+    return run_all(settings, specs, workers=b["workers"], cache_dir=cache, progress=progress, label=label,
+                   **({"executor": executor} if executor else {}))
+
+
+def _select_per_output(rom, uc, cfg, opts, progress):
+    """Per output, the scheme with the lowest mean L1 (eq. 2.19) on held-out full-order runs; ties: the simpler."""
+    from ..metrics import l1_error
+    from ..online.evaluator import Simulation
+
+    omega = tuple(map(float, opts["omega"]))
+    cases, _ = training_cases(rom, opts["check_runs"], opts["check_anchor_runs"], omega, opts["n_steps"],
+                              opts["seed"] + 7919)  # apart from the training runs' seeds
+    truth = _runs(cfg, cfg.fom, rom, cases, progress, "unsteady check runs (fom)")
+    cand = replace(rom, unsteady=uc).validate()
+    l1 = {sch: [] for sch in SCHEMES}
+    for c, y in zip(cases, truth):
+        q = c.inputs(rom.dt)
+        cond = np.tile(np.asarray(c.conditions, dtype=np.float64), (len(q), 1)) if rom.conditions else None
+        for sch in SCHEMES:
+            l1[sch].append(l1_error(Simulation(cand, fc_scheme=sch).run(cond, q).outputs, y))
+    mean = np.array([np.mean(l1[sch], axis=0) for sch in SCHEMES])  # (3, p)
+    choice = tuple(SCHEMES[int(np.argmin(mean[:, k]))] for k in range(mean.shape[1]))  # first minimum: simpler
+    record = {"check_runs": len(cases), "output_schemes": list(choice),
+              "mean_l1": {sch: [round(float(v), 6) for v in mean[i]] for i, sch in enumerate(SCHEMES)}}
+    return replace(uc, output_schemes=choice), record
+
+
 def attach_unsteady(rom: ReducedOrderModel, cfg, *, progress: bool | None = None) -> ReducedOrderModel:
     """``rom`` with the ``[unsteady]`` scheme of ``cfg`` (training runs through the cached runner for 'augmented')."""
     opts = cfg["unsteady"]
@@ -182,40 +247,22 @@ def attach_unsteady(rom: ReducedOrderModel, cfg, *, progress: bool | None = None
     prov: dict[str, Any] = {"scheme": scheme}
     extra = tuple(opts["extra_inputs"]) if scheme == "augmented" else ()
     if scheme == "augmented":
-        from ..campaign.runner import RunSpec, default_cache_dir, run_all
-        from ..validation import sinusoid_cases
         from .builder import _fit_all
 
         if not opts["omega"]:
             raise ValueError("[unsteady] scheme 'augmented' needs omega = [lo, hi] (rad/s) for its training runs")
         omega = tuple(map(float, opts["omega"]))
-        cases = sinusoid_cases(rom, opts["n_runs"], omega=omega, n_steps=opts["n_steps"], seed=opts["seed"])
-        anchor_of: list[int | None] = [None] * len(cases)
-        if rom.blend_condition is not None and opts["anchor_runs"] > 0:
-            for s, ms in enumerate(rom.step_machs):
-                lo, hi = rom.box()[rom.blend_condition]
-                if not lo <= ms <= hi:
-                    continue
-                box = {rom.blend_condition: (float(ms), float(ms))}
-                more = sinusoid_cases(rom, opts["anchor_runs"], omega=omega, n_steps=opts["n_steps"],
-                                      amplitude_box=box, seed=opts["seed"] + 1 + s)
-                cases += more
-                anchor_of += [s] * len(more)
+        cases, anchor_of = training_cases(rom, opts["n_runs"], opts["anchor_runs"], omega, opts["n_steps"],
+                                          opts["seed"])
         taper = float(opts["anchor_taper"])
         mi = rom.conditions.index(rom.blend_condition) if rom.blend_condition is not None else -1
-        b = cfg["build"]
-        cache = (b["cache_dir"] or default_cache_dir()) if b["cache"] else None
         t0 = time.perf_counter()
         jobs, boxes, anchor_jobs, pending = [], {}, [], {}
         for key in opts["sources"]:
             settings = cfg.fom if key == "fom" else cfg.simplified
             if key not in rom.corrections or settings is None:
                 continue
-            specs = [RunSpec("sinusoid", conditions=tuple(zip(rom.conditions, c.conditions)), amplitudes=c.amplitudes,
-                             omegas=c.omegas, offsets=c.offsets, phases=c.phases, n_steps=c.n_steps) for c in cases]
-            executor = b.as_dict().get("executor", "")
-            hist = run_all(settings, specs, workers=b["workers"], cache_dir=cache, progress=progress,
-                           label=f"unsteady training runs ({key})", **({"executor": executor} if executor else {}))
+            hist = _runs(cfg, settings, rom, cases, progress, f"unsteady training runs ({key})")
             Z, T, A = _training(rom, key, cases, hist, hp, hm, extra, anchor_of)
             edges = rom.corrections[key].region_edges
             for sr in Z:
@@ -282,6 +329,8 @@ def attach_unsteady(rom: ReducedOrderModel, cfg, *, progress: bool | None = None
                     sources=sorted(residuals), feature_seconds=round(features_s, 2),
                     fit_seconds=round(time.perf_counter() - t1, 2))
     uc = UnsteadyCorrection(scheme=scheme, lag_plus=hp, lag_minus=hm, extra_inputs=extra, residuals=residuals)
+    if scheme == "augmented" and opts["select"] and "fom" in residuals and cfg.fom is not None:
+        uc, prov["selection"] = _select_per_output(rom, uc, cfg, opts, progress)
     from ..rom.file import content_hash
 
     out = replace(rom, unsteady=uc, provenance={**dict(rom.provenance), "unsteady": prov}).validate()

@@ -148,6 +148,9 @@ class UnsteadyCorrection:
     lag_minus: np.ndarray
     extra_inputs: tuple[str, ...] = ()
     residuals: Mapping[str, ResidualSet] = field(default_factory=dict)  # correction-set key -> surfaces
+    #: per output, the scheme the ROM runs by default (chosen at build time on held-out full-order runs);
+    #: ``None``: ``scheme`` for every output
+    output_schemes: tuple[str, ...] | None = None
 
     def validate(self, rom) -> None:
         """Raise ``ValueError`` unless this fits ``rom`` (shapes, names, finiteness, surface dimensions)."""
@@ -165,6 +168,11 @@ class UnsteadyCorrection:
             raise ValueError(f"unsteady extra inputs {list(self.extra_inputs)} must be distinct names from {list(EXTRA_INPUTS)}")
         if self.scheme == "augmented" and not self.residuals:
             raise ValueError("unsteady scheme 'augmented' needs residual surfaces for at least one correction set")
+        if self.output_schemes is not None:
+            rank = SCHEMES.index(self.scheme)
+            if len(self.output_schemes) != p or any(o not in SCHEMES[: rank + 1] for o in self.output_schemes):
+                raise ValueError(f"unsteady output schemes {list(self.output_schemes)} must name one of "
+                                 f"{list(SCHEMES[: rank + 1])} for each of the {p} outputs")
         d_z = len(rom.conditions) + m * (1 + len(self.extra_inputs))
         for key, rs in self.residuals.items():
             if key not in rom.corrections:
@@ -216,7 +224,10 @@ class UnsteadyCorrection:
                     anchor_mach=[[None if not np.isfinite(v) else float(v) for v in row] for row in rs.anchor_mach],
                     anchor_width=[[None if not np.isfinite(v) else float(v) for v in row] for row in rs.anchor_width],
                     anchor_taper=float(rs.anchor_taper), mach_index=int(rs.mach_index))
-        return {"scheme": self.scheme, "extra_inputs": list(self.extra_inputs), "residuals": res}
+        out = {"scheme": self.scheme, "extra_inputs": list(self.extra_inputs), "residuals": res}
+        if self.output_schemes is not None:
+            out["output_schemes"] = list(self.output_schemes)
+        return out
 
     def to_arrays(self) -> dict[str, np.ndarray]:
         arrays = {f"{_PREFIX}/lag_plus": self.lag_plus, f"{_PREFIX}/lag_minus": self.lag_minus}
@@ -269,25 +280,40 @@ class UnsteadyCorrection:
                                          z_lo=np.asarray(arrays[f"{_PREFIX}/residual/{key}/z_lo"], dtype=np.float64),
                                          z_hi=np.asarray(arrays[f"{_PREFIX}/residual/{key}/z_hi"], dtype=np.float64),
                                          **extra_kw)
+        per_output = entry.get("output_schemes")
+        if per_output is not None and (not isinstance(per_output, list)
+                                       or not all(isinstance(o, str) for o in per_output)):
+            raise ValueError("manifest field 'unsteady_correction' has malformed 'output_schemes'")
         return cls(scheme=entry["scheme"], lag_plus=np.asarray(arrays[f"{_PREFIX}/lag_plus"]),
                    lag_minus=np.asarray(arrays[f"{_PREFIX}/lag_minus"]), extra_inputs=tuple(extra),
-                   residuals=residuals)
+                   residuals=residuals, output_schemes=None if per_output is None else tuple(per_output))
 
 
 def resolve_scheme(rom, requested: str | None, corr_key: str | None, direct: bool):
-    """``(scheme, lag_plus, lag_minus, residual_set, extra_inputs)`` a run uses, or ``None`` for the seed's form.
+    """``(scheme, lag_plus, lag_minus, residual_set, extra_inputs, output_schemes)`` a run uses, or ``None`` for
+    the seed's form.
 
     ``requested`` ``None`` takes the ROM's own scheme (``"steady"`` for ROM files
-    without one); an ``"augmented"`` ROM run on a correction set without
-    residual surfaces (variant B without them, variant A) falls back to
-    ``"lagged"``. Asked for explicitly, ``"augmented"`` needs the surfaces.
-    ``"lagged"`` works on any ROM (lag functions are derived from the step
-    responses when the file has none). The linear variant has no ``f_c``.
+    without one), per output where the ROM chose per output (``output_schemes``;
+    ``None`` in the result: one scheme for all); an ``"augmented"`` ROM run on a
+    correction set without residual surfaces (variant B without them, variant
+    A) falls back to ``"lagged"``. Asked for explicitly, a scheme holds for every
+    output and ``"augmented"`` needs the surfaces. ``"lagged"`` works on any ROM
+    (lag functions are derived from the step responses when the file has none).
+    The linear variant has no ``f_c``.
     """
     uc = getattr(rom, "unsteady", None)
     if requested is not None and requested not in SCHEMES:
         raise ValueError(f"fc_scheme must be one of {list(SCHEMES)} (or None: the ROM's own), got {requested!r}")
     scheme = requested if requested is not None else (uc.scheme if uc is not None else "steady")
+    per_output = uc.output_schemes if (requested is None and uc is not None and not direct) else None
+    if per_output is not None:
+        per_output = tuple(per_output)
+        if "augmented" in per_output and (corr_key is None or corr_key not in uc.residuals):
+            per_output = tuple("lagged" if o == "augmented" else o for o in per_output)
+        scheme = max(per_output, key=SCHEMES.index)
+        if len(set(per_output)) == 1:
+            per_output = None
     if scheme == "steady" or (corr_key is None and not direct):
         return None
     residual = None
@@ -307,7 +333,7 @@ def resolve_scheme(rom, requested: str | None, corr_key: str | None, direct: boo
         hp, hm = lag_functions(rom.step_plus, rom.step_minus)
     if scheme == "lagged" and np.all(hp == 1.0) and np.all(hm == 1.0):
         return None  # no lag anywhere (e.g. piston theory): q_eff = q, the seed's form exactly
-    return scheme, hp, hm, residual, (tuple(uc.extra_inputs) if residual is not None else ())
+    return scheme, hp, hm, residual, (tuple(uc.extra_inputs) if residual is not None else ()), per_output
 
 
 class UnsteadyState:
@@ -321,7 +347,16 @@ class UnsteadyState:
 
     def __init__(self, resolved, *, n_conditions: int, dt: float, lo: np.ndarray, hi: np.ndarray, extrapolate: bool):
         """``resolved`` from :func:`resolve_scheme`; ``lo``, ``hi`` the ROM's box; ``extrapolate``: no clipping of ``q_eff``."""
-        self.scheme, hp, hm, self.residual, extra = resolved
+        self.scheme, hp, hm, self.residual, extra, per_output = (*resolved, None)[:6]
+        self.output_schemes = per_output
+        # per-output schemes: outputs looked up at the instantaneous q (steady) / given no residual (not augmented)
+        self._steady_mask = self._aug_mask = None
+        if per_output is not None:
+            po = np.array(per_output)
+            self._steady_mask = (po == "steady") if np.any(po == "steady") else None
+            if self.residual is not None:
+                self._aug_mask = (po == "augmented").astype(np.float64)
+            self._fc_steady = np.zeros(po.size)
         S, m, L = hp.shape
         self._S, self._m, self._L, self._nc = S, m, L, n_conditions
         self._cp = np.ascontiguousarray((1.0 - hp).transpose(1, 2, 0))  # (m, L, S)
@@ -423,6 +458,9 @@ class UnsteadyState:
         """``f_c`` of step Mach ``s``, region ``region`` (p,) into ``fc``, from the seed surface ``surf``."""
         pt = self.point(s, xe)
         surf.predict_into(pt, fc, work)
+        if self._steady_mask is not None:
+            surf.predict_into(xe, self._fc_steady, work)
+            np.copyto(fc, self._fc_steady, where=self._steady_mask)
         if self.residual is None:
             return
         res = self.residual.surfaces[s][region]
@@ -435,6 +473,8 @@ class UnsteadyState:
         anc = self.residual.anchor(s, region)
         if anc is not None:
             np.multiply(a, float(self.residual.taper(s, region, pt[self.residual.mach_index])), out=a)
+            if self._aug_mask is not None:
+                np.multiply(a, self._aug_mask, out=a)
             np.add(fc, a, out=fc)
             wk = self._work[id(anc)]
             np.take(self._z, self._keep, out=self._za)
@@ -442,6 +482,8 @@ class UnsteadyState:
             anc.predict_into(self._za, a, wk)
             anc.predict_into(self._za0, b, wk)
             np.subtract(a, b, out=a)
+        if self._aug_mask is not None:
+            np.multiply(a, self._aug_mask, out=a)  # 0.0 for the outputs that run 'lagged' or 'steady'
         np.add(fc, a, out=fc)
 
     def state(self) -> dict[str, np.ndarray]:
@@ -471,6 +513,8 @@ def fc_many(states: Sequence[UnsteadyState], s: int, region: int, surf: KrigingS
     pts = np.stack([st.point(s, xe[j]).copy() for j, st in enumerate(states)])
     fc = surf.predict(pts)
     first = states[0]
+    if first._steady_mask is not None:
+        np.copyto(fc, surf.predict(xe), where=first._steady_mask[None, :])
     if first.residual is None:
         return fc
     res = first.residual.surfaces[s][region]
@@ -482,11 +526,16 @@ def fc_many(states: Sequence[UnsteadyState], s: int, region: int, surf: KrigingS
     np.subtract(a, res.predict(Z0), out=a)
     rs = first.residual
     anc = rs.anchor(s, region)
+    mask = first._aug_mask
     if anc is not None:
         np.multiply(a, rs.taper(s, region, pts[:, rs.mach_index])[:, None], out=a)
+        if mask is not None:
+            np.multiply(a, mask[None, :], out=a)
         np.add(fc, a, out=fc)
         keep = first._keep
         a = anc.predict(Z[:, keep])
         np.subtract(a, anc.predict(Z0[:, keep]), out=a)
+    if mask is not None:
+        np.multiply(a, mask[None, :], out=a)
     np.add(fc, a, out=fc)
     return fc

@@ -43,6 +43,14 @@ def fc_schemes_of(rom: ReducedOrderModel) -> list[str]:
     return out
 
 
+def fc_output_schemes_of(rom: ReducedOrderModel) -> dict[str, str]:
+    """Output -> the scheme a session runs it with unless its open asks for one (the ROM's own, per output)."""
+    uc = rom.unsteady
+    if uc is None:
+        return {o: "steady" for o in rom.outputs}
+    return dict(zip(rom.outputs, uc.output_schemes or (uc.scheme,) * len(rom.outputs)))
+
+
 @dataclass(frozen=True)
 class RomEntry:
     id: str
@@ -66,6 +74,7 @@ class RomEntry:
             "variants": variants_of(rom),
             "fc_scheme": rom.unsteady.scheme if rom.unsteady is not None else "steady",
             "fc_schemes": fc_schemes_of(rom),
+            "fc_output_schemes": fc_output_schemes_of(rom),
         }
 
 
