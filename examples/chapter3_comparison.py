@@ -20,7 +20,7 @@ def main(rom_path: str, config: str, n_cases: int = 24, n_steps: int = 2500, plo
     from aerorom_service.build.config import load_config
     from aerorom_service.metrics import error_table
     from aerorom_service.rom.file import load_rom
-    from aerorom_service.validation import compare, sinusoid_cases
+    from aerorom_service.validation import compare, errors, simulate_cases, sinusoid_cases
     from aerorom_service.campaign.runner import default_cache_dir
 
     rom = load_rom(rom_path)
@@ -29,10 +29,16 @@ def main(rom_path: str, config: str, n_cases: int = 24, n_steps: int = 2500, plo
     t0 = time.perf_counter()
     cmp = compare(rom, cfg.fom, cases, variants=("corrected", "linear"), workers=workers,
                   cache_dir=default_cache_dir())
+    own = fc_scheme_summary(rom)
+    if own != "steady":  # the seed's form beside the ROM's own scheme (docs/studies/unsteady-correction.md)
+        cmp.rom["seed"] = simulate_cases(rom, cases, variant="corrected", fc_scheme="steady")
+        cmp.l1["seed"], cmp.linf["seed"] = errors(cmp.rom["seed"], cmp.truth)
     elapsed = time.perf_counter() - t0
     print(f"\nROM '{rom.name}' against its full-order model: {n_cases} sinusoidal cases, {n_steps} steps each "
           f"(table 3.3 ranges)\n")
-    for v, label in (("corrected", "corrected ROM (f_c from FOM samples)"), ("linear", "linear ROM (y_conv)")):
+    rows = [("corrected", f"corrected ROM (f_c from FOM samples; scheme {own})"),
+            ("seed", "corrected ROM with the seed's steady f_c"), ("linear", "linear ROM (y_conv)")]
+    for v, label in [r for r in rows if r[0] in cmp.l1]:
         print(f"{label}:")
         print(error_table(cmp.l1[v], cmp.linf[v], rom.outputs, label="output"))
         print()
@@ -42,6 +48,17 @@ def main(rom_path: str, config: str, n_cases: int = 24, n_steps: int = 2500, plo
         _plot(cmp, rom, plot)
         print(f"plot: {plot}")
     return {"l1": cmp.l1, "linf": cmp.linf, "outputs": rom.outputs}
+
+
+def fc_scheme_summary(rom) -> str:
+    """The ROM's own correction-factor scheme, per output where it differs between outputs."""
+    uc = rom.unsteady
+    if uc is None:
+        return "steady"
+    per = uc.output_schemes or (uc.scheme,) * len(rom.outputs)
+    if len(set(per)) == 1:
+        return per[0]
+    return ", ".join(f"{o} {s}" for o, s in zip(rom.outputs, per))
 
 
 def _plot(cmp, rom, path: str) -> None:
@@ -59,6 +76,9 @@ def _plot(cmp, rom, path: str) -> None:
             ax = axes[row, col]
             ax.plot(t, cmp.truth[case][:, k], "k-", lw=2, label="full-order model")
             ax.plot(t, cmp.rom["corrected"][case][:, k], "r--", lw=1.5, label="corrected ROM")
+            if "seed" in cmp.rom:
+                ax.plot(t, cmp.rom["seed"][case][:, k], "-", color="tab:orange", lw=1.0,
+                        label="corrected ROM, seed's steady f_c")
             ax.plot(t, cmp.rom["linear"][case][:, k], "b:", lw=1.5, label="linear ROM")
             c = cmp.cases[case]
             ax.set_title(

@@ -379,7 +379,7 @@ def report(path: Path, *, mesh, ramp, deform, cfg, rom, campaign, build_seconds,
         f"[{min(min(c.omegas) for c in cmp.cases):.0f}, {max(max(c.omegas) for c in cmp.cases):.0f}] rad/s, "
         f"{cmp.cases[0].n_steps} steps ({cmp.cases[0].n_steps * rom.dt * 1e3:.0f} ms) each. Our C is the seed's "
         "ROM A (CFD f_c), our B its ROM B (piston f_c at the same points), our D its ROM C (linear).", ""]
-    labels = [("C", f"ROM C: f_c kriged from CFD (f_c scheme '{val['scheme']}', the build default)")]
+    labels = [("C", f"ROM C: f_c kriged from CFD (f_c scheme '{val['scheme']}', as examples/openfoam_halfdiamond.toml sets it; docs/studies/unsteady-correction.md sec. 3.4)")]
     if "C-steady" in cmp.l1:
         labels.append(("C-steady", "ROM C with the seed's steady f_c lookup (same surfaces)"))
     labels += [("B", "ROM B: f_c kriged from third-order piston theory"), ("D", "ROM D: linear, y_conv")]

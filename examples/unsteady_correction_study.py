@@ -389,7 +389,9 @@ def target_check(res) -> list[str]:
          "default | verdict (default) |", "|---|---|---:|---:|---:|---:|---|"]
     for title, o, v in rows:
         base, aug = v["steady"], v["default"]
-        if aug <= 0.5 * base:
+        if aug == base:
+            verdict = "same (the seed's form)"
+        elif aug <= 0.5 * base:
             verdict = f"halved or better ({aug / base:.2f}x)"
         elif aug <= base:
             verdict = f"better, not halved ({aug / base:.2f}x)"
@@ -480,9 +482,12 @@ def compose(res, work) -> str:
         L += ["### 3.4 The OpenFOAM half-diamond (CFD)", "",
               "The ROM `aerorom build examples/openfoam_halfdiamond.toml --campaign-in "
               "examples/campaigns/openfoam_halfdiamond` (rhoCentralFoam, `docs/studies/openfoam.md`) on the 20 stored "
-              f"OpenFOAM validation runs ({of['cases'][0]['n_steps']} steps, 333-995 rad/s). It has the default scheme of a "
-              "build without training frequencies, 'lagged' for every output: a CFD training and check campaign for "
-              "'augmented' was not run (about 1 h of OpenFOAM per 20 runs here), so 'augmented' is n/a.", ""]
+              f"OpenFOAM validation runs ({of['cases'][0]['n_steps']} steps, 333-995 rad/s). No CFD training or check "
+              "runs were made for 'augmented' (about 1 h of OpenFOAM per 20 runs here), so it is n/a and the build "
+              "cannot choose per output. 'lagged' gains 2-4% on cl and gaf3 but loses 13% on cd and 20% on gaf2: this "
+              "is the one family here where it is worse than the seed's form beyond noise, so the configuration sets "
+              "`[unsteady] scheme = \"steady\"` (the 'default' column; chosen on these same runs, so that column is "
+              "not an independent measurement).", ""]
         L += table(res, ["openfoam"], list(of["outputs"]))
         L.append("")
     L += selection_table(res)
@@ -625,8 +630,8 @@ inputs), and a streamed run, a batch (`run`), a `step_many` batch and a served r
   `scheme = "augmented"` adds the training and check runs and chooses per output. The shipped configurations use
   'augmented' where the measurements below show it winning: `examples/riccati.toml`, the chapter-3 default ROM
   (`examples/hypersonic_halfdiamond.toml`, served by `make demo`), `hypersonic_mode1/3.toml` and
-  `agard_wing_subsonic.toml`; `agard_wing.toml` (Mach 0.3-3, not measured here) and the OpenFOAM configuration
-  (no CFD training runs) stay 'lagged'. On ROMs whose step responses have no lag past the impulse (piston theory),
+  `agard_wing_subsonic.toml`; `agard_wing.toml` (Mach 0.3-3, not measured here) stays 'lagged', and the OpenFOAM
+  configuration (no CFD training runs; 'lagged' measured worse on its drag, sec. 3.4) keeps the seed's 'steady'. On ROMs whose step responses have no lag past the impulse (piston theory),
   `"lagged"` is the steady form and the builder stores no scheme at all, so such ROMs keep their content hash.
 * Served: the catalog lists each ROM's `fc_scheme`, `fc_schemes` and `fc_output_schemes`; an open may ask for any
   of `fc_schemes` (`Service.open(..., fc_scheme="steady")`, `docs/protocol.md`).
@@ -648,21 +653,33 @@ CLOSING = r"""
   the seed's form there (identical numbers). The seed's high-k drag error is the velocity entering the nonlinear
   pressure, `p(w_t + U w_x)`, which a steady `f_c(q)` cannot see; the modal velocity as a kriging dimension can.
 * **The wing.** Drag is where the steady `f_c` fails: it goes as `alpha_e^2` of the lagged incidence, and at high k
-  the lag shrinks the true drag oscillation to a small range (see the history figure: 0.00504-0.00508 at Mach 0.3,
-  400 rad/s) that the seed's form over-shoots by several times. `lagged` halves that error (the lagged amplitude is
-  the right one for the circulatory part), `augmented` more; the rest is the modal-velocity part of `alpha_e`
-  (`q_dot R / U`, large at low speed), which neither reproduces fully. The seed's lift and moment errors between the
-  step Machs 0.3 and 0.9 (Mach 0.6, the LHS cases) are mostly not `f_c` at all but the linear part: the blended step
-  responses carry the wrong memory (the memory time depends on Mach), which `lagged` cannot change. The residual of
-  `augmented` is fitted against the ROM's own `y_conv[s]`, so it corrects that too. At Mach 0.3 and 0.9 themselves
-  lift is nearly linear and the seed's form is already accurate to 0.03-0.08% L1; there the residual surface adds
-  its own interpolation noise (0.25-0.7% L1, the rows marked **worse** in sec. 4). The anchor runs at the step
-  Machs halve that noise (sensitivity table); adding the rate of `q_eff` helps the LHS cases and hurts there.
+  the lag shrinks the true drag oscillation to a small range (see the history figure) that the seed's form
+  over-shoots by several times. `lagged` halves that error (the lagged amplitude is the right one for the
+  circulatory part), `augmented` more; the rest is the modal-velocity part of `alpha_e` (`q_dot R / U`, large at
+  low speed), which neither reproduces fully. The seed's lift and moment errors between the step Machs 0.3 and 0.9
+  (Mach 0.6, the LHS cases) are mostly not `f_c` at all but the linear part: the blended step responses carry the
+  wrong memory (the memory time depends on Mach), which `lagged` cannot change. The residual of `augmented` is
+  fitted against the ROM's own `y_conv[s]`, so it corrects that too (Mach 0.6 lift 9.9 -> 4.0%, LHS 10.0 -> 2.1%).
+  At Mach 0.3 and 0.9 themselves lift is nearly linear and the seed's form is already accurate to 0.03-0.08% L1.
+  With one residual surface per Mach region (sensitivity table, `anchor_taper=0`) the blend error learned between
+  the step Machs leaked onto them: 0.25% on lift and 0.69% on moment at Mach 0.3, 5-9x the seed. The anchored form
+  (sec. 1) brings that to 0.041% and 0.067% (moment now better than the seed, lift 1.5x it: 0.014 percentage points)
+  and costs a little between the step Machs (LHS lift 2.07% against 1.69% without anchor runs at all). Adding
+  the rate of `q_eff` (`extra_inputs`) helps the LHS cases further (1.44 / 3.67 / 1.42) at no cost at Mach 0.3;
+  measured on the same cases, so not made the default.
+* **CFD (OpenFOAM).** The one measured family where `lagged` is worse than the seed beyond noise (cd +13%, gaf2
+  +20%); its step responses settle within a few steps and the drag's lag differs from the lift's, so a shared lag
+  shape mispairs drag. A per-output lag function was tried (`f_c` of each output looked up at that output's own
+  effective amplitude) and was worse (cd 12.8% L1), so it is not offered. The configuration keeps the seed's form.
+* **Per-output choice.** On every ROM built here the check runs chose 'augmented' for every output (sec. 3.5), so
+  the 'default' column equals 'augmented'; the choice is what protects a ROM whose residual fit is poor for some
+  output, which none of these was.
 * **What the target check says.** Where the seed's form is worst (the circuit at alpha <= 0.5, the highest k on
-  the airfoil, the wing's drag) `augmented` cuts the error by 2x to 24x, and `lagged` by 2x to 8x on the circuit
-  and about 2x on the wing's drag. Not met: the airfoil's mode-3 drag (0.68% L1, flat in k: not an unsteady error, and `augmented` leaves it
-  at 0.65%), the wing's lift at Mach 0.6 (blend error, 0.78x), and the "no worse than +10%" rule for `augmented` on
-  the wing's lift and moment at the step Machs, where the seed's error is below 0.1%.
+  the airfoil, the wing's drag and its lift and moment between the step Machs) the default cuts the error by 2x to
+  50x. Not met: the airfoil's mode-3 drag (0.68% L1, flat in k: not an unsteady error; 0.65% with `augmented`), the
+  wing's lift at Mach 0.3 (0.027 -> 0.041% L1, the "no worse than +10%" rule; moment at 0.3 and everything at 0.9
+  are better than the seed), the airfoil's mode-3 moment (+8%, within the rule), and the OpenFOAM ROM, where no
+  scheme beats the seed's form on drag and that form stays its default.
 
 ## 7. Reproduce
 

@@ -186,13 +186,14 @@ def compare(
 
 
 def simulate_cases(rom: ReducedOrderModel, cases: Sequence[SinusoidCase], *, variant: str, blend: str = "1",
-                   fc_source=None, bar: Progress | None = None) -> list[np.ndarray]:
-    """Output histories of ``rom``'s ``variant`` for every case, each from rest."""
+                   fc_source=None, bar: Progress | None = None, fc_scheme: str | None = None) -> list[np.ndarray]:
+    """Output histories of ``rom``'s ``variant`` for every case, each from rest (``fc_scheme``: None, the ROM's own)."""
     hist = []
+    opts = SimulationOptions(variant=variant, blend=blend, fc_scheme=fc_scheme)
     for c in cases:
         q = c.inputs(rom.dt)
         cond = np.tile(np.array(c.conditions), (c.n_steps, 1))
-        hist.append(Simulation(rom, SimulationOptions(variant=variant, blend=blend), fc_source=fc_source).run(cond, q).outputs)
+        hist.append(Simulation(rom, opts, fc_source=fc_source).run(cond, q).outputs)
         if bar is not None:
             bar.advance()
     return hist

@@ -408,3 +408,14 @@ def test_the_build_chooses_per_output_on_held_out_runs(run_cache):
     assert rom.unsteady.scheme == "augmented"
     x = appendix_d_input(800)
     assert Simulation(rom).run(None, x).outputs.tobytes() == Simulation(rom, fc_scheme=best).run(None, x).outputs.tobytes()
+
+
+def test_augmented_results_converge_in_delta_like_the_seed_form(run_cache):
+    """App. C for the residual surfaces: past the range of Q, what delta changes shrinks like range / delta."""
+    x = appendix_d_input(600)
+    outs = []
+    for delta in (1e4, 1e6):
+        rom, _ = build(RICCATI, ["fom.alpha=2.0", *SMALL_AUGMENTED, f"rom.delta={delta}"], run_cache)
+        outs.append(Simulation(rom, fc_scheme="augmented").run(None, x).outputs)
+    span = np.ptp(outs[0])
+    assert 0.0 < np.abs(outs[0] - outs[1]).max() < 0.5 * span * (span / 1e4)
