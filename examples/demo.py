@@ -1,8 +1,9 @@
 """`make demo`: the default ROM checked against its full-order model, then served to a coupled simulator.
 
 1. builds the seed chapter-3 ROM on first use (``aerorom_service.defaults``);
-2. prints the chapter-3 style comparison of the corrected and linear ROMs
-   against the full-order model on Latin-hypercube sinusoidal cases, and
+2. prints the chapter-3 style comparison of the corrected ROM (its own
+   correction-factor scheme), the same ROM with the seed's steady one and the
+   linear ROM against the full-order model on Latin-hypercube sinusoidal cases, and
    writes a plot of the worst and a median case;
 3. starts ``aerorom serve`` (the embedded default ROM) on a free loopback
    port with ``--record recordings --rerun recordings/demo.rrd``, runs the
