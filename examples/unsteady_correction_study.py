@@ -421,6 +421,21 @@ def selection_table(res) -> list[str]:
         for k, o in enumerate(rec["outputs"]):
             vals = " | ".join(f2(sel["mean_l1"][s][k]) for s in ("steady", "lagged", "augmented"))
             L.append(f"| {lab} | {o} | {vals} | {sel['output_schemes'][k]} |")
+    L += ["", "At each step Mach of an anchored ROM the build also compares, on the check runs at that Mach only, the "
+          "seed's form with the ROM's per-output default; an output whose seed form is better there keeps it at the "
+          "step Mach (`f_c = K(q) + psi (f_c' - K(q))`, the same taper as the anchored residual). Mean L1 % at the step "
+          "Machs (seed / default):", "", "| ROM | step Mach | runs | " + " | ".join(["cl", "cd", "cm"]) +
+          " | keeps the seed's form |", "|---|---:|---:|---:|---:|---:|---|"]
+    seen = set()
+    for name, rec in res["families"].items():
+        chk = rec.get("unsteady", {}).get("selection", {}).get("anchor_check")
+        if not chk or rec["config"] in seen:
+            continue
+        seen.add(rec["config"])
+        for ms, v in chk.items():
+            cells = " | ".join(f"{f2(v['steady'][rec['outputs'].index(o)])} / {f2(v['default'][rec['outputs'].index(o)])}"
+                               for o in ("cl", "cd", "cm"))
+            L.append(f"| {rec['config']} | {ms} | {v['runs']} | {cells} | {', '.join(v['keep_seed']) or 'none'} |")
     return L + [""]
 
 
@@ -672,8 +687,12 @@ CLOSING = r"""
   shape mispairs drag. A per-output lag function was tried (`f_c` of each output looked up at that output's own
   effective amplitude) and was worse (cd 12.8% L1), so it is not offered. The configuration keeps the seed's form.
 * **Per-output choice.** On every ROM built here the check runs chose 'augmented' for every output (sec. 3.5), so
-  the 'default' column equals 'augmented'; the choice is what protects a ROM whose residual fit is poor for some
-  output, which none of these was.
+  the 'default' column equals 'augmented', and no output kept the seed's form at a step Mach; the choice is what
+  protects a ROM whose residual fit is poor for some output, which none of these was (the mechanism itself is
+  tested bit for bit in `tests/test_unsteady_correction.py`). The wing's lift at Mach 0.3 shows why the check runs
+  do not keep the seed there: over the whole amplitude box (the check runs) the seed's lift at Mach 0.3 errs by
+  0.22% L1 and 'augmented' by 0.024%; only at the sweep's half-box amplitudes, where lift is nearly linear, is the
+  seed's 0.027% the better one.
 * **What the target check says.** Where the seed's form is worst (the circuit at alpha <= 0.5, the highest k on
   the airfoil, the wing's drag and its lift and moment between the step Machs) the default cuts the error by 2x to
   50x. Not met: the airfoil's mode-3 drag (0.68% L1, flat in k: not an unsteady error; 0.65% with `augmented`), the

@@ -70,9 +70,13 @@ def lagging_multi_mach(hypersonic_small):
     anchored = replace(base, unsteady=UnsteadyCorrection("augmented", hp, hm, ("lag", "rate"),
                                                          anchored_residuals(residuals, rom, rng, p)))
     per_output = replace(anchored, unsteady=replace(anchored.unsteady, output_schemes=PER_OUTPUT[:p]))
+    keep = np.zeros((S, len(rom.corrections["fom"].surfaces[0]), p), dtype=bool)
+    keep[0, :, ::2] = True  # at step Mach 6 the even outputs keep the seed's K(q)
+    keep_seed = replace(per_output, unsteady=replace(per_output.unsteady, residuals={
+        k: replace(v, anchor_keep_seed=keep) for k, v in per_output.unsteady.residuals.items()}))
     out = {}
     for name, r in (("steady", base), ("lagged", lagged), ("augmented", augmented), ("anchored", anchored),
-                    ("per_output", per_output)):
+                    ("per_output", per_output), ("keep_seed", keep_seed)):
         r = r.validate()
         out[name] = replace(r, content_hash=content_hash(r))
     return out
@@ -164,7 +168,7 @@ def test_held_inputs_on_a_multi_mach_rom_give_the_seed_fc(lagging_multi_mach):
     X = np.repeat(row, 60, axis=0)
     X[:20, 1:] *= np.linspace(0.0, 1.0, 20)[:, None]
     seed = Simulation(lagging_multi_mach["steady"]).run(X[:, :1], X[:, 1:])
-    for scheme in ("lagged", "augmented", "anchored", "per_output"):
+    for scheme in ("lagged", "augmented", "anchored", "per_output", "keep_seed"):
         res = Simulation(lagging_multi_mach[scheme]).run(X[:, :1], X[:, 1:])
         assert res.fc[-5:].tobytes() == seed.fc[-5:].tobytes(), scheme
         assert not np.array_equal(res.fc[:20], seed.fc[:20]), scheme
@@ -182,7 +186,7 @@ def test_a_linear_system_has_fc_one_under_every_scheme(riccati_linear, riccati_l
 # -- causality, streaming, batch, state -----------------------------------------------------------------
 @settings(max_examples=10, deadline=None)
 @given(seed=st.integers(0, 10_000), k=st.integers(1, 80),
-       scheme=st.sampled_from(["lagged", "augmented", "anchored", "per_output"]))
+       scheme=st.sampled_from(["lagged", "augmented", "anchored", "per_output", "keep_seed"]))
 def test_a_step_does_not_depend_on_later_inputs(lagging_multi_mach, seed, k, scheme):
     rng = np.random.default_rng(seed)
     X = hypersonic_rows(rng, 90)
@@ -206,7 +210,7 @@ def test_causal_on_the_circuit(riccati_augmented):
 
 
 @settings(max_examples=15, deadline=None)
-@given(B=st.integers(1, 6), seed=st.integers(0, 10_000), scheme=st.sampled_from(["lagged", "augmented", "anchored", "per_output"]),
+@given(B=st.integers(1, 6), seed=st.integers(0, 10_000), scheme=st.sampled_from(["lagged", "augmented", "anchored", "per_output", "keep_seed"]),
        blend=st.sampled_from(["1", "2"]), policy=st.sampled_from(["clamp", "extrapolate"]))
 def test_streaming_equals_run_equals_batch_bit_for_bit(lagging_multi_mach, B, seed, scheme, blend, policy):
     rom = lagging_multi_mach[scheme]
@@ -419,3 +423,26 @@ def test_augmented_results_converge_in_delta_like_the_seed_form(run_cache):
         outs.append(Simulation(rom, fc_scheme="augmented").run(None, x).outputs)
     span = np.ptp(outs[0])
     assert 0.0 < np.abs(outs[0] - outs[1]).max() < 0.5 * span * (span / 1e4)
+
+
+def test_outputs_that_keep_the_seed_form_at_a_step_mach_get_its_bits_there_and_the_default_away(lagging_multi_mach):
+    rom, ref = lagging_multi_mach["keep_seed"], lagging_multi_mach["per_output"]
+    keep = rom.unsteady.residuals["fom"].anchor_keep_seed[0, 0]
+    X = hypersonic_rows(np.random.default_rng(12), 60)
+    for mach in (6.0, 6.5, 7.0, 8.0):
+        X[:, 0] = mach
+        got = Simulation(rom).run(X[:, :1], X[:, 1:]).fc
+        own = Simulation(ref).run(X[:, :1], X[:, 1:]).fc
+        seed = Simulation(rom, fc_scheme="steady").run(X[:, :1], X[:, 1:]).fc
+        if mach == 6.0:  # psi = 0 on the step Mach: the seed's value, bit for bit
+            assert got[:, keep].tobytes() == seed[:, keep].tobytes()
+            assert got[:, ~keep].tobytes() == own[:, ~keep].tobytes()
+        elif mach >= 7.0:  # past the taper, and at the other step Mach: the ROM's default unchanged
+            assert got.tobytes() == own.tobytes(), mach
+        else:
+            assert not np.array_equal(got[:, keep], own[:, keep]) and not np.array_equal(got[:, keep], seed[:, keep])
+    X[:, 0] = 6.0  # an explicit scheme runs pure
+    assert Simulation(rom, fc_scheme="augmented").run(X[:, :1], X[:, 1:]).fc.tobytes() == \
+        Simulation(ref, fc_scheme="augmented").run(X[:, :1], X[:, 1:]).fc.tobytes()
+    assert rom_from_bytes(rom_bytes(rom)).unsteady.residuals["fom"].anchor_keep_seed.tolist() == \
+        rom.unsteady.residuals["fom"].anchor_keep_seed.tolist()

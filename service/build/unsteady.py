@@ -217,21 +217,49 @@ def _select_per_output(rom, uc, cfg, opts, progress):
     from ..online.evaluator import Simulation
 
     omega = tuple(map(float, opts["omega"]))
-    cases, _ = training_cases(rom, opts["check_runs"], opts["check_anchor_runs"], omega, opts["n_steps"],
-                              opts["seed"] + 7919)  # apart from the training runs' seeds
+    cases, anchor_of = training_cases(rom, opts["check_runs"], opts["check_anchor_runs"], omega, opts["n_steps"],
+                                      opts["seed"] + 7919)  # apart from the training runs' seeds
     truth = _runs(cfg, cfg.fom, rom, cases, progress, "unsteady check runs (fom)")
     cand = replace(rom, unsteady=uc).validate()
-    l1 = {sch: [] for sch in SCHEMES}
-    for c, y in zip(cases, truth):
-        q = c.inputs(rom.dt)
-        cond = np.tile(np.asarray(c.conditions, dtype=np.float64), (len(q), 1)) if rom.conditions else None
-        for sch in SCHEMES:
-            l1[sch].append(l1_error(Simulation(cand, fc_scheme=sch).run(cond, q).outputs, y))
-    mean = np.array([np.mean(l1[sch], axis=0) for sch in SCHEMES])  # (3, p)
+
+    def errors_of(model, scheme):
+        out = []
+        for c, y in zip(cases, truth):
+            q = c.inputs(rom.dt)
+            cond = np.tile(np.asarray(c.conditions, dtype=np.float64), (len(q), 1)) if rom.conditions else None
+            out.append(l1_error(Simulation(model, fc_scheme=scheme).run(cond, q).outputs, y))
+        return np.array(out)  # (n_cases, p)
+
+    l1 = {sch: errors_of(cand, sch) for sch in SCHEMES}
+    mean = np.array([l1[sch].mean(axis=0) for sch in SCHEMES])  # (3, p)
     choice = tuple(SCHEMES[int(np.argmin(mean[:, k]))] for k in range(mean.shape[1]))  # first minimum: simpler
     record = {"check_runs": len(cases), "output_schemes": list(choice),
               "mean_l1": {sch: [round(float(v), 6) for v in mean[i]] for i, sch in enumerate(SCHEMES)}}
-    return replace(uc, output_schemes=choice), record
+    uc = replace(uc, output_schemes=choice)
+    rs = uc.residuals["fom"]
+    if rs.anchors is not None:
+        # at a step Mach the linear part is exact and the seed's form may already be the best there: per output,
+        # keep it at the step Mach (tapered into the region) where its own check runs say so
+        default = errors_of(replace(rom, unsteady=uc).validate(), None)
+        S, R = rs.anchor_mach.shape
+        keep = np.zeros((S, R, len(rom.outputs)), dtype=bool)
+        at = np.array([-1 if a is None else a for a in anchor_of])
+        record["anchor_check"] = {}
+        for s_ in range(S):
+            rows = at == s_
+            if not rows.any() or all(rs.anchors[s_][r] is None for r in range(R)):
+                continue
+            seed_l1, own_l1 = l1["steady"][rows].mean(axis=0), default[rows].mean(axis=0)
+            for r in range(R):
+                if rs.anchors[s_][r] is not None:
+                    keep[s_, r] = seed_l1 < own_l1
+            record["anchor_check"][f"{float(rom.step_machs[s_]):g}"] = {
+                "runs": int(rows.sum()), "steady": [round(float(v), 6) for v in seed_l1],
+                "default": [round(float(v), 6) for v in own_l1],
+                "keep_seed": [o for o, k in zip(rom.outputs, seed_l1 < own_l1) if k]}
+        if keep.any():
+            uc = replace(uc, residuals={**uc.residuals, "fom": replace(rs, anchor_keep_seed=keep)})
+    return uc, record
 
 
 def attach_unsteady(rom: ReducedOrderModel, cfg, *, progress: bool | None = None) -> ReducedOrderModel:

@@ -127,9 +127,18 @@ class ResidualSet:
     anchor_width: np.ndarray | None = None  # (S, R) region width where anchored
     anchor_taper: float = 0.25
     mach_index: int = -1  # column of the blend condition in z (-1: none)
+    #: (S, R, p) bool, per anchored (s, r) the outputs whose default keeps the seed's ``K(q)`` at the step Mach,
+    #: ``f_c = K(q) + psi (f_c' - K(q))`` (held-out runs there showed it better); ``None``: none
+    anchor_keep_seed: np.ndarray | None = None
 
     def anchor(self, s: int, r: int) -> KrigingSurfaces | None:
         return None if self.anchors is None else self.anchors[s][r]
+
+    def keep_seed(self, s: int, r: int) -> np.ndarray | None:
+        """The ``anchor_keep_seed`` mask of ``(s, r)`` (p,), or ``None`` where no output keeps the seed's form."""
+        if self.anchor_keep_seed is None or self.anchor(s, r) is None or not self.anchor_keep_seed[s, r].any():
+            return None
+        return self.anchor_keep_seed[s, r]
 
     def taper(self, s: int, r: int, mach: np.ndarray | float):
         """``psi(phi)`` of the anchored form of ``(s, r)`` at ``mach`` (scalar or array)."""
@@ -203,6 +212,10 @@ class UnsteadyCorrection:
                         if not (np.isfinite(rs.anchor_mach[s_, r_]) and rs.anchor_width[s_, r_] > 0.0):
                             raise ValueError(f"unsteady anchor surface of {key!r} at ({s_}, {r_}) has no step Mach "
                                              "or width")
+            if rs.anchor_keep_seed is not None and (rs.anchors is None or rs.anchor_keep_seed.dtype != bool
+                                                    or rs.anchor_keep_seed.shape != (S, R, p)):
+                raise ValueError(f"unsteady anchor_keep_seed of {key!r} must be boolean of shape {(S, R, p)} "
+                                 "on an anchored residual set")
             for a in (rs.z_lo, rs.z_hi):
                 if not isinstance(a, np.ndarray) or a.shape != (d_z,) or not np.all(np.isfinite(a)):
                     raise ValueError(f"unsteady residual box of {key!r} must be finite of shape ({d_z},)")
@@ -224,6 +237,8 @@ class UnsteadyCorrection:
                     anchor_mach=[[None if not np.isfinite(v) else float(v) for v in row] for row in rs.anchor_mach],
                     anchor_width=[[None if not np.isfinite(v) else float(v) for v in row] for row in rs.anchor_width],
                     anchor_taper=float(rs.anchor_taper), mach_index=int(rs.mach_index))
+                if rs.anchor_keep_seed is not None:
+                    res[key]["anchor_keep_seed"] = rs.anchor_keep_seed.tolist()
         out = {"scheme": self.scheme, "extra_inputs": list(self.extra_inputs), "residuals": res}
         if self.output_schemes is not None:
             out["output_schemes"] = list(self.output_schemes)
@@ -276,6 +291,12 @@ class UnsteadyCorrection:
                                 anchor_width=grid_of(spec.get("anchor_width")),
                                 anchor_taper=float(spec.get("anchor_taper", 0.0)),
                                 mach_index=int(spec.get("mach_index", -1)))
+                keep = spec.get("anchor_keep_seed")
+                if keep is not None:
+                    arr = np.array(keep)
+                    if arr.dtype != bool:
+                        raise ValueError("manifest field 'unsteady_correction' has a non-boolean 'anchor_keep_seed'")
+                    extra_kw["anchor_keep_seed"] = arr
             residuals[key] = ResidualSet(surfaces=surfaces,
                                          z_lo=np.asarray(arrays[f"{_PREFIX}/residual/{key}/z_lo"], dtype=np.float64),
                                          z_hi=np.asarray(arrays[f"{_PREFIX}/residual/{key}/z_hi"], dtype=np.float64),
@@ -333,7 +354,8 @@ def resolve_scheme(rom, requested: str | None, corr_key: str | None, direct: boo
         hp, hm = lag_functions(rom.step_plus, rom.step_minus)
     if scheme == "lagged" and np.all(hp == 1.0) and np.all(hm == 1.0):
         return None  # no lag anywhere (e.g. piston theory): q_eff = q, the seed's form exactly
-    return scheme, hp, hm, residual, (tuple(uc.extra_inputs) if residual is not None else ()), per_output
+    return (scheme, hp, hm, residual, (tuple(uc.extra_inputs) if residual is not None else ()), per_output,
+            requested is None)
 
 
 class UnsteadyState:
@@ -347,7 +369,9 @@ class UnsteadyState:
 
     def __init__(self, resolved, *, n_conditions: int, dt: float, lo: np.ndarray, hi: np.ndarray, extrapolate: bool):
         """``resolved`` from :func:`resolve_scheme`; ``lo``, ``hi`` the ROM's box; ``extrapolate``: no clipping of ``q_eff``."""
-        self.scheme, hp, hm, self.residual, extra, per_output = (*resolved, None)[:6]
+        self.scheme, hp, hm, self.residual, extra, per_output, own = (*resolved, None, False)[:7]
+        # the ROM's own choice near its step Machs (ResidualSet.anchor_keep_seed); an explicit scheme runs pure
+        self._keep_seed = own and self.residual is not None and self.residual.anchor_keep_seed is not None
         self.output_schemes = per_output
         # per-output schemes: outputs looked up at the instantaneous q (steady) / given no residual (not augmented)
         self._steady_mask = self._aug_mask = None
@@ -357,6 +381,9 @@ class UnsteadyState:
             if self.residual is not None:
                 self._aug_mask = (po == "augmented").astype(np.float64)
             self._fc_steady = np.zeros(po.size)
+        if self._keep_seed:
+            p_out = self.residual.anchor_keep_seed.shape[-1]
+            self._fc_seed, self._fc_tmp = np.zeros(p_out), np.zeros(p_out)
         S, m, L = hp.shape
         self._S, self._m, self._L, self._nc = S, m, L, n_conditions
         self._cp = np.ascontiguousarray((1.0 - hp).transpose(1, 2, 0))  # (m, L, S)
@@ -485,6 +512,16 @@ class UnsteadyState:
         if self._aug_mask is not None:
             np.multiply(a, self._aug_mask, out=a)  # 0.0 for the outputs that run 'lagged' or 'steady'
         np.add(fc, a, out=fc)
+        keep = self.residual.keep_seed(s, region) if self._keep_seed else None
+        if keep is not None:
+            psi = float(self.residual.taper(s, region, pt[self.residual.mach_index]))
+            if psi < 1.0:  # K(q) + psi (f_c - K(q)): the seed's value at the step Mach, f_c from the taper on
+                surf.predict_into(xe, self._fc_seed, work)
+                tmp = self._fc_tmp
+                np.subtract(fc, self._fc_seed, out=tmp)
+                np.multiply(tmp, psi, out=tmp)
+                np.add(self._fc_seed, tmp, out=tmp)
+                np.copyto(fc, tmp, where=keep)
 
     def state(self) -> dict[str, np.ndarray]:
         L = self._L
@@ -538,4 +575,14 @@ def fc_many(states: Sequence[UnsteadyState], s: int, region: int, surf: KrigingS
     if mask is not None:
         np.multiply(a, mask[None, :], out=a)
     np.add(fc, a, out=fc)
+    keep = rs.keep_seed(s, region) if first._keep_seed else None
+    if keep is not None:
+        psi = rs.taper(s, region, pts[:, rs.mach_index])
+        near = psi < 1.0
+        if near.any():
+            seed = surf.predict(xe)
+            tmp = fc - seed
+            np.multiply(tmp, psi[:, None], out=tmp)
+            np.add(seed, tmp, out=tmp)
+            np.copyto(fc, tmp, where=near[:, None] & keep[None, :])
     return fc
