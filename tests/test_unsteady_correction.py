@@ -392,6 +392,10 @@ def test_each_output_gets_the_bits_of_its_own_scheme(lagging_multi_mach):
         assert got.outputs[:, k].tobytes() == ref.outputs[:, k].tobytes(), (k, sch)
         assert got.fc[:, k].tobytes() == ref.fc[:, k].tobytes(), (k, sch)
     assert rom_from_bytes(rom_bytes(rom)).unsteady.output_schemes == chosen
+    var = Simulation(rom, fc_variance=True).run(X[:, :1], X[:, 1:]).fc_variance
+    for k, sch in enumerate(chosen):  # the seed surface's variance where each output looks f_c up
+        ref = Simulation(rom, fc_scheme=sch, fc_variance=True).run(X[:, :1], X[:, 1:]).fc_variance
+        assert var[:, k].tobytes() == ref[:, k].tobytes(), (k, sch)
     # without residual surfaces for the set (variant B here), 'augmented' outputs run 'lagged'
     only_fom = replace(rom, unsteady=replace(rom.unsteady, residuals={"fom": rom.unsteady.residuals["fom"]}))
     assert Simulation(only_fom, variant="B")._uc.output_schemes == tuple(
@@ -446,3 +450,26 @@ def test_outputs_that_keep_the_seed_form_at_a_step_mach_get_its_bits_there_and_t
         Simulation(ref, fc_scheme="augmented").run(X[:, :1], X[:, 1:]).fc.tobytes()
     assert rom_from_bytes(rom_bytes(rom)).unsteady.residuals["fom"].anchor_keep_seed.tolist() == \
         rom.unsteady.residuals["fom"].anchor_keep_seed.tolist()
+
+
+@pytest.mark.parametrize("field, value", [
+    ("anchor_mach", 5), ("anchor_mach", [["x"]]), ("anchors", [[{"a": 1}]]), ("anchors", 3),
+    ("anchor_keep_seed", [[["yes"]]]), ("anchor_keep_seed", [[[True], [True, False]]]), ("mach_index", "a"),
+    ("surfaces", [[None]]), ("anchor_taper", "wide")])
+def test_malformed_anchored_manifest_entries_are_refused_as_the_loader_expects(lagging_multi_mach, field, value):
+    """The ROM loader turns KeyError, TypeError and ValueError into a refused file (rom/file.py); nothing else
+    may escape, and nothing loads."""
+    uc = lagging_multi_mach["keep_seed"].unsteady
+    entry, arrays = uc.manifest(), uc.to_arrays()
+    entry["residuals"]["fom"][field] = value
+    with pytest.raises((KeyError, TypeError, ValueError)):
+        back = UnsteadyCorrection.from_manifest(entry, arrays)
+        back.validate(lagging_multi_mach["keep_seed"])
+
+
+def test_malformed_output_schemes_are_refused(lagging_multi_mach):
+    uc = lagging_multi_mach["per_output"].unsteady
+    for bad in ("augmented", [1, 2], ["bogus"] * len(uc.output_schemes)):
+        entry = {**uc.manifest(), "output_schemes": bad}
+        with pytest.raises((KeyError, TypeError, ValueError)):
+            UnsteadyCorrection.from_manifest(entry, uc.to_arrays()).validate(lagging_multi_mach["per_output"])

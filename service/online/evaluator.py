@@ -347,7 +347,12 @@ class Simulation:
         np.multiply(y_corr, fc, out=y_corr)
         np.subtract(y_corr, self._delta, out=y_corr)
         if var is not None:
-            np.copyto(var, surf.variance((xe if self._uc is None else self._uc.point(s, xe))[None, :])[0])
+            if self._uc is None:
+                np.copyto(var, surf.variance(xe[None, :])[0])
+            else:  # at the point each output's scheme looks f_c up (the seed surface's variance, eq. 2.21)
+                np.copyto(var, surf.variance(self._uc.point(s, xe)[None, :])[0])
+                if self._uc._steady_mask is not None:
+                    np.copyto(var, surf.variance(xe[None, :])[0], where=self._uc._steady_mask)
 
     def _region(self, mach: float | None) -> int:
         edges = self._edges

@@ -141,10 +141,15 @@ class ResidualSet:
         return self.anchor_keep_seed[s, r]
 
     def taper(self, s: int, r: int, mach: np.ndarray | float):
-        """``psi(phi)`` of the anchored form of ``(s, r)`` at ``mach`` (scalar or array)."""
-        t = np.abs(np.asarray(mach, dtype=np.float64) - self.anchor_mach[s, r]) / (
-            self.anchor_width[s, r] * self.anchor_taper)
-        t = np.minimum(t, 1.0)
+        """``psi(phi)`` of the anchored form of ``(s, r)`` at ``mach``: an array for an array, else a float.
+
+        The float path does the same IEEE operations in the same order, so per-step and batched runs agree bitwise.
+        """
+        ms, span = float(self.anchor_mach[s, r]), float(self.anchor_width[s, r]) * self.anchor_taper
+        if isinstance(mach, np.ndarray):
+            t = np.minimum(np.abs(mach - ms) / span, 1.0)
+            return t * t * (3.0 - 2.0 * t)
+        t = min(abs(float(mach) - ms) / span, 1.0)
         return t * t * (3.0 - 2.0 * t)
 
 
@@ -499,7 +504,7 @@ class UnsteadyState:
         np.subtract(a, b, out=a)
         anc = self.residual.anchor(s, region)
         if anc is not None:
-            np.multiply(a, float(self.residual.taper(s, region, pt[self.residual.mach_index])), out=a)
+            np.multiply(a, self.residual.taper(s, region, float(pt[self.residual.mach_index])), out=a)
             if self._aug_mask is not None:
                 np.multiply(a, self._aug_mask, out=a)
             np.add(fc, a, out=fc)
@@ -514,7 +519,7 @@ class UnsteadyState:
         np.add(fc, a, out=fc)
         keep = self.residual.keep_seed(s, region) if self._keep_seed else None
         if keep is not None:
-            psi = float(self.residual.taper(s, region, pt[self.residual.mach_index]))
+            psi = self.residual.taper(s, region, float(pt[self.residual.mach_index]))
             if psi < 1.0:  # K(q) + psi (f_c - K(q)): the seed's value at the step Mach, f_c from the taper on
                 surf.predict_into(xe, self._fc_seed, work)
                 tmp = self._fc_tmp
