@@ -225,9 +225,7 @@ def at_step_machs(rom, machs):
     extra = {}
     u = getattr(rom, "unsteady", None)  # a non-seed correction scheme's per-Ms arrays (none in this study's ROMs)
     if u is not None:
-        res = {k: replace(rs, surfaces=tuple(rs.surfaces[i] for i in idx)) for k, rs in u.residuals.items()}
-        extra["unsteady"] = replace(u, lag_plus=np.ascontiguousarray(u.lag_plus[idx]),
-                                    lag_minus=np.ascontiguousarray(u.lag_minus[idx]), residuals=res)
+        extra["unsteady"] = u.at_step_machs(idx)
     sub = replace(rom, step_machs=rom.step_machs[idx].copy(), step_plus=np.ascontiguousarray(rom.step_plus[idx]),
                   step_minus=np.ascontiguousarray(rom.step_minus[idx]), corrections=corr,
                   name=f"{rom.name}-ms{'-'.join(ms_key(m) for m in machs)}", **extra).validate()

@@ -473,3 +473,13 @@ def test_malformed_output_schemes_are_refused(lagging_multi_mach):
         entry = {**uc.manifest(), "output_schemes": bad}
         with pytest.raises((KeyError, TypeError, ValueError)):
             UnsteadyCorrection.from_manifest(entry, uc.to_arrays()).validate(lagging_multi_mach["per_output"])
+
+
+def test_cutting_a_rom_to_one_step_mach_keeps_its_anchored_scheme_consistent(lagging_multi_mach):
+    rom = lagging_multi_mach["keep_seed"]
+    for idx in ([0], [1], [1, 0]):
+        uc = rom.unsteady.at_step_machs(idx)
+        rs = uc.residuals["fom"]
+        assert len(rs.surfaces) == len(rs.anchors) == rs.anchor_mach.shape[0] == rs.anchor_keep_seed.shape[0] == len(idx)
+        assert uc.lag_plus.shape[0] == len(idx)
+        assert [a is None for a in rs.anchors[0]] == [a is None for a in rom.unsteady.residuals["fom"].anchors[idx[0]]]

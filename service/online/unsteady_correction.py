@@ -40,7 +40,7 @@ same bits. Equations, reasoning and measurements:
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any, Mapping, Sequence
 
 import numpy as np
@@ -140,6 +140,16 @@ class ResidualSet:
             return None
         return self.anchor_keep_seed[s, r]
 
+    def at_step_machs(self, idx: Sequence[int]) -> "ResidualSet":
+        """The surfaces (and anchored form) of the step Machs ``idx`` only, in that order."""
+        kw: dict[str, Any] = {"surfaces": tuple(self.surfaces[i] for i in idx)}
+        if self.anchors is not None:
+            kw.update(anchors=tuple(self.anchors[i] for i in idx), anchor_mach=self.anchor_mach[list(idx)].copy(),
+                      anchor_width=self.anchor_width[list(idx)].copy())
+            if self.anchor_keep_seed is not None:
+                kw["anchor_keep_seed"] = self.anchor_keep_seed[list(idx)].copy()
+        return replace(self, **kw)
+
     def taper(self, s: int, r: int, mach: np.ndarray | float):
         """``psi(phi)`` of the anchored form of ``(s, r)`` at ``mach``: an array for an array, else a float.
 
@@ -165,6 +175,12 @@ class UnsteadyCorrection:
     #: per output, the scheme the ROM runs by default (chosen at build time on held-out full-order runs);
     #: ``None``: ``scheme`` for every output
     output_schemes: tuple[str, ...] | None = None
+
+    def at_step_machs(self, idx: Sequence[int]) -> "UnsteadyCorrection":
+        """The scheme of a ROM cut to the step Machs ``idx`` (lag functions, residual surfaces, anchored form)."""
+        return replace(self, lag_plus=np.ascontiguousarray(self.lag_plus[list(idx)]),
+                       lag_minus=np.ascontiguousarray(self.lag_minus[list(idx)]),
+                       residuals={k: rs.at_step_machs(idx) for k, rs in self.residuals.items()})
 
     def validate(self, rom) -> None:
         """Raise ``ValueError`` unless this fits ``rom`` (shapes, names, finiteness, surface dimensions)."""
