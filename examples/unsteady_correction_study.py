@@ -45,6 +45,9 @@ WING = "examples/agard_wing_subsonic.toml"
 WING_MACHS = (0.3, 0.6, 0.9)
 WING_OMEGAS = (50.0, 100.0, 200.0, 300.0, 400.0)
 WING_PEAKS = (25.0, 17.5, 15.0)  # half the table 5.1 box
+WING_FULL = "examples/agard_wing.toml"  # Mach 0.3-3, step Machs of table 5.2, surfaces split at Mach 1
+WING_FULL_MACHS = (0.6, 0.95, 1.2, 2.0)
+WING_FULL_OMEGAS = (100.0, 250.0, 400.0)
 
 
 # -- running ---------------------------------------------------------------------------------------
@@ -118,6 +121,25 @@ def family(name, config, overrides, rom, campaign, seconds, cases, ks, work, kee
         rec["us_per_step"] = per_step_us(rom, cases[timing_case])
     print(f"  {name}: {len(cases)} cases", flush=True)
     return rec
+
+
+def wing_full_families(work: Path, quick: bool) -> dict:
+    """The shipped Mach 0.3-3 wing ROM (examples/agard_wing.toml): sweeps between and beyond its step Machs, LHS."""
+    from aerorom_service.validation import make_case, sinusoid_cases
+
+    over = ["unsteady.n_runs=12", "unsteady.n_points=150"] if quick else []
+    rom, camp, sec = build(WING_FULL, over)
+    n_w = 400 if quick else 1000
+    out = {}
+    for mach in WING_FULL_MACHS[::2] if quick else WING_FULL_MACHS:
+        cases = [make_case(rom, (mach,), WING_PEAKS, (w, w, w), n_w) for w in WING_FULL_OMEGAS]
+        name = f"wingfull_sweep_M{mach}"
+        out[name] = family(name, WING_FULL, over, rom, camp, sec, cases, [wing_k(mach, w) for w in WING_FULL_OMEGAS],
+                           work)
+    cases = sinusoid_cases(rom, 6 if quick else 24, omega=(150.0, 400.0), n_steps=n_w, seed=7)
+    out["wingfull_lhs"] = family("wingfull_lhs", WING_FULL, over, rom, camp, sec, cases,
+                                 [wing_k(c.conditions[0], max(c.omegas)) for c in cases], work)
+    return out
 
 
 def openfoam_family(work: Path) -> dict:
@@ -200,6 +222,7 @@ def run_all(work: Path, quick: bool) -> dict:
     cases = sinusoid_cases(rom, 6 if quick else 24, omega=(150.0, 400.0), n_steps=n_w, seed=7)
     fam["wing_lhs"] = family("wing_lhs", WING, over, rom, camp, sec, cases,
                              [wing_k(c.conditions[0], max(c.omegas)) for c in cases], work)
+    fam.update(wing_full_families(work, quick))
     fam["openfoam"] = openfoam_family(work)
     # sensitivity of 'augmented' on the wing: one residual surface per region (no anchored form), without the
     # anchor runs at the step Machs, with the rate of q_eff
@@ -344,7 +367,8 @@ def _title(name: str) -> str:
          "hyp_multimode": "hypersonic multi-mode, table 3.3, 100-1000 rad/s",
          "hyp_multimode_high": "hypersonic multi-mode, 1000-2100 rad/s",
          "wing_lhs": "wing, Mach 0.3-0.9, 150-400 rad/s (LHS)",
-         "openfoam": "OpenFOAM half-diamond, the 20 stored validation runs"}
+         "openfoam": "OpenFOAM half-diamond, the 20 stored validation runs",
+         "wingfull_lhs": "wing ROM Mach 0.3-3, 150-400 rad/s (LHS)"}
     if name in t:
         return t[name]
     if name.startswith("riccati_appd_"):
@@ -353,6 +377,8 @@ def _title(name: str) -> str:
         return f"circuit alpha {name.split('_')[-1]}, 8 sinusoids"
     if name.startswith("wing_sweep_M"):
         return f"wing sweep Mach {name[len('wing_sweep_M'):]}, 50-400 rad/s"
+    if name.startswith("wingfull_sweep_M"):
+        return f"wing ROM Mach 0.3-3, sweep Mach {name[len('wingfull_sweep_M'):]}, 100-400 rad/s"
     return name
 
 
@@ -378,7 +404,7 @@ def target_check(res) -> list[str]:
     for name, o in worst:
         rec = fams[name]
         rows.append((_title(name), o, {s: float(_mean(rec, s)[0]) for s in SCHEMES}))
-    for name in [n for n in fams if n.startswith("wing_") or n.startswith("hyp_multimode") or n == "openfoam"]:
+    for name in [n for n in fams if n.startswith(("wing_", "wingfull_", "hyp_multimode")) or n == "openfoam"]:
         rec = fams[name]
         for o in ("cl", "cd", "cm"):
             j = rec["outputs"].index(o)
@@ -492,6 +518,18 @@ def compose(res, work) -> str:
         L += ["", f"{_title(f'wing_sweep_M{m}')}, L1 % per k (steady / lagged / augmented / default):", ""]
         L += sweep_table(fams[f"wing_sweep_M{m}"], ["cl", "cd", "cm"])
     L += ["", "![wing sweeps](figures/uc_wing_frequency.png)", "", "![wing history](figures/uc_wing_history.png)", ""]
+    full = [n for n in fams if n.startswith("wingfull_")]
+    if full:
+        rec = fams[full[-1]]
+        L += ["### 3.3b The wing from Mach 0.3 to 3", "",
+              "The shipped ROM of `examples/agard_wing.toml` (step Machs 0.3, 0.9, 1.05, 1.1, 3.0 of table 5.2, surfaces "
+              "split at Mach 1, 100 + 11 steady samples; 'augmented' from 48 runs at 20-450 rad/s plus 8 anchor runs at "
+              "each step Mach, anchored form at Mach 0.3 and 3.0, the region edges; 27 check runs) on sweeps "
+              f"(amplitudes as in 3.3, {', '.join(f'{w:g}' for w in WING_FULL_OMEGAS)} rad/s) between and beyond its step "
+              "Machs and on 24 LHS cases over the whole box, 150-400 rad/s. Build: "
+              f"`{command(WING_FULL, [])}` ({rec['build_seconds']:.0f} s here).", ""]
+        L += table(res, full, ["cl", "cd", "cm"])
+        L.append("")
     if "openfoam" in fams:
         of = fams["openfoam"]
         L += ["### 3.4 The OpenFOAM half-diamond (CFD)", "",
@@ -644,9 +682,9 @@ inputs), and a streamed run, a batch (`run`), a `step_many` batch and a served r
   better than the seed's form or the same in most families (not everywhere: sec. 4). With `omega`,
   `scheme = "augmented"` adds the training and check runs and chooses per output. The shipped configurations use
   'augmented' where the measurements below show it winning: `examples/riccati.toml`, the chapter-3 default ROM
-  (`examples/hypersonic_halfdiamond.toml`, served by `make demo`), `hypersonic_mode1/3.toml` and
-  `agard_wing_subsonic.toml`; `agard_wing.toml` (Mach 0.3-3, not measured here) stays 'lagged', and the OpenFOAM
-  configuration (no CFD training runs; 'lagged' measured worse on its drag, sec. 3.4) keeps the seed's 'steady'. On ROMs whose step responses have no lag past the impulse (piston theory),
+  (`examples/hypersonic_halfdiamond.toml`, served by `make demo`), `hypersonic_mode1/3.toml`,
+  `agard_wing_subsonic.toml` and `agard_wing.toml` (Mach 0.3-3, sec. 3.3b); the OpenFOAM configuration (no CFD
+  training runs; 'lagged' measured worse on its drag, sec. 3.4) keeps the seed's 'steady'. On ROMs whose step responses have no lag past the impulse (piston theory),
   `"lagged"` is the steady form and the builder stores no scheme at all, so such ROMs keep their content hash.
 * Served: the catalog lists each ROM's `fc_scheme`, `fc_schemes` and `fc_output_schemes`; an open may ask for any
   of `fc_schemes` (`Service.open(..., fc_scheme="steady")`, `docs/protocol.md`).
@@ -682,12 +720,18 @@ CLOSING = r"""
   and costs a little between the step Machs (LHS lift 2.07% against 1.69% without anchor runs at all). Adding
   the rate of `q_eff` (`extra_inputs`) helps the LHS cases further (1.44 / 3.67 / 1.42) at no cost at Mach 0.3;
   measured on the same cases, so not made the default.
+* **The wing from Mach 0.3 to 3 (sec. 3.3b).** Over the whole box the default cuts lift, drag and moment by 3-5x
+  (LHS), lift by 2-15x at Mach 0.6, 1.2 and 2.0 (0.9x at 0.95, next to the step Mach 0.9). Not everywhere: the
+  moment at Mach 1.2 (between the step Machs 1.1 and 3.0, the longest blend gap) is 2x worse than the seed's form,
+  and drag stays large where the reference wing's drag lags most (68-69% at Mach 0.6 and 0.95). At the step Mach 0.3 the check runs kept the seed's form for gaf2 (sec. 3.5):
+  the one output of any ROM here where that mechanism triggered.
 * **CFD (OpenFOAM).** The one measured family where `lagged` is worse than the seed beyond noise (cd +13%, gaf2
   +20%); its step responses settle within a few steps and the drag's lag differs from the lift's, so a shared lag
   shape mispairs drag. A per-output lag function was tried (`f_c` of each output looked up at that output's own
   effective amplitude) and was worse (cd 12.8% L1), so it is not offered. The configuration keeps the seed's form.
 * **Per-output choice.** On every ROM built here the check runs chose 'augmented' for every output (sec. 3.5), so
-  the 'default' column equals 'augmented', and no output kept the seed's form at a step Mach; the choice is what
+  the 'default' column equals 'augmented' except where the Mach 0.3-3 wing keeps the seed's form for gaf2 at Mach
+  0.3; the choice is what
   protects a ROM whose residual fit is poor for some output, which none of these was (the mechanism itself is
   tested bit for bit in `tests/test_unsteady_correction.py`). The wing's lift at Mach 0.3 shows why the check runs
   do not keep the seed there: over the whole amplitude box (the check runs) the seed's lift at Mach 0.3 errs by
@@ -697,8 +741,9 @@ CLOSING = r"""
   the airfoil, the wing's drag and its lift and moment between the step Machs) the default cuts the error by 2x to
   50x. Not met: the airfoil's mode-3 drag (0.68% L1, flat in k: not an unsteady error; 0.65% with `augmented`), the
   wing's lift at Mach 0.3 (0.027 -> 0.041% L1, the "no worse than +10%" rule; moment at 0.3 and everything at 0.9
-  are better than the seed), the airfoil's mode-3 moment (+8%, within the rule), and the OpenFOAM ROM, where no
-  scheme beats the seed's form on drag and that form stays its default.
+  are better than the seed), the Mach 0.3-3 wing's moment at Mach 1.2 (3.05 -> 5.99%), the airfoil's mode-3 moment
+  (+8%, within the rule), and the OpenFOAM ROM, where no scheme beats the seed's form on drag and that form stays
+  its default.
 
 ## 7. Reproduce
 
@@ -711,11 +756,19 @@ output (the 'default' column).
 """
 
 
-def main(work: Path, quick: bool = False, compose_only: bool = False) -> None:
+def main(work: Path, quick: bool = False, compose_only: bool = False, only: str | None = None) -> None:
     os.chdir(ROOT)
     work = work.resolve()
     work.mkdir(parents=True, exist_ok=True)
-    res = json.loads((work / "results.json").read_text()) if compose_only else run_all(work, quick)
+    if only:  # one group again, merged into the stored results
+        res = json.loads((work / "results.json").read_text())
+        t0 = time.perf_counter()
+        res["families"].update({"wing-full": wing_full_families, "openfoam": lambda w, q: {
+            "openfoam": openfoam_family(w)}}[only](work, quick))
+        res["seconds"] = res.get("seconds", 0.0) + time.perf_counter() - t0
+        (work / "results.json").write_text(json.dumps(res, indent=1))
+    else:
+        res = json.loads((work / "results.json").read_text()) if compose_only else run_all(work, quick)
     FIG.mkdir(parents=True, exist_ok=True)
     fig_riccati(res, FIG / "uc_riccati_alpha.png")
     a_min = min(float(k.split("_")[-1]) for k in res["families"] if k.startswith("riccati_appd_"))
@@ -739,6 +792,8 @@ if __name__ == "__main__":
     ap.add_argument("--work", type=Path, default=ROOT / "build" / "unsteady_correction")
     ap.add_argument("--quick", action="store_true", help="smoke run: few cases, short runs")
     ap.add_argument("--compose-only", action="store_true", help="redo the document and figures from WORK/results.json")
+    ap.add_argument("--only", choices=("wing-full", "openfoam"), default=None,
+                    help="run one group again and merge it into WORK/results.json, then compose")
     a = ap.parse_args()
-    main(a.work, quick=a.quick, compose_only=a.compose_only)
+    main(a.work, quick=a.quick, compose_only=a.compose_only, only=a.only)
     sys.exit(0)

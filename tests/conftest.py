@@ -76,7 +76,7 @@ def wing_rom(run_cache):
     from aerorom_service.build.config import load_config
 
     over = ["sampling.n_lhs=16", "sampling.n_zero=6", f"step_response.machs={WING_STEP_MACHS}", "kriging.n_start=1",
-            "build.workers=1", f"build.cache_dir='{run_cache}'"]
+            "build.workers=1", f"build.cache_dir='{run_cache}'", "unsteady.scheme='lagged'"]  # no training runs here
     raw = load_config(EXAMPLES / "agard_wing.toml", over).as_dict()
     raw.pop("simplified")
     return build_from_config(load_config(raw), progress=False)

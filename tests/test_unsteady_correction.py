@@ -305,9 +305,9 @@ def test_augmented_needs_its_training_frequencies():
     with pytest.raises(ConfigError, match="omega"):
         load_config(RICCATI, ["unsteady.omega=[3.0, 1.0]"])
     assert load_config(RICCATI)["unsteady"]["scheme"] == "augmented"  # the shipped config
-    from tests.conftest import EXAMPLES
-
-    assert load_config(EXAMPLES / "agard_wing.toml")["unsteady"]["scheme"] == "lagged"  # the default: no runs
+    raw = load_config(RICCATI).as_dict()
+    raw.pop("unsteady")
+    assert load_config(raw)["unsteady"]["scheme"] == "lagged"  # the default of a config without the section
 
 
 # -- what it is for ---------------------------------------------------------------------------------
