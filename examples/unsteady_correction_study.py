@@ -723,17 +723,17 @@ CLOSING = r"""
 * **The wing from Mach 0.3 to 3 (sec. 3.3b).** Over the whole box the default cuts lift, drag and moment by 3-5x
   (LHS), lift by 2-15x at Mach 0.6, 1.2 and 2.0 (0.9x at 0.95, next to the step Mach 0.9). Not everywhere: the
   moment at Mach 1.2 (between the step Machs 1.1 and 3.0, the longest blend gap) is 2x worse than the seed's form,
-  and drag stays large where the reference wing's drag lags most (68-69% at Mach 0.6 and 0.95). At the step Mach 0.3 the check runs kept the seed's form for gaf2 (sec. 3.5):
-  the one output of any ROM here where that mechanism triggered.
+  and drag stays large where the reference wing's drag lags most (68-69% at Mach 0.6 and 0.95). At the step Mach
+  0.3 the check runs kept the seed's form for gaf2 (sec. 3.5): the one output of any ROM here where that mechanism
+  triggered.
 * **CFD (OpenFOAM).** The one measured family where `lagged` is worse than the seed beyond noise (cd +13%, gaf2
   +20%); its step responses settle within a few steps and the drag's lag differs from the lift's, so a shared lag
   shape mispairs drag. A per-output lag function was tried (`f_c` of each output looked up at that output's own
   effective amplitude) and was worse (cd 12.8% L1), so it is not offered. The configuration keeps the seed's form.
 * **Per-output choice.** On every ROM built here the check runs chose 'augmented' for every output (sec. 3.5), so
   the 'default' column equals 'augmented' except where the Mach 0.3-3 wing keeps the seed's form for gaf2 at Mach
-  0.3; the choice is what
-  protects a ROM whose residual fit is poor for some output, which none of these was (the mechanism itself is
-  tested bit for bit in `tests/test_unsteady_correction.py`). The wing's lift at Mach 0.3 shows why the check runs
+  0.3; the choice is what protects a ROM whose residual fit is poor for some output, which none of these was (the
+  mechanism itself is tested bit for bit in `tests/test_unsteady_correction.py`). The wing's lift at Mach 0.3 shows why the check runs
   do not keep the seed there: over the whole amplitude box (the check runs) the seed's lift at Mach 0.3 errs by
   0.22% L1 and 'augmented' by 0.024%; only at the sweep's half-box amplitudes, where lift is nearly linear, is the
   seed's 0.027% the better one.
