@@ -401,10 +401,9 @@ class UnsteadyState:
             self._steady_mask = (po == "steady") if np.any(po == "steady") else None
             if self.residual is not None:
                 self._aug_mask = (po == "augmented").astype(np.float64)
-            self._fc_steady = np.zeros(po.size)
-        if self._keep_seed:
-            p_out = self.residual.anchor_keep_seed.shape[-1]
-            self._fc_seed, self._fc_tmp = np.zeros(p_out), np.zeros(p_out)
+        if per_output is not None or self._keep_seed:
+            p_out = len(per_output) if per_output is not None else self.residual.anchor_keep_seed.shape[-1]
+            self._fc_seed, self._fc_tmp = np.zeros(p_out), np.zeros(p_out)  # K(q), once per lookup
         S, m, L = hp.shape
         self._S, self._m, self._L, self._nc = S, m, L, n_conditions
         self._cp = np.ascontiguousarray((1.0 - hp).transpose(1, 2, 0))  # (m, L, S)
@@ -506,9 +505,10 @@ class UnsteadyState:
         """``f_c`` of step Mach ``s``, region ``region`` (p,) into ``fc``, from the seed surface ``surf``."""
         pt = self.point(s, xe)
         surf.predict_into(pt, fc, work)
-        if self._steady_mask is not None:
-            surf.predict_into(xe, self._fc_steady, work)
-            np.copyto(fc, self._fc_steady, where=self._steady_mask)
+        seed_done = self._steady_mask is not None
+        if seed_done:
+            surf.predict_into(xe, self._fc_seed, work)
+            np.copyto(fc, self._fc_seed, where=self._steady_mask)
         if self.residual is None:
             return
         res = self.residual.surfaces[s][region]
@@ -520,7 +520,8 @@ class UnsteadyState:
         np.subtract(a, b, out=a)
         anc = self.residual.anchor(s, region)
         if anc is not None:
-            np.multiply(a, self.residual.taper(s, region, float(pt[self.residual.mach_index])), out=a)
+            psi = self.residual.taper(s, region, float(pt[self.residual.mach_index]))
+            np.multiply(a, psi, out=a)
             if self._aug_mask is not None:
                 np.multiply(a, self._aug_mask, out=a)
             np.add(fc, a, out=fc)
@@ -533,16 +534,15 @@ class UnsteadyState:
         if self._aug_mask is not None:
             np.multiply(a, self._aug_mask, out=a)  # 0.0 for the outputs that run 'lagged' or 'steady'
         np.add(fc, a, out=fc)
-        keep = self.residual.keep_seed(s, region) if self._keep_seed else None
-        if keep is not None:
-            psi = self.residual.taper(s, region, float(pt[self.residual.mach_index]))
-            if psi < 1.0:  # K(q) + psi (f_c - K(q)): the seed's value at the step Mach, f_c from the taper on
+        keep = self.residual.keep_seed(s, region) if self._keep_seed else None  # only where anchored: psi is set
+        if keep is not None and psi < 1.0:  # K(q) + psi (f_c - K(q)): the seed's value at the step Mach
+            if not seed_done:
                 surf.predict_into(xe, self._fc_seed, work)
-                tmp = self._fc_tmp
-                np.subtract(fc, self._fc_seed, out=tmp)
-                np.multiply(tmp, psi, out=tmp)
-                np.add(self._fc_seed, tmp, out=tmp)
-                np.copyto(fc, tmp, where=keep)
+            tmp = self._fc_tmp
+            np.subtract(fc, self._fc_seed, out=tmp)
+            np.multiply(tmp, psi, out=tmp)
+            np.add(self._fc_seed, tmp, out=tmp)
+            np.copyto(fc, tmp, where=keep)
 
     def state(self) -> dict[str, np.ndarray]:
         L = self._L
@@ -571,8 +571,10 @@ def fc_many(states: Sequence[UnsteadyState], s: int, region: int, surf: KrigingS
     pts = np.stack([st.point(s, xe[j]).copy() for j, st in enumerate(states)])
     fc = surf.predict(pts)
     first = states[0]
+    seed = None  # K(q) of every row, once
     if first._steady_mask is not None:
-        np.copyto(fc, surf.predict(xe), where=first._steady_mask[None, :])
+        seed = surf.predict(xe)
+        np.copyto(fc, seed, where=first._steady_mask[None, :])
     if first.residual is None:
         return fc
     res = first.residual.surfaces[s][region]
@@ -586,7 +588,8 @@ def fc_many(states: Sequence[UnsteadyState], s: int, region: int, surf: KrigingS
     anc = rs.anchor(s, region)
     mask = first._aug_mask
     if anc is not None:
-        np.multiply(a, rs.taper(s, region, pts[:, rs.mach_index])[:, None], out=a)
+        psi = rs.taper(s, region, pts[:, rs.mach_index])
+        np.multiply(a, psi[:, None], out=a)
         if mask is not None:
             np.multiply(a, mask[None, :], out=a)
         np.add(fc, a, out=fc)
@@ -596,12 +599,11 @@ def fc_many(states: Sequence[UnsteadyState], s: int, region: int, surf: KrigingS
     if mask is not None:
         np.multiply(a, mask[None, :], out=a)
     np.add(fc, a, out=fc)
-    keep = rs.keep_seed(s, region) if first._keep_seed else None
+    keep = rs.keep_seed(s, region) if first._keep_seed else None  # only where anchored: psi is set
     if keep is not None:
-        psi = rs.taper(s, region, pts[:, rs.mach_index])
         near = psi < 1.0
         if near.any():
-            seed = surf.predict(xe)
+            seed = surf.predict(xe) if seed is None else seed
             tmp = fc - seed
             np.multiply(tmp, psi[:, None], out=tmp)
             np.add(seed, tmp, out=tmp)
