@@ -7,10 +7,12 @@ export RERUN_ANALYTICS ?= 0
 
 .PHONY: env demo test bench fuzz soak openfoam openfoam-study clean
 
-$(STAMP): pyproject.toml
+# two distributions, both editable: the light client (client/pyproject.toml) and the service, which depends on it;
+# setuptools>=77 in the venv too: tests/test_packaging.py builds both wheels offline (--no-build-isolation)
+$(STAMP): pyproject.toml client/pyproject.toml
 	$(PY) -m venv $(VENV)
-	$(BIN)/pip install -q --upgrade pip
-	$(BIN)/pip install -q -e '.[test]'
+	$(BIN)/pip install -q --upgrade pip 'setuptools>=77'
+	$(BIN)/pip install -q -e ./client -e '.[test]'
 	touch $(STAMP)
 
 env: $(STAMP)

@@ -27,7 +27,7 @@ from __future__ import annotations
 
 import json
 import math
-from pathlib import Path
+from importlib import resources
 from typing import Any, Callable
 
 import msgpack
@@ -82,7 +82,9 @@ ROM_MEDIA_TYPE = "application/vnd.aerorom.rom+zip"
 METADATA_LOG = "aerorom"
 METADATA_ROM = "aerorom.rom"
 
-_SCHEMAS_DIR = Path(__file__).resolve().parents[2] / "schemas"
+#: the package's ``schemas`` folder: in the checkout a symlink to the repository's ``schemas/`` (the one source),
+#: in a wheel a copy made by the build (package data)
+_SCHEMAS_PACKAGE = "aerorom_service"
 _schema_cache: dict[str, bytes] = {}
 
 
@@ -106,16 +108,16 @@ def attachment_name(content_hash: str) -> str:
 
 
 def load_schema(kind: str) -> bytes:
-    """The JSON Schema (bytes) of a channel kind, read from ``schemas/``."""
+    """The JSON Schema (bytes) of a channel kind: the package's ``schemas`` (the repository's ``schemas/``)."""
     name = SCHEMA_FILES[kind]
     data = _schema_cache.get(name)
     if data is None:
-        path = _SCHEMAS_DIR / name
+        path = resources.files(_SCHEMAS_PACKAGE).joinpath("schemas").joinpath(name)
         try:
-            text = path.read_text()
+            text = path.read_text(encoding="utf-8")
         except OSError as e:
-            raise FileNotFoundError(f"telemetry schema {path} is missing ({e.strerror or e}); "
-                                    "the recorder needs the repository's schemas/ folder") from None
+            raise FileNotFoundError(f"telemetry schema {path} is missing ({e.strerror or e}); the recorder needs "
+                                    f"the {_SCHEMAS_PACKAGE} package's schemas/ data (a broken install?)") from None
         data = _schema_cache[name] = json.dumps(json.loads(text), separators=(",", ":")).encode()
     return data
 
