@@ -1,11 +1,15 @@
 """The asyncio form of the client: ``await connect()`` -> :class:`AsyncService` -> :class:`AsyncSession`.
 
 Steps are native asyncio: the request is published from the event loop and
-the reply arrives through a subscriber callback handed to the loop with
+the replies are read off the subscriber's channel by a daemon thread per
+session, which hands the messages it accepts (see ``aerorom_client.client``:
+exactly the session's key, decodable, this session's) to the loop with
 ``call_soon_threadsafe``; ``asyncio.wait_for`` gives timeouts, on which the
-same ``seq`` is resent (the service answers from its reply cache). Control
-operations (catalog, open, close, reset) run the synchronous client's calls
-in a worker thread.
+same ``seq`` is resent (the service answers from its reply cache). The
+session's liveliness is watched by the synchronous client's watchdog. No
+thread here keeps the process alive: the readers are daemons, stopped by
+``close()`` or at interpreter exit. Control operations (catalog, open,
+close, reset) run the synchronous client's calls in a worker thread.
 
     async with await aio.connect("tcp/127.0.0.1:7447") as service:
         roms = await service.catalog()
@@ -16,20 +20,21 @@ in a worker thread.
 from __future__ import annotations
 
 import asyncio
+import threading
 import time
 from typing import Iterable
 
 import zenoh
 
 from . import protocol as P
-from .client import RunReply, Service, StepReply, _open_options, _SessionBase
+from .client import _WAKE_LEN, RunReply, Service, StepReply, _Inbox, _open_options, _SessionBase
 from .client import connect as _connect_sync
 from .errors import AeroromError, StepTimeout, error_from_reply
 
 __all__ = ["connect", "AsyncService", "AsyncSession"]
 
 _ENCODING = zenoh.Encoding(P.ENCODING)
-_MAX_REPLY_BYTES = 64 << 20
+_LOST = None  # what the reader hands the loop when the session's liveliness token is gone
 
 
 class AsyncSession(_SessionBase):
@@ -42,20 +47,43 @@ class AsyncSession(_SessionBase):
         self._loop = asyncio.get_running_loop()
         self._queue: asyncio.Queue = asyncio.Queue()
         self.window = window
-        z = aservice.sync.zenoh
-        loop, queue = self._loop, self._queue
-
-        def on_reply(sample: zenoh.Sample) -> None:
-            loop.call_soon_threadsafe(queue.put_nowait, sample.payload.to_bytes())
-
-        def on_alive(sample: zenoh.Sample) -> None:
-            if sample.kind == zenoh.SampleKind.DELETE:
-                loop.call_soon_threadsafe(queue.put_nowait, None)
-
-        self._sub = z.declare_subscriber(self.keys["out"], on_reply)
+        sync = aservice.sync
+        z = sync.zenoh
+        self._sub = z.declare_subscriber(self._out_key, zenoh.handlers.FifoChannel(max(1024, 4 * window)))
         self._pub = z.declare_publisher(self.keys["in"], encoding=_ENCODING,
                                         congestion_control=zenoh.CongestionControl.BLOCK, express=False)
-        self._alive = z.liveliness().declare_subscriber(self.keys["alive"], on_alive)
+        self._alive = z.liveliness().declare_subscriber(self.keys["alive"], zenoh.handlers.RingChannel(8))
+        self._box = _Inbox(self._out_key, sync._wake, self._alive)
+        sync._watchdog.add(self._box)
+        self._reader = threading.Thread(target=self._read, name=f"aerorom-aio-reader-{self.id}", daemon=True)
+        self._reader.start()
+
+    def _read(self) -> None:
+        """The reader thread: accepted messages (and the lost marker) from the subscriber to the loop's queue."""
+        recv, accept, key = self._sub.recv, self._accept, self._out_key
+        wake = self._box.wake
+        call, put = self._loop.call_soon_threadsafe, self._queue.put_nowait
+        while True:
+            try:
+                sample = recv()
+            except Exception:  # noqa: BLE001 - the Zenoh session closed
+                return
+            data = sample.payload.to_bytes()
+            if data[:_WAKE_LEN] == wake:
+                tail = data[_WAKE_LEN:]
+                if tail == b"X":
+                    return  # close() or the interpreter's exit
+                if tail != b"L":
+                    continue
+                item = _LOST
+            else:
+                item = accept(str(sample.key_expr), data, key)
+                if item is None:
+                    continue
+            try:
+                call(put, item)
+            except RuntimeError:  # the event loop is closed
+                return
 
     async def _next(self, deadline: float) -> dict | None:
         """The next message, or None at ``deadline`` (a retry is due)."""
@@ -63,12 +91,11 @@ class AsyncSession(_SessionBase):
         if wait <= 0:
             return None
         try:
-            data = await asyncio.wait_for(self._queue.get(), wait)
+            msg = await asyncio.wait_for(self._queue.get(), wait)
         except asyncio.TimeoutError:
             return None
-        if data is None:
+        if msg is _LOST:
             raise self._lost("gone", "the session's liveliness token vanished (instance stopped or session freed)")
-        msg = P.decode(data, _MAX_REPLY_BYTES)
         if "event" in msg:
             raise self._lost(msg.get("reason", "closed"), msg.get("message", "closed by the service"))
         return msg
@@ -93,11 +120,24 @@ class AsyncSession(_SessionBase):
                 retry_at = time.monotonic() + self.retry_interval
                 continue
             rseq = msg.get("seq")
-            if "error" in msg and (rseq is None or rseq == seq):
-                raise error_from_reply(msg)
-            if rseq == seq and "error" not in msg:
+            if "error" in msg:
+                if rseq == seq:
+                    raise error_from_reply(msg)
+                if rseq is None:  # for this session but for no step: the service's word on this very step decides
+                    answer = await asyncio.to_thread(self._confirm, seq, payload, end)
+                    if answer is not None and "error" in answer:
+                        raise error_from_reply(answer)
+                    self._drop("no_seq_error")
+                    if answer is None:
+                        continue
+                    self.next_seq = seq + 1
+                    return StepReply(answer, self.outputs, self.inputs)
+                self._drop("unexpected_seq")
+                continue
+            if rseq == seq:
                 self.next_seq = seq + 1
                 return StepReply(msg, self.outputs, self.inputs)
+            self._drop("unexpected_seq")
 
     async def run(self, inputs, *, window: int | None = None, timeout: float | None = None) -> RunReply:
         """As :meth:`aerorom_client.Session.run`, awaited (pipelined, ``window`` requests in flight)."""
@@ -124,21 +164,32 @@ class AsyncSession(_SessionBase):
                     self._pub.put(payloads[i])
                 retry_at = time.monotonic() + self.retry_interval
                 continue
-            i = msg.get("seq", 0) - base
+            rseq = msg.get("seq")
+            if rseq is None and "error" in msg:  # for this session but for no step: ask about the first one pending
+                answer = await asyncio.to_thread(self._confirm, base + done, payloads[done], end)
+                if answer is None or "error" not in answer:
+                    self._drop("no_seq_error")
+                if answer is None:
+                    continue
+                msg, rseq = answer, answer.get("seq")
+            i = -1 if rseq is None else rseq - base
             if "error" in msg:
-                if msg.get("seq") is None or i == done:
+                if rseq is None or i == done:
                     self.next_seq = base + done
                     await self._drain(base + sent - 1)
                     err = error_from_reply(msg)
                     err.details["completed"] = done
                     raise err
+                self._drop("unexpected_seq")
                 continue
-            if 0 <= i < N and results[i] is None:
+            if 0 <= i < sent and results[i] is None:
                 results[i] = msg
                 while done < N and results[done] is not None:
                     done += 1
                 end = time.monotonic() + per_step
                 retry_at = time.monotonic() + self.retry_interval
+            else:
+                self._drop("unexpected_seq")
         self.next_seq = base + N
         return RunReply(results, self.outputs)
 
@@ -147,7 +198,10 @@ class AsyncSession(_SessionBase):
         end = time.monotonic() + min(1.0, self.timeout)
         while True:
             msg = await self._next(end)
-            if msg is None or msg.get("seq", 0) >= last_seq:
+            if msg is None:
+                return
+            rseq = msg.get("seq")
+            if type(rseq) is int and rseq >= last_seq:
                 return
 
     async def reset(self) -> None:
@@ -157,19 +211,37 @@ class AsyncSession(_SessionBase):
     async def close(self) -> None:
         if getattr(self, "_released", False):
             return
+        await asyncio.to_thread(self._close_blocking)
+
+    def _close_blocking(self) -> None:
+        if getattr(self, "_released", False):
+            return
         self._released = True
         was_closed, self.closed = self.closed, True
+        self.service._watchdog.discard(self._box)
         if not was_closed:
             try:
-                await asyncio.to_thread(self.service._ctl, self.instance, "close", P.session_request(self.id),
-                                        min(self.timeout, 5.0))
+                self.service._ctl(self.instance, "close", P.session_request(self.id), min(self.timeout, 5.0))
             except AeroromError:
                 pass
-        for h in (self._alive, self._pub, self._sub):
+        self._release_local()
+
+    def _release_local(self, wait: float = 1.0) -> None:
+        self._released = True
+        self.service._watchdog.discard(self._box)
+        if self._reader.is_alive() and self._reader is not threading.current_thread():
+            self._interrupt()
+            self._reader.join(timeout=wait)
+        handles = [self._alive, self._pub]
+        if not self._reader.is_alive():  # never undeclare a subscriber a thread is blocked on (pyo3 refuses)
+            handles.append(self._sub)
+        for h in handles:
             try:
                 h.undeclare()
-            except zenoh.ZError:
+            except Exception:  # noqa: BLE001
                 pass
+        self.service._sessions.discard(self)
+        self._aservice._sessions.discard(self)
 
     async def __aenter__(self) -> "AsyncSession":
         return self
@@ -199,6 +271,7 @@ class AsyncService:
         reply = await asyncio.to_thread(self.sync._open, rom, options, instance, t)
         s = AsyncSession(self, reply, options, t, retry_interval, window)
         self._sessions.add(s)
+        self.sync._sessions.add(s)  # closed with the sync Service too (and at interpreter exit)
         return s
 
     async def close(self) -> None:

@@ -7,14 +7,31 @@ watchdog thread, one per :class:`Service`, wakes a waiting session with a
 session-local marker when its deadline passes; the session then resends
 the same bytes (same ``seq``: the service answers from its reply cache and
 does not advance) until the step's ``timeout`` is spent.
+
+A message on a session's subscriber is taken only if it came on exactly the
+session's ``out`` key, decodes, names this session (errors, events) or is a
+well-formed step reply, and carries a ``seq`` the session waits for; anything
+else is counted in ``Session.stats`` and dropped, never raised. An error
+without ``seq`` that names the session (``not_recording``, ``unknown_session``,
+``bad_message``) is confirmed by sending the same request to the session's
+``step`` queryable, whose answer is taken instead.
+
+No thread of the client keeps a process alive: the watchdog is a daemon, the
+liveliness of each session is read from a channel by the watchdog (no Zenoh
+callback thread), and at interpreter exit an ``atexit`` hook closes what is
+left open (the sessions on the service, within ``_EXIT_TIMEOUT``, then the
+Zenoh session), so a script that never calls ``close()`` exits at once.
 """
 
 from __future__ import annotations
 
+import atexit
 import random
+import secrets
 import threading
 import time
 import uuid
+import weakref
 from typing import Any, Iterable, Mapping, Sequence
 
 import msgpack
@@ -31,9 +48,51 @@ _ENCODING = zenoh.Encoding(P.ENCODING)
 _BLOCK = zenoh.CongestionControl.BLOCK
 _LOCAL = zenoh.Locality.SESSION_LOCAL
 _MAX_REPLY_BYTES = 64 << 20
-#: first byte of a watchdog marker: 0xc1 is never used by msgpack, so no reply starts with it
+#: first byte of a watchdog marker: 0xc1 is never used by msgpack, so no reply starts with it; each
+#: Service adds 8 random bytes (``Service._wake``), so no other Zenoh session can forge a marker
 _WAKE = b"\xc1"
+_WAKE_LEN = 9
 _mono = time.monotonic
+#: seconds the close requests sent at interpreter exit may take, all sessions together (sent in parallel)
+_EXIT_TIMEOUT = 0.5
+#: why a message on a session's subscriber was dropped (``Session.stats``; ``"dropped"`` is their sum): not
+#: exactly the session's out key; not one protocol map; an error or event of another session; a malformed
+#: reply; a seq not waited for (a retry's duplicate too); an error without seq that the service, asked again
+#: with the same request on the session's step queryable, did not confirm
+DROP_REASONS = ("wrong_key", "undecodable", "wrong_session", "malformed", "unexpected_seq", "no_seq_error")
+_REPLY_FIELDS = frozenset(("v", "seq", "t", "n", "outputs", "fc", "y_conv", "weights", "out_of_box", "compute_us"))
+_REPLY_ALLOWED = _REPLY_FIELDS | {"fc_variance"}
+_NUM = frozenset((float, int))
+
+
+def _numbers(v, n: int) -> bool:
+    """``v`` is a list of ``n`` numbers (any length for ``n < 0``)."""
+    if type(v) is not list or (n >= 0 and len(v) != n):
+        return False
+    for x in v:
+        if type(x) not in _NUM:
+            return False
+    return True
+
+
+#: every Service not yet closed (weakly: the hook never keeps one alive)
+_live_services: "weakref.WeakSet[Service]" = weakref.WeakSet()
+
+
+def _close_all_at_exit() -> None:
+    """atexit: close, best-effort and bounded, whatever the program left open (see the module docstring).
+
+    Runs after the interpreter has joined the program's non-daemon threads,
+    so a thread still stepping a session has finished by then.
+    """
+    for service in list(_live_services):
+        try:
+            service._close_at_exit()
+        except BaseException:  # noqa: BLE001 - never in the way of the exit
+            pass
+
+
+atexit.register(_close_all_at_exit)
 
 
 class StepReply:
@@ -136,12 +195,14 @@ class RunReply:
 
 
 class _Inbox:
-    """What the watchdog needs to wake a session blocked in ``recv()``."""
+    """What the watchdog needs to wake a session blocked in ``recv()`` and to see its liveliness token go."""
 
-    __slots__ = ("key", "alarm", "fired", "arm_id", "lost", "lost_sent")
+    __slots__ = ("key", "wake", "alive", "alarm", "fired", "arm_id", "lost", "lost_sent")
 
-    def __init__(self, key: str):
+    def __init__(self, key: str, wake: bytes, alive=None):
         self.key = key
+        self.wake = wake  # the Service's marker prefix
+        self.alive = alive  # the liveliness subscriber (a ring channel) of the session's token, polled by the watchdog
         self.alarm: tuple[float, int] | None = None  # (deadline, arm id): one attribute, so set atomically
         self.fired = 0
         self.arm_id = 0
@@ -154,13 +215,18 @@ class _Inbox:
         return self.arm_id
 
 
+_GONE = "the session's liveliness token vanished (instance stopped or session freed)"
+
+
 class _Watchdog:
-    """One thread per client: puts a session-local marker on an inbox's key when its alarm is due."""
+    """One daemon thread per client: puts a session-local marker on an inbox's key when its alarm is due or its
+    session's liveliness token is gone (read from the inbox's channel every other tick: no Zenoh callback thread)."""
 
     def __init__(self, z: zenoh.Session, tick: float = 0.005):
         self._z = z
         self._tick = tick
         self._boxes: set[_Inbox] = set()
+        self.lock = threading.Lock()  # held while the thread reads the boxes' liveliness channels
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._loop, name="aerorom-client-watchdog", daemon=True)
         self._thread.start()
@@ -169,26 +235,53 @@ class _Watchdog:
         self._boxes.add(box)
 
     def discard(self, box: _Inbox) -> None:
-        self._boxes.discard(box)
+        """Forget ``box``; once this returns the thread no longer touches its liveliness subscriber."""
+        with self.lock:
+            self._boxes.discard(box)
+            box.alive = None
+
+    def _poll(self, boxes) -> None:
+        delete = zenoh.SampleKind.DELETE
+        with self.lock:
+            for box in boxes:
+                sub = box.alive
+                if sub is None or box.lost is not None:
+                    continue
+                try:
+                    while True:
+                        sample = sub.try_recv()
+                        if sample is None:
+                            break
+                        if sample.kind == delete:
+                            box.lost = _GONE
+                            break
+                except Exception:  # noqa: BLE001 - the subscriber or the Zenoh session was closed
+                    box.alive = None
 
     def _loop(self) -> None:
+        n = 0
         while not self._stop.wait(self._tick):
             now = _mono()
-            for box in list(self._boxes):
+            boxes = list(self._boxes)
+            n += 1
+            if n & 1:
+                self._poll(boxes)
+            for box in boxes:
                 try:
                     if box.lost is not None and not box.lost_sent:
                         box.lost_sent = True
-                        self._z.put(box.key, _WAKE + b"L", allowed_destination=_LOCAL)
+                        self._z.put(box.key, box.wake + b"L", allowed_destination=_LOCAL)
                     a = box.alarm
                     if a is not None and now >= a[0] and box.fired != a[1]:
                         box.fired = a[1]
-                        self._z.put(box.key, _WAKE + a[1].to_bytes(8, "little"), allowed_destination=_LOCAL)
+                        self._z.put(box.key, box.wake + a[1].to_bytes(8, "little"), allowed_destination=_LOCAL)
                 except zenoh.ZError:
                     return
 
-    def stop(self) -> None:
+    def stop(self, timeout: float = 1.0) -> None:
         self._stop.set()
-        self._thread.join(timeout=1.0)
+        if self._thread is not threading.current_thread():
+            self._thread.join(timeout=timeout)
 
 
 def _floats(x, what: str) -> list:
@@ -243,6 +336,14 @@ class _SessionBase:
         self.timeout = timeout
         self.retry_interval = retry_interval
         self.closed = False
+        #: messages dropped on this session's subscriber, by reason (``DROP_REASONS``) and in all (``"dropped"``):
+        #: other keys (wildcard puts), undecodable payloads, other sessions' errors and events, malformed
+        #: replies, seqs not waited for (retries' duplicates too), errors without seq the service did not confirm
+        self.stats: dict[str, int] = dict.fromkeys(("dropped",) + DROP_REASONS, 0)
+        self._out_key: str = self.keys["out"]
+        self._step_key: str = self.keys["step"]
+        self._p = len(self.outputs)
+        self._retry_at = 0.0
         # one packer per session: a session is stepped from one thread at a time
         self._pack = msgpack.Packer(use_bin_type=True, use_single_float=False, autoreset=True).pack
 
@@ -304,6 +405,78 @@ class _SessionBase:
         return SessionLost(f"session {self.id} on instance {self.instance} is gone: {message}", reason=reason,
                            session=self.id)
 
+    # -- what a reply must be to be taken -----------------------------------------
+    def _drop(self, reason: str) -> None:
+        st = self.stats
+        st[reason] += 1
+        st["dropped"] += 1
+        return None
+
+    def _accept(self, key: str, data: bytes, expect: str) -> dict | None:
+        """The message ``data`` that came on ``key`` if it may be this session's (``expect``: its out or step
+        key), else None (counted in ``stats``): exactly that key, one protocol map, an error or event naming this
+        session, or a well-formed step reply. Whether its ``seq`` is awaited is the caller's to judge."""
+        if key != expect:
+            return self._drop("wrong_key")
+        try:
+            msg = P.decode(data, _MAX_REPLY_BYTES)
+        except P.ProtocolError:
+            return self._drop("undecodable")
+        if "error" in msg or "event" in msg:
+            if msg.get("session") != self.id:
+                return self._drop("wrong_session")
+            seq = msg.get("seq")
+            if ("event" in msg and msg["event"] != "closed" or seq is not None and type(seq) is not int
+                    or "code" in msg or not all(type(k) is str for k in msg)):  # (what error_from_reply takes)
+                return self._drop("malformed")
+            return msg
+        if not (_REPLY_FIELDS <= msg.keys() <= _REPLY_ALLOWED):
+            return self._drop("malformed")
+        p = self._p
+        if (type(msg["seq"]) is not int or type(msg["n"]) is not int or type(msg["out_of_box"]) is not int
+                or type(msg["t"]) not in _NUM or type(msg["compute_us"]) not in _NUM
+                or not (_numbers(msg["outputs"], p) and _numbers(msg["fc"], p) and _numbers(msg["y_conv"], p)
+                        and _numbers(msg["weights"], -1))
+                or "fc_variance" in msg and not _numbers(msg["fc_variance"], p)):
+            return self._drop("malformed")
+        return msg
+
+    def _confirm(self, seq: int, payload: bytes, deadline: float) -> dict | None:
+        """The service's own answer to step ``seq`` after an error without seq naming this session came on the
+        subscriber: the same request bytes sent to the session's ``step`` queryable (a retry: applied at most
+        once, a cached reply if it was). Returns that answer (a step reply for ``seq``, or an error of this
+        session for ``seq`` or without seq), or None when the service does not give one in time."""
+        wait = max(0.05, min(self.retry_interval, deadline - _mono()))
+        try:
+            replies = self.service.zenoh.get(self._step_key, payload=payload, encoding=_ENCODING, timeout=wait)
+            for reply in replies:
+                ok = reply.ok
+                if ok is None:
+                    continue
+                msg = self._accept(str(ok.key_expr), ok.payload.to_bytes(), self._step_key)
+                if msg is None or "event" in msg:
+                    continue
+                rseq = msg.get("seq")
+                if rseq == seq or rseq is None and "error" in msg:
+                    return msg
+                self._drop("unexpected_seq")
+        except zenoh.ZError:
+            pass
+        return None
+
+    def _release_local(self, wait: float = 1.0) -> None:
+        """Undeclare this session's Zenoh entities (no message to the service); ``wait``: for a reader thread."""
+        raise NotImplementedError
+
+    def _interrupt(self) -> None:
+        """Wake a thread blocked on this session's subscriber (it raises SessionLost, or an aio reader stops)."""
+        box = getattr(self, "_box", None)
+        if box is not None:
+            try:
+                self.service.zenoh.put(self._out_key, box.wake + b"X", allowed_destination=_LOCAL)
+            except zenoh.ZError:
+                pass
+
 
 class Session(_SessionBase):
     """A session on one ROM: ``step`` (pub/sub or, with ``rpc=True``, query/reply), ``run``, ``reset``, ``close``."""
@@ -314,19 +487,14 @@ class Session(_SessionBase):
         z = service.zenoh
         self.rpc = rpc
         self.window = window
-        self._box = _Inbox(self.keys["out"])
-        self._sub = z.declare_subscriber(self.keys["out"], zenoh.handlers.FifoChannel(max(1024, 4 * window)))
+        self._sub = z.declare_subscriber(self._out_key, zenoh.handlers.FifoChannel(max(1024, 4 * window)))
         self._pub = z.declare_publisher(self.keys["in"], encoding=_ENCODING, congestion_control=_BLOCK, express=False)
-        self._querier = z.declare_querier(self.keys["step"], timeout=retry_interval,
+        self._querier = z.declare_querier(self._step_key, timeout=retry_interval,
                                           congestion_control=_BLOCK) if rpc else None
-        box = self._box
-
-        def on_alive(sample: zenoh.Sample) -> None:
-            if sample.kind == zenoh.SampleKind.DELETE and box.lost is None:
-                box.lost = "the session's liveliness token vanished (instance stopped or session freed)"
-
-        self._alive = z.liveliness().declare_subscriber(self.keys["alive"], on_alive)
-        service._watchdog.add(box)
+        # a ring channel, read by the watchdog: no Zenoh callback thread (one would keep the process alive)
+        self._alive = z.liveliness().declare_subscriber(self.keys["alive"], zenoh.handlers.RingChannel(8))
+        self._box = _Inbox(self._out_key, service._wake, self._alive)
+        service._watchdog.add(self._box)
 
     # -- steps ----------------------------------------------------------------
     def step(self, t: float = 0.0, q=None, conditions=None, *, timeout: float | None = None, **named) -> StepReply:
@@ -349,26 +517,36 @@ class Session(_SessionBase):
             raise SessionLost(f"session {self.id} is closed", reason="closed", session=self.id)
 
     def _recv(self, resend, deadline: float) -> dict:
-        """The next message on the out key; on each retry interval ``resend()``; StepTimeout at ``deadline``."""
-        box, recv = self._box, self._sub.recv
+        """The next message for this session on the out key (see :meth:`_accept`; an event raises SessionLost);
+        ``resend()`` at ``self._retry_at`` and every retry interval after it; StepTimeout at ``deadline``."""
+        box, recv, key, accept = self._box, self._sub.recv, self._out_key, self._accept
+        wake = box.wake
         while True:
-            now = _mono()
-            arm = box.arm(min(deadline, now + self.retry_interval))
-            data = recv().payload.to_bytes()
-            if data and data[0] == 0xC1:  # _WAKE
-                if data == _WAKE + b"L":
+            arm = box.arm(min(deadline, self._retry_at))
+            sample = recv()
+            data = sample.payload.to_bytes()
+            if data[:_WAKE_LEN] == wake:
+                tail = data[_WAKE_LEN:]
+                if tail == b"L":
                     box.alarm = None
                     raise self._lost("gone", box.lost or "lost")
-                if int.from_bytes(data[1:], "little") != arm:
+                if tail == b"X":
+                    box.alarm = None
+                    raise self._lost("closed", "the client is closing (interpreter exit)")
+                if int.from_bytes(tail, "little") != arm:
                     continue  # a stale alarm
-                if _mono() >= deadline:
+                now = _mono()
+                if now >= deadline:
                     box.alarm = None
                     raise StepTimeout(f"session {self.id}: no reply within the timeout (seq {self.next_seq})",
                                       session=self.id, seq=self.next_seq)
                 resend()
+                self._retry_at = now + self.retry_interval
+                continue
+            msg = accept(str(sample.key_expr), data, key)
+            if msg is None:
                 continue
             box.alarm = None
-            msg = P.decode(data, _MAX_REPLY_BYTES)
             if "event" in msg:
                 raise self._lost(msg.get("reason", "closed"), msg.get("message", "closed by the service"))
             return msg
@@ -377,31 +555,49 @@ class Session(_SessionBase):
         self._check_open()
         put = self._pub.put
         put(payload)
-        deadline = _mono() + (self.timeout if timeout is None else timeout)
+        now = _mono()
+        deadline = now + (self.timeout if timeout is None else timeout)
+        self._retry_at = now + self.retry_interval
         resend = lambda: put(payload)  # noqa: E731
         while True:
             msg = self._recv(resend, deadline)
             rseq = msg.get("seq")
             if "error" in msg:
-                if rseq is None or rseq == seq:
+                if rseq == seq:
                     raise error_from_reply(msg)
+                if rseq is None:  # for this session but for no step: the service's word on this very step decides
+                    answer = self._confirm(seq, payload, deadline)
+                    if answer is not None and "error" in answer:
+                        raise error_from_reply(answer)
+                    self._drop("no_seq_error")
+                    if answer is None:
+                        continue
+                    return answer
+                self._drop("unexpected_seq")
                 continue
             if rseq == seq:
                 return msg
-            # a duplicate reply to an earlier retry: skip
+            self._drop("unexpected_seq")  # a duplicate reply to an earlier retry, or not ours
 
     def _exchange_rpc(self, seq: int, payload: bytes, timeout: float | None) -> dict:
         self._check_open()
         deadline = _mono() + (self.timeout if timeout is None else timeout)
+        key = self._step_key
         while True:
             for reply in self._querier.get(payload=payload, encoding=_ENCODING):
                 ok = reply.ok
                 if ok is None:
                     continue  # Zenoh's timeout error reply: retry below
-                msg = P.decode(ok.payload.to_bytes(), _MAX_REPLY_BYTES)
+                msg = self._accept(str(ok.key_expr), ok.payload.to_bytes(), key)
+                if msg is None or "event" in msg:
+                    continue
+                rseq = msg.get("seq")
                 if "error" in msg:
-                    raise error_from_reply(msg)
-                return msg
+                    if rseq is None or rseq == seq:  # a query's reply is the service's answer to it
+                        raise error_from_reply(msg)
+                elif rseq == seq:
+                    return msg
+                self._drop("unexpected_seq")
             if self._box.lost is not None:
                 raise self._lost("gone", self._box.lost)
             if _mono() >= deadline:
@@ -428,6 +624,7 @@ class Session(_SessionBase):
         sent = done = 0
         first_error: dict | None = None
         deadline = _mono() + per_step
+        self._retry_at = _mono() + self.retry_interval
 
         def resend() -> None:
             for i in range(done, sent):
@@ -447,21 +644,35 @@ class Session(_SessionBase):
                 self.next_seq = base + done
                 raise StepTimeout(f"session {self.id}: no reply for seq {base + done} within the timeout",
                                   session=self.id, seq=base + done, completed=done) from None
-            i = msg.get("seq", 0) - base
+            rseq = msg.get("seq")
+            if rseq is None and "error" in msg:  # for this session but for no step: ask about the first one pending
+                answer = None if first_error is not None else self._confirm(base + done, payloads[done], deadline)
+                if answer is None or "error" not in answer:
+                    self._drop("no_seq_error")
+                if answer is None:
+                    continue
+                msg, rseq = answer, answer.get("seq")
+            i = -1 if rseq is None else rseq - base
             if "error" in msg:
-                if first_error is None and (msg.get("seq") is None or i == done):
+                if first_error is None and (rseq is None or i == done):
                     first_error = msg
                     deadline = _mono() + min(per_step, 1.0)  # drain the replies still in flight
-                elif first_error is not None and 0 <= i < sent:
+                elif first_error is not None and done < i < sent and results[i] is None:
                     results[i] = msg  # a follow-on seq_gap: counted, then dropped below
+                else:
+                    self._drop("unexpected_seq")
                 if first_error is not None and all(r is not None for r in results[done + 1:sent]):
                     break
                 continue
-            if 0 <= i < N and results[i] is None:
+            if 0 <= i < sent and results[i] is None:
                 results[i] = msg
                 while done < N and results[done] is not None and "error" not in results[done]:
                     done += 1
-                deadline = _mono() + per_step
+                now = _mono()
+                deadline = now + per_step
+                self._retry_at = now + self.retry_interval
+            else:
+                self._drop("unexpected_seq")  # a retry's duplicate, or not a seq in flight
             if first_error is not None and all(r is not None for r in results[done + 1:sent]):
                 break
         self.next_seq = base + done
@@ -514,11 +725,18 @@ class Session(_SessionBase):
                 self.service._ctl(self.instance, "close", P.session_request(self.id), timeout=min(self.timeout, 5.0))
             except AeroromError:
                 pass  # already gone on the service side
+        self._release_local()
+
+    _close_blocking = close
+
+    def _release_local(self, wait: float = 1.0) -> None:
+        self._released = True
+        self.service._watchdog.discard(self._box)
         for h in (self._alive, self._querier, self._pub, self._sub):
             if h is not None:
                 try:
                     h.undeclare()
-                except zenoh.ZError:
+                except Exception:  # noqa: BLE001 - ZError; RuntimeError if another thread is in recv()
                     pass
         self.service._sessions.discard(self)
 
@@ -545,10 +763,12 @@ class Service:
         self.client_id = uuid.uuid4().hex[:16] if identity is None else f"{P.check_identity(identity)}-{uuid.uuid4().hex[:16]}"
         self._owns = owns_session
         self._token = z.liveliness().declare_token(self.keys.alive_client(self.client_id))
+        self._wake = _WAKE + secrets.token_bytes(_WAKE_LEN - 1)  # the watchdog's markers: unguessable elsewhere
         self._watchdog = _Watchdog(z)
-        self._sessions: set = set()
+        self._sessions: set = set()  # every session not closed, sync and asyncio ones alike
         self._instances: dict[str, dict] = {}
         self.closed = False
+        _live_services.add(self)
 
     # -- discovery ------------------------------------------------------------
     def instances(self, timeout: float | None = None) -> dict[str, dict]:
@@ -662,9 +882,12 @@ class Service:
             for iid, handler in handlers.items():
                 for reply in handler:
                     ok = reply.ok
-                    if ok is None or iid not in pending:
+                    if ok is None or iid not in pending or str(ok.key_expr) != self.keys.batch(iid):
                         continue
-                    msg = P.decode(ok.payload.to_bytes(), _MAX_REPLY_BYTES)
+                    try:
+                        msg = P.decode(ok.payload.to_bytes(), _MAX_REPLY_BYTES)
+                    except P.ProtocolError:
+                        continue  # not the instance's answer
                     if "error" in msg:
                         raise error_from_reply(msg)
                     for k, data in zip(groups[iid], msg["replies"]):
@@ -734,8 +957,9 @@ class Service:
         if self.closed:
             return
         self.closed = True
+        _live_services.discard(self)
         for s in list(self._sessions):
-            s.close()
+            s._close_blocking()
         self._watchdog.stop()
         try:
             self._token.undeclare()
@@ -743,6 +967,50 @@ class Service:
             pass
         if self._owns:
             self.zenoh.close()
+
+    def _close_at_exit(self) -> None:
+        """``close()`` at interpreter exit, bounded: every open session's close request sent at once and waited
+        for ``_EXIT_TIMEOUT`` at most in all (none to an instance already gone); Zenoh closed if this object
+        opened it. A session the service does not hear about is freed by it anyway, when this client's
+        liveliness token goes (``--client-grace``)."""
+        if self.closed:
+            return
+        self.closed = True
+        _live_services.discard(self)
+        sessions = list(self._sessions)
+        for s in sessions:
+            s._interrupt()  # a thread still waiting on a session returns (an aio reader stops)
+        pending = []
+        for s in sessions:
+            box = getattr(s, "_box", None)
+            if not s.closed and (box is None or box.lost is None):
+                try:
+                    pending.append(self.zenoh.get(self.keys.ctl(s.instance, "close"), payload=P.encode(P.session_request(s.id)),
+                                                  encoding=_ENCODING, timeout=_EXIT_TIMEOUT))
+                except Exception:  # noqa: BLE001
+                    pass
+            s.closed = True
+        for replies in pending:  # sent in parallel: together within _EXIT_TIMEOUT
+            try:
+                for _ in replies:
+                    pass
+            except Exception:  # noqa: BLE001
+                pass
+        self._watchdog.stop(timeout=0.2)
+        for s in sessions:
+            try:
+                s._release_local(wait=0.1)
+            except Exception:  # noqa: BLE001
+                pass
+        try:
+            self._token.undeclare()
+        except Exception:  # noqa: BLE001
+            pass
+        if self._owns:
+            try:
+                self.zenoh.close()  # also wakes, with a ZError, any thread still blocked on one of its channels
+            except Exception:  # noqa: BLE001
+                pass
 
     def __enter__(self) -> "Service":
         return self
