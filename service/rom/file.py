@@ -18,6 +18,11 @@ from __future__ import annotations
 import hashlib
 import io
 import json
+import math
+import os
+import re
+import stat
+import struct
 import zipfile
 import zlib
 from pathlib import Path
@@ -27,15 +32,23 @@ import numpy as np
 
 from ..online.kriging import KrigingSurfaces
 from ..online.unsteady_correction import MANIFEST_KEY as UNSTEADY_KEY, UnsteadyCorrection
-from .model import CorrectionSet, ReducedOrderModel, RomError
+from .model import DT_MAX, DT_MIN, CorrectionSet, ReducedOrderModel, RomError
 
-__all__ = ["save_rom", "load_rom", "rom_bytes", "rom_from_bytes", "FORMAT", "FORMAT_VERSION", "content_hash"]
+__all__ = ["save_rom", "load_rom", "rom_bytes", "rom_from_bytes", "FORMAT", "FORMAT_VERSION", "content_hash",
+           "MAX_FILE_BYTES", "MAX_TOTAL_BYTES", "MAX_MANIFEST_BYTES", "MAX_ENTRIES", "MAX_RATIO"]
 
 FORMAT = "aerorom-rom"
 FORMAT_VERSION = 1
 MANIFEST = "manifest.json"
-MAX_TOTAL_BYTES = 4 << 30  # refuse files that would unpack to more than this
-MAX_ENTRIES = 100_000
+# Caps on what a ROM file may hold (docs/rom-file.md, "Limits"); module constants, so a deployment can change them.
+MAX_FILE_BYTES = 256 << 20  # the file itself
+MAX_TOTAL_BYTES = 512 << 20  # everything it unpacks to (its ZIP directory's sizes, and its manifest's arrays)
+MAX_MANIFEST_BYTES = 16 << 20  # manifest.json unpacked
+MAX_ENTRIES = 20_000  # a large ROM has a few thousand
+MAX_RATIO = 200  # unpacked / compressed size of an entry larger than RATIO_FREE_BYTES
+RATIO_FREE_BYTES = 1 << 20
+MAX_NPY_HEADER = 4096  # an array entry is its data and a header of at most this many bytes
+MAX_NDIM = 8
 _ZIP_DATE = (1980, 1, 1, 0, 0, 0)
 _TOP_ARRAYS = ("box_lo", "box_hi", "step_machs", "step_plus", "step_minus", "q0_machs", "q0_values", "delta")
 
@@ -111,17 +124,28 @@ def rom_bytes(rom: ReducedOrderModel) -> bytes:
     manifest["content_hash"] = "sha256:" + hashlib.sha256(_canonical(core)).hexdigest()
     manifest["provenance"] = _jsonable(dict(rom.provenance))
     buf = io.BytesIO()
+    total = 0
     with zipfile.ZipFile(buf, "w") as zf:
         def put(name: str, data: bytes) -> None:
+            nonlocal total
+            total += len(data)
             info = zipfile.ZipInfo(name, date_time=_ZIP_DATE)
             info.compress_type = zipfile.ZIP_DEFLATED
             info.external_attr = 0o644 << 16
+            if len(data) > RATIO_FREE_BYTES:  # an entry the loader would take for a bomb is stored instead
+                c = zlib.compressobj(6, zlib.DEFLATED, -15)
+                if len(data) > MAX_RATIO * (len(c.compress(data)) + len(c.flush())):
+                    info.compress_type = zipfile.ZIP_STORED
             zf.writestr(info, data, compresslevel=6)
 
         put(MANIFEST, json.dumps(manifest, indent=1, sort_keys=True, allow_nan=False).encode())
         for name in sorted(arrays):
             put(f"arrays/{name}.npy", _npy_bytes(arrays[name]))
-    return buf.getvalue()
+    out = buf.getvalue()
+    if total > MAX_TOTAL_BYTES or len(out) > MAX_FILE_BYTES:
+        raise RomError(f"ROM '{rom.name}' would be a {len(out)}-byte file unpacking to {total} bytes, more than the "
+                       f"loader takes (MAX_FILE_BYTES {MAX_FILE_BYTES}, MAX_TOTAL_BYTES {MAX_TOTAL_BYTES})")
+    return out
 
 
 def save_rom(rom: ReducedOrderModel, path: str | Path) -> str:
@@ -136,128 +160,197 @@ def save_rom(rom: ReducedOrderModel, path: str | Path) -> str:
 
 
 def load_rom(path: str | Path) -> ReducedOrderModel:
-    """Read and validate a ``.arom`` file; :class:`RomError` says what is wrong with a bad one."""
+    """Read and validate a ``.arom`` file; :class:`RomError` says what is wrong with a bad one.
+
+    The file is refused before it is read when it is not a regular file or is
+    larger than ``MAX_FILE_BYTES``.
+    """
     path = Path(path)
     try:
-        data = path.read_bytes()
+        st = os.stat(path)
+        if not stat.S_ISREG(st.st_mode):
+            raise RomError(f"{path}: not a regular file; not an aerorom ROM")
+        if st.st_size > MAX_FILE_BYTES:
+            raise RomError(f"{path}: the file is {st.st_size} bytes, more than the cap of {MAX_FILE_BYTES} "
+                           "(MAX_FILE_BYTES); refused")
+        with open(path, "rb") as f:
+            data = f.read(MAX_FILE_BYTES + 1)
     except OSError as e:
         raise RomError(f"cannot read ROM file {path}: {e.strerror or e}") from None
     return rom_from_bytes(data, source=str(path))
 
 
-def rom_from_bytes(data: bytes, source: str = "<bytes>") -> ReducedOrderModel:
-    def fail(msg: str) -> RomError:
-        return RomError(f"{source}: {msg}")
+_DTYPE = re.compile(r"[<>|=][fiub][1248]|[<>|=]U[0-9]{1,3}")
+_SHA256 = re.compile(r"[0-9a-f]{64}")
+_NPY_MAGIC = b"\x93NUMPY"
 
-    if not data:
-        raise fail("empty file; not an aerorom ROM")
-    try:
-        zf = zipfile.ZipFile(io.BytesIO(data))
-        infos = zf.infolist()
-    except (zipfile.BadZipFile, OSError, ValueError, EOFError):
-        raise fail("not an aerorom ROM file (not a ZIP archive, or truncated)") from None
+
+def _json_float(s: str) -> float:
+    v = float(s)
+    if not math.isfinite(v):
+        raise ValueError(f"the number {s[:24]} is out of range")
+    return v
+
+
+def _json_int(s: str) -> int:
+    if len(s) > 100:
+        raise ValueError("an integer has more than 100 digits")
+    return int(s)
+
+
+def _json_constant(s: str) -> Any:
+    raise ValueError(f"{s} is not a JSON number")
+
+
+def _check_archive(infos: list[zipfile.ZipInfo], size: int, fail) -> dict[str, zipfile.ZipInfo]:
+    """Every check of the ZIP directory that can be made before anything is decompressed."""
     if len(infos) > MAX_ENTRIES:
-        raise fail(f"too many entries ({len(infos)})")
-    if sum(i.file_size for i in infos) > MAX_TOTAL_BYTES:
-        raise fail(f"unpacks to more than {MAX_TOTAL_BYTES} bytes; refused")
-    names = {i.filename for i in infos}
-    if MANIFEST not in names:
-        raise fail("no manifest.json; not an aerorom ROM file")
-    try:
-        manifest = json.loads(_read(zf, MANIFEST, 64 << 20))
-    except (ValueError, zipfile.BadZipFile, OSError, EOFError, zlib.error) as e:
-        raise fail(f"manifest.json is unreadable ({e})") from None
-    if not isinstance(manifest, dict) or manifest.get("format") != FORMAT:
-        raise fail(f"not an aerorom ROM file (format is {manifest.get('format') if isinstance(manifest, dict) else None!r}, expected {FORMAT!r})")
-    version = manifest.get("format_version")
-    if version != FORMAT_VERSION:
-        raise fail(f"ROM file format version {version!r} is not supported by this aerorom (reads version {FORMAT_VERSION})")
-    for key, typ in (("name", str), ("conditions", list), ("modes", list), ("outputs", list), ("dt", (int, float)),
-                     ("corrections", dict), ("arrays", dict), ("content_hash", str)):
-        if not isinstance(manifest.get(key), typ):
-            raise fail(f"manifest field '{key}' is missing or of the wrong type")
-    for key in ("conditions", "modes", "outputs"):
-        if not all(isinstance(n, str) for n in manifest[key]):
-            raise fail(f"manifest field '{key}' must be a list of names")
+        raise fail(f"too many entries ({len(infos)}, at most {MAX_ENTRIES})")
+    total = sum(i.file_size for i in infos)
+    if total > MAX_TOTAL_BYTES:
+        big = max(infos, key=lambda i: i.file_size)
+        raise fail(f"unpacks to more than {MAX_TOTAL_BYTES} bytes (MAX_TOTAL_BYTES; it declares {total}, "
+                   f"entry {big.filename!r} alone {big.file_size}); refused")
+    by_name: dict[str, zipfile.ZipInfo] = {}
+    packed = 0
+    for i in infos:
+        if i.filename in by_name:
+            raise fail(f"entry {i.filename!r} appears twice; refused")
+        by_name[i.filename] = i
+        if i.flag_bits & 0x1:
+            raise fail(f"entry {i.filename!r} is encrypted; refused")
+        if i.compress_type not in (zipfile.ZIP_STORED, zipfile.ZIP_DEFLATED):
+            raise fail(f"entry {i.filename!r} uses compression method {i.compress_type} (aerorom writes stored or "
+                       "deflated entries only); refused")
+        if i.compress_type == zipfile.ZIP_STORED and i.file_size != i.compress_size:
+            raise fail(f"entry {i.filename!r} is stored but declares {i.file_size} bytes in {i.compress_size}; refused")
+        if i.filename == MANIFEST and i.file_size > MAX_MANIFEST_BYTES:
+            raise fail(f"entry manifest.json is larger than {MAX_MANIFEST_BYTES} bytes (MAX_MANIFEST_BYTES); refused")
+        if i.file_size > RATIO_FREE_BYTES and i.file_size > MAX_RATIO * max(i.compress_size, 1):
+            raise fail(f"entry {i.filename!r} declares {i.file_size} bytes from {i.compress_size} compressed, "
+                       f"a ratio above {MAX_RATIO} (MAX_RATIO); refused")
+        if i.header_offset + i.compress_size > size:
+            raise fail(f"entry {i.filename!r} extends past the end of the file (truncated or corrupt)")
+        packed += i.compress_size
+    if packed > size:
+        raise fail("entries overlap (their compressed sizes add up to more than the file); refused")
+    return by_name
 
-    arrays: dict[str, np.ndarray] = {}
+
+def _read_member(data: bytes, info: zipfile.ZipInfo, size: int) -> bytearray:
+    """Exactly ``size`` bytes of entry ``info`` (its declared size), unpacked with a bounded reader.
+
+    The entry's stream is read from ``data`` here, not through ``zipfile``: at
+    most ``size + 1`` bytes are ever unpacked, so a header that lies about the
+    size cannot make this unpack more, and an entry that holds more or less
+    than it declares, or fails its CRC, is refused.
+    """
+    name = info.filename
+    at = info.header_offset
+    head = data[at : at + 30]
+    if len(head) < 30 or head[:4] != b"PK\x03\x04":
+        raise RomError(f"entry {name!r} has no local header (corrupt)")
+    n_name, n_extra = struct.unpack("<HH", head[26:30])
+    try:
+        want = info.orig_filename.encode("utf-8" if info.flag_bits & 0x800 else "cp437")
+    except UnicodeEncodeError:
+        want = None
+    if data[at + 30 : at + 30 + n_name] != want:
+        raise RomError(f"entry {name!r}: its local header names another entry (corrupt)")
+    start = at + 30 + n_name + n_extra
+    packed = memoryview(data)[start : start + info.compress_size]
+    if len(packed) < info.compress_size:
+        raise RomError(f"entry {name!r} is cut short (truncated file)")
+    if info.compress_type == zipfile.ZIP_STORED:
+        out = bytearray(packed[: size + 1])
+    else:
+        d = zlib.decompressobj(-15)
+        try:
+            out = bytearray(d.decompress(packed, size + 1))
+        except zlib.error as e:
+            raise RomError(f"entry {name!r} is corrupt ({e})") from None
+        if len(out) <= size and not d.eof:
+            raise RomError(f"entry {name!r}: its compressed stream is cut short (corrupt)")
+        if d.eof and d.unused_data:
+            raise RomError(f"entry {name!r} has data after its end (corrupt)")
+    if len(out) > size:
+        raise RomError(f"entry {name!r} holds more than its declared {size} bytes; refused")
+    if len(out) < size:
+        raise RomError(f"entry {name!r} ends after {len(out)} of its declared {size} bytes (corrupt)")
+    if zlib.crc32(out) != info.CRC:
+        raise RomError(f"entry {name!r} fails its CRC (corrupt)")
+    return out
+
+
+def _array_plan(manifest: dict, by_name: dict[str, zipfile.ZipInfo], fail) -> dict[str, tuple]:
+    """name -> (entry info, dtype, shape, count) for every array of the manifest, checked against the directory
+    and the caps before any array is unpacked."""
+    plan: dict[str, tuple] = {}
+    total = 0
     for name, meta in manifest["arrays"].items():
-        entry = f"arrays/{name}.npy"
-        if entry not in names:
-            raise fail(f"array '{name}' is listed in the manifest but missing (truncated or corrupt file)")
         if not isinstance(meta, dict) or not {"dtype", "shape", "sha256"} <= set(meta):
             raise fail(f"manifest entry of array '{name}' is malformed")
-        try:
-            raw = _read(zf, entry, MAX_TOTAL_BYTES)
-            a = _read_npy(raw)
-        except ValueError as e:
-            raise fail(f"array '{name}' cannot be read ({e})") from None
-        except (zipfile.BadZipFile, OSError, EOFError, zlib.error) as e:
-            raise fail(f"array '{name}' is corrupt ({e})") from None
-        if a.dtype.kind not in "fiub" and a.dtype.kind != "U":
-            raise fail(f"array '{name}' has unsupported dtype {a.dtype}")
-        if a.dtype.str != meta["dtype"] or list(a.shape) != list(meta["shape"]):
-            raise fail(f"array '{name}' is {a.dtype.str}{list(a.shape)}, the manifest says {meta['dtype']}{meta['shape']}")
-        if hashlib.sha256(np.array(a, order="C").tobytes()).hexdigest() != meta["sha256"]:
-            raise fail(f"array '{name}' does not match its checksum (corrupt file)")
-        arrays[name] = a
+        dt, shape, sha = meta["dtype"], meta["shape"], meta["sha256"]
+        if not isinstance(dt, str) or not _DTYPE.fullmatch(dt):
+            raise fail(f"array '{name}' has unsupported dtype {str(dt)[:20]!r} in the manifest")
+        if not isinstance(shape, list) or len(shape) > MAX_NDIM \
+                or not all(type(n) is int and 0 <= n <= MAX_TOTAL_BYTES for n in shape):
+            raise fail(f"manifest entry of array '{name}' has a malformed shape")
+        if not isinstance(sha, str) or not _SHA256.fullmatch(sha):
+            raise fail(f"manifest entry of array '{name}' has a malformed sha256")
+        dtype = np.dtype(dt)
+        count = math.prod(shape)
+        nbytes = count * dtype.itemsize
+        total += nbytes
+        if total > MAX_TOTAL_BYTES:
+            raise fail(f"the manifest declares arrays of more than {MAX_TOTAL_BYTES} bytes (MAX_TOTAL_BYTES); refused")
+        entry = f"arrays/{name}.npy"
+        info = by_name.get(entry)
+        if info is None:
+            raise fail(f"array '{name}' is listed in the manifest but missing (truncated or corrupt file)")
+        if info.file_size > nbytes + MAX_NPY_HEADER:
+            raise fail(f"entry {entry!r} declares {info.file_size} bytes, larger than its manifest entry {dt}{shape} "
+                       f"needs ({nbytes} and a header of at most {MAX_NPY_HEADER}); refused")
+        if info.file_size < nbytes:
+            raise fail(f"entry {entry!r} declares {info.file_size} bytes, less than its manifest entry {dt}{shape} "
+                       f"needs ({nbytes}; truncated or corrupt)")
+        plan[name] = (info, dtype, tuple(shape), count)
+    # the kriging predictor keeps (d, p, n) weights per surface, and a run a workspace as large
+    work = 0
+    for name, (_, _, shape, _) in plan.items():
+        if name.endswith("/x_train") and len(shape) == 2:
+            theta = plan.get(name[: -len("x_train")] + "theta")
+            if theta is not None and len(theta[2]) == 2:
+                work += shape[0] * theta[2][0] * theta[2][1] * 8
+    if work > MAX_TOTAL_BYTES:
+        raise fail(f"the kriging surfaces would need {work} bytes of working arrays, more than {MAX_TOTAL_BYTES} "
+                   "(MAX_TOTAL_BYTES); refused")
+    return plan
 
-    def need(name: str) -> np.ndarray:
-        if name not in arrays:
-            raise fail(f"required array '{name}' is missing")
-        return arrays[name]
 
-    corrections = {}
-    for key, spec in manifest["corrections"].items():
-        try:
-            grid = spec["surfaces"]
-            edges = need(f"corrections/{key}/region_edges").astype(np.float64)
-            surfaces = tuple(
-                tuple(
-                    KrigingSurfaces.from_arrays(
-                        {n[len(sp) + 1 :]: a for n, a in arrays.items() if n.startswith(sp + "/")}
-                    )
-                    for sp in row
-                )
-                for row in grid
-            )
-        except RomError:
-            raise
-        except (KeyError, TypeError, ValueError) as e:
-            raise fail(f"correction set '{key}' is malformed ({e})") from None
-        corrections[key] = CorrectionSet(region_edges=edges, surfaces=surfaces, source=str(spec.get("source", key)))
-    unsteady = None
-    if UNSTEADY_KEY in manifest:
-        try:
-            unsteady = UnsteadyCorrection.from_manifest(manifest[UNSTEADY_KEY], arrays)
-        except (KeyError, TypeError, ValueError) as e:
-            raise fail(f"unsteady correction is malformed ({e})") from None
-
-    rom = ReducedOrderModel(
-        name=manifest["name"],
-        conditions=tuple(manifest["conditions"]),
-        modes=tuple(manifest["modes"]),
-        outputs=tuple(manifest["outputs"]),
-        dt=float(manifest["dt"]),
-        **{k: need(k) for k in _TOP_ARRAYS},
-        corrections=corrections,
-        provenance=manifest.get("provenance") or {},
-        content_hash=manifest["content_hash"],
-        unsteady=unsteady,
-    )
+def _load_array(data: bytes, name: str, plan: tuple, sha: str, fail) -> np.ndarray:
+    info, dtype, shape, count = plan
     try:
-        rom.validate()
+        buf = _read_member(data, info, info.file_size)
     except RomError as e:
         raise fail(str(e)) from None
-    actual = content_hash(rom)
-    if actual != manifest["content_hash"]:
-        raise fail(f"content hash mismatch: the manifest says {manifest['content_hash']}, the contents give {actual}")
-    return rom
+    try:
+        offset, hshape, hdtype = _npy_header(buf)
+    except ValueError as e:
+        raise fail(f"array '{name}' cannot be read ({e})") from None
+    if hdtype.str != dtype.str or hshape != shape:
+        raise fail(f"array '{name}' is {hdtype.str}{list(hshape)}, the manifest says {dtype.str}{list(shape)}")
+    if hashlib.sha256(memoryview(buf)[offset:]).hexdigest() != sha:
+        raise fail(f"array '{name}' does not match its checksum (corrupt file)")
+    a = np.frombuffer(buf, dtype=dtype, count=count, offset=offset).reshape(shape)
+    return a if a.flags.aligned else a.copy()
 
 
-def _read_npy(raw: bytes) -> np.ndarray:
-    """An ``.npy`` entry, refusing pickles and headers that declare more data than the entry holds."""
-    f = io.BytesIO(raw)
+def _npy_header(buf: bytearray) -> tuple[int, tuple[int, ...], np.dtype]:
+    """(data offset, shape, dtype) of an ``.npy`` entry: C order, no pickles, and exactly the data its header declares."""
+    if not bytes(buf[:6]) == _NPY_MAGIC:
+        raise ValueError("not a .npy entry")
+    f = io.BytesIO(bytes(buf[: MAX_NPY_HEADER]))
     version = np.lib.format.read_magic(f)
     if version == (1, 0):
         shape, fortran, dtype = np.lib.format.read_array_header_1_0(f)
@@ -267,19 +360,170 @@ def _read_npy(raw: bytes) -> np.ndarray:
         raise ValueError(f"unsupported .npy version {version}")
     if dtype.hasobject:
         raise ValueError("object arrays are not allowed (they would need pickle)")
-    need = int(np.prod(shape, dtype=np.int64)) * dtype.itemsize if shape else dtype.itemsize
-    if need != len(raw) - f.tell():
-        raise ValueError(f"its header declares {shape} of {dtype} ({need} bytes), the entry holds {len(raw) - f.tell()}")
-    f.seek(0)
-    return np.lib.format.read_array(f, allow_pickle=False)
+    offset = f.tell()
+    need = math.prod(shape) * dtype.itemsize
+    if need != len(buf) - offset:
+        raise ValueError(f"its header declares {shape} of {dtype} ({need} bytes), the entry holds {len(buf) - offset}")
+    if fortran and len(shape) > 1:
+        raise ValueError("Fortran-order arrays are not allowed (aerorom writes C order)")
+    return offset, tuple(shape), dtype
 
 
-def _read(zf: zipfile.ZipFile, name: str, limit: int) -> bytes:
-    with zf.open(name) as f:
-        data = f.read(limit + 1)
-    if len(data) > limit:
-        raise RomError(f"entry {name} is larger than {limit} bytes; refused")
-    return data
+def rom_from_bytes(data: bytes, source: str = "<bytes>") -> ReducedOrderModel:
+    """A ROM from the content of a ``.arom`` file; :class:`RomError`, one line naming the problem, for a bad one.
+
+    Hostile input is expected: every size is checked against the ZIP
+    directory, the manifest and the caps (``MAX_FILE_BYTES``,
+    ``MAX_TOTAL_BYTES``, ``MAX_MANIFEST_BYTES``, ``MAX_RATIO``) before
+    anything is unpacked, entries are read with a bounded reader, and every
+    number is checked (``ReducedOrderModel.validate``).
+    """
+
+    def fail(msg: str) -> RomError:
+        return RomError(f"{source}: {msg}")
+
+    if not data:
+        raise fail("empty file; not an aerorom ROM")
+    if len(data) > MAX_FILE_BYTES:
+        raise fail(f"the file is {len(data)} bytes, more than the cap of {MAX_FILE_BYTES} (MAX_FILE_BYTES); refused")
+    try:
+        zf = zipfile.ZipFile(io.BytesIO(data))
+        infos = zf.infolist()
+    except (zipfile.BadZipFile, OSError, ValueError, EOFError, OverflowError):
+        raise fail("not an aerorom ROM file (not a ZIP archive, or truncated)") from None
+    by_name = _check_archive(infos, len(data), fail)
+    if MANIFEST not in by_name:
+        raise fail("no manifest.json; not an aerorom ROM file")
+    minfo = by_name[MANIFEST]
+    try:
+        raw = _read_member(data, minfo, minfo.file_size)
+        manifest = json.loads(bytes(raw), parse_float=_json_float, parse_int=_json_int, parse_constant=_json_constant)
+    except RomError as e:
+        raise fail(str(e)) from None
+    except RecursionError:
+        raise fail("manifest.json is unreadable (nested too deeply)") from None
+    except (ValueError, zipfile.BadZipFile, OSError, EOFError, zlib.error) as e:
+        raise fail(f"manifest.json is unreadable ({e})") from None
+    if not isinstance(manifest, dict) or manifest.get("format") != FORMAT:
+        got = manifest.get("format") if isinstance(manifest, dict) else None
+        raise fail(f"not an aerorom ROM file (format is {str(got)[:40]!r}, expected {FORMAT!r})")
+    version = manifest.get("format_version")
+    if type(version) is not int or version != FORMAT_VERSION:
+        raise fail(f"ROM file format version {version if type(version) is int else repr(version)[:20]} is not supported by this aerorom "
+                   f"(reads version {FORMAT_VERSION})")
+    for key, typ in (("name", str), ("conditions", list), ("modes", list), ("outputs", list), ("dt", (int, float)),
+                     ("corrections", dict), ("arrays", dict), ("content_hash", str)):
+        if not isinstance(manifest.get(key), typ) or isinstance(manifest.get(key), bool):
+            raise fail(f"manifest field '{key}' is missing or of the wrong type")
+    for key in ("conditions", "modes", "outputs"):
+        if not all(isinstance(n, str) for n in manifest[key]):
+            raise fail(f"manifest field '{key}' must be a list of names")
+    if not DT_MIN <= manifest["dt"] <= DT_MAX:
+        raise fail(f"manifest field 'dt' is {manifest['dt']!r} s, outside [{DT_MIN:g}, {DT_MAX:g}]")
+    if "provenance" in manifest and not isinstance(manifest["provenance"], dict):
+        raise fail("manifest field 'provenance' must be an object")
+
+    plan = _array_plan(manifest, by_name, fail)
+    arrays: dict[str, np.ndarray] = {}
+    for name, p in plan.items():
+        arrays[name] = _load_array(data, name, p, manifest["arrays"][name]["sha256"], fail)
+    by_prefix: dict[str, dict[str, np.ndarray]] = {}
+    for name, a in arrays.items():
+        head, _, tail = name.rpartition("/")
+        by_prefix.setdefault(head, {})[tail] = a
+
+    def need(name: str) -> np.ndarray:
+        if name not in arrays:
+            raise fail(f"required array '{name}' is missing")
+        return arrays[name]
+
+    if need("step_machs").ndim != 1:
+        raise fail("step_machs must be a 1-D array")
+    S = need("step_machs").shape[0]
+    listed: set[str] = set()
+
+    def surface_paths(grid: Any, what: str, n_regions: int, optional: bool = False) -> list[list[Any]]:
+        """A step Mach x region grid of surface paths, checked before any surface is built."""
+        if not isinstance(grid, list) or len(grid) != S or not all(isinstance(row, list) and len(row) == n_regions
+                                                                    for row in grid):
+            raise fail(f"{what} must list {S} step Machs x {n_regions} regions of surfaces")
+        for row in grid:
+            for sp in row:
+                if sp is None and optional:
+                    continue
+                if not isinstance(sp, str):
+                    raise fail(f"{what} names a surface with a non-string")
+                if sp in listed:
+                    raise fail(f"{what} lists surface {sp[:80]!r} twice")
+                if sp not in by_prefix:
+                    raise fail(f"{what} names surface {sp[:80]!r}, which has no arrays")
+                listed.add(sp)
+        return grid
+
+    corrections = {}
+    for key, spec in manifest["corrections"].items():
+        where = f"correction set '{key}'"
+        if not isinstance(spec, dict) or not isinstance(spec.get("source", key), str):
+            raise fail(f"{where} is malformed")
+        try:
+            edges = need(f"corrections/{key}/region_edges")
+            if edges.dtype != np.float64 or edges.ndim != 1 or edges.size < 2:
+                raise fail(f"{where}: region_edges must be a float64 array of 2 edges or more")
+            grid = surface_paths(spec.get("surfaces"), where, edges.size - 1)
+            surfaces = tuple(tuple(KrigingSurfaces.from_arrays(by_prefix[sp]) for sp in row) for row in grid)
+        except RomError:
+            raise
+        except (KeyError, TypeError, ValueError, ArithmeticError) as e:
+            raise fail(f"{where} is malformed ({e})") from None
+        corrections[key] = CorrectionSet(region_edges=edges, surfaces=surfaces, source=spec.get("source", key))
+    unsteady = None
+    if UNSTEADY_KEY in manifest:
+        entry = manifest[UNSTEADY_KEY]
+        where = "unsteady correction"
+        res = entry.get("residuals", {}) if isinstance(entry, dict) else None
+        if not isinstance(res, dict):
+            raise fail(f"{where} is malformed (no residuals object)")
+        for key, spec in res.items():
+            if key not in corrections or not isinstance(spec, dict):
+                raise fail(f"{where}: residuals of {str(key)[:40]!r} name no correction set of the ROM, or are malformed")
+            R = corrections[key].region_edges.size - 1
+            surface_paths(spec.get("surfaces"), f"{where} residuals of '{key}'", R)
+            if spec.get("anchors") is not None:
+                surface_paths(spec["anchors"], f"{where} anchors of '{key}'", R, optional=True)
+            taper = spec.get("anchor_taper", 0.25)
+            if isinstance(taper, bool) or not isinstance(taper, (int, float)):
+                raise fail(f"{where}: anchor_taper of '{key}' must be a number")
+            mi = spec.get("mach_index", -1)
+            if type(mi) is not int:
+                raise fail(f"{where}: mach_index of '{key}' must be an integer")
+        try:
+            own = {n: a for n, a in arrays.items() if n.startswith("unsteady/")}
+            unsteady = UnsteadyCorrection.from_manifest(entry, own)
+        except RomError:
+            raise
+        except (KeyError, TypeError, ValueError, ArithmeticError, IndexError) as e:
+            raise fail(f"{where} is malformed ({e})") from None
+
+    try:
+        rom = ReducedOrderModel(
+            name=manifest["name"],
+            conditions=tuple(manifest["conditions"]),
+            modes=tuple(manifest["modes"]),
+            outputs=tuple(manifest["outputs"]),
+            dt=float(manifest["dt"]),
+            **{k: need(k) for k in _TOP_ARRAYS},
+            corrections=corrections,
+            provenance=manifest.get("provenance") or {},
+            content_hash=manifest["content_hash"],
+            unsteady=unsteady,
+        )
+        rom.validate()
+    except RomError as e:
+        raise fail(str(e)) from None
+    actual = content_hash(rom)
+    if actual != manifest["content_hash"]:
+        raise fail(f"content hash mismatch: the manifest says {manifest['content_hash'][:80]}, the contents give {actual}")
+    return rom
 
 
 def _jsonable(obj: Any) -> Any:

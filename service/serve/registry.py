@@ -5,6 +5,10 @@ file: ``id`` (the ROM's name; ``name@hash12`` when two loaded ROMs share a
 name), names of conditions/modes/outputs, ``dt``, the sampled box, the
 step-response Machs, the content hash and the variants it supports.
 A ROM is found by id, name (when unambiguous) or content hash.
+
+Loading is per file: a bad file in a folder is refused (logged, and listed in
+``Registry.refused`` with the reason) and the others are served; only when no
+file is valid does loading fail.
 """
 
 from __future__ import annotations
@@ -20,7 +24,7 @@ from ..defaults import default_rom_path, ensure_default_rom
 from ..rom.file import load_rom
 from ..rom.model import ReducedOrderModel, RomError
 
-__all__ = ["RomEntry", "Registry", "ROM_SUFFIX"]
+__all__ = ["RomEntry", "RefusedRom", "Registry", "ROM_SUFFIX"]
 
 log = logging.getLogger("aerorom.serve")
 
@@ -49,6 +53,14 @@ def fc_output_schemes_of(rom: ReducedOrderModel) -> dict[str, str]:
     if uc is None:
         return {o: "steady" for o in rom.outputs}
     return dict(zip(rom.outputs, uc.output_schemes or (uc.scheme,) * len(rom.outputs)))
+
+
+@dataclass(frozen=True)
+class RefusedRom:
+    """A ROM file the registry did not load: its path and why (one line)."""
+
+    path: str
+    reason: str
 
 
 @dataclass(frozen=True)
@@ -81,8 +93,10 @@ class RomEntry:
 class Registry:
     """The loaded ROMs, by id; lookups by id, name or content hash."""
 
-    def __init__(self, roms: Iterable[tuple[ReducedOrderModel, str]]):
+    def __init__(self, roms: Iterable[tuple[ReducedOrderModel, str]], refused: Iterable["RefusedRom"] = ()):
         roms = list(roms)
+        #: the files that were not loaded, each with why (path, reason); :meth:`refused_catalog` for replies
+        self.refused: tuple[RefusedRom, ...] = tuple(refused)
         names = [r.name for r, _ in roms]
         self._entries: dict[str, RomEntry] = {}
         seen_hashes: set[str] = set()
@@ -97,20 +111,31 @@ class Registry:
 
     @classmethod
     def load(cls, paths: Iterable[str | Path]) -> "Registry":
-        """Every ``.arom`` in the given files and folders (sorted); the default ROM if none given."""
+        """Every valid ``.arom`` in the given files and folders (sorted); the default ROM if none given.
+
+        A file that cannot be loaded (or a path that is neither a file nor a
+        folder, or a folder without ``.arom`` files) is refused: logged, and
+        listed in :attr:`refused` with the reason; the others are served.
+        :class:`RomError` (one line, nothing logged before it) only when nothing valid is left.
+        """
         files: list[Path] = []
-        for p in paths:
-            p = Path(p)
+        refused: list[RefusedRom] = []
+
+        def refuse(path: Path | str, reason: str) -> None:
+            refused.append(RefusedRom(str(path), str(RomError(reason))))  # RomError makes the reason one line
+
+        given = [Path(p) for p in paths]
+        for p in given:
             if p.is_dir():
                 found = sorted(q for q in p.iterdir() if q.suffix == ROM_SUFFIX and q.is_file())
                 if not found:
-                    raise RomError(f"no {ROM_SUFFIX} files in folder {p}")
+                    refuse(p, f"no {ROM_SUFFIX} files in folder {p}")
                 files.extend(found)
             elif p.is_file():
                 files.append(p)
             else:
-                raise RomError(f"ROM path {p} is neither a file nor a folder")
-        if not files:
+                refuse(p, f"ROM path {p} is neither a file nor a folder")
+        if not files and not given:
             if not default_rom_path().is_file():
                 log.info("building the default ROM %s (first use; takes a while)", default_rom_path())
             files = [ensure_default_rom(progress=False, quiet=True)]
@@ -118,13 +143,22 @@ class Registry:
         for f in files:
             try:
                 rom = load_rom(f)
-            except RomError:
-                raise
-            except Exception as e:  # e.g. zlib.error from a corrupt deflate stream: still a refused file, said clearly
-                raise RomError(f"{f}: not a readable aerorom ROM file ({type(e).__name__}: {e})") from None
+            except RomError as e:
+                msg = str(e)
+                refuse(f, msg if str(f) in msg else f"{f}: {msg}")
+                continue
+            except Exception as e:  # e.g. a bug on a strange file: still a refused file, said clearly
+                refuse(f, f"{f}: not a readable aerorom ROM file ({type(e).__name__}: {e})")
+                continue
             log.info("loaded ROM %s from %s (%s)", rom.name, f, rom.content_hash)
             roms.append((rom, str(f)))
-        return cls(roms)
+        if not roms:  # one line says it all (no log lines before it)
+            if len(refused) == 1:
+                raise RomError(refused[0].reason)
+            raise RomError(f"no valid ROM: {len(refused)} refused: " + "; ".join(r.reason for r in refused))
+        for r in refused:
+            log.warning("refused ROM %s: %s", r.path, r.reason)
+        return cls(roms, refused=refused)
 
     def __len__(self) -> int:
         return len(self._entries)
@@ -134,6 +168,10 @@ class Registry:
 
     def catalog(self) -> list[dict]:
         return [dict(d) for d in self._descriptions]
+
+    def refused_catalog(self) -> list[dict]:
+        """The refused files as ``[{"path": ..., "reason": ...}]`` (msgpack/JSON-friendly), in load order."""
+        return [{"path": r.path, "reason": r.reason} for r in self.refused]
 
     def find(self, key: str) -> RomEntry | None:
         """The entry whose id, content hash, or (unambiguous) name is ``key``."""
