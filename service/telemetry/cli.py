@@ -1,14 +1,15 @@
 """``aerorom replay`` and ``aerorom recover``: their parsers and commands, for ``service/cli.py`` to add.
 
     aerorom replay LOG.mcap [LOG ...]                      # what the log holds
-    aerorom replay LOG.mcap --verify                       # exit 0 only if every output is bit-identical
+    aerorom replay LOG.mcap --verify [--allow-truncated]   # exit 0 only if every output is bit-identical
     aerorom replay LOG.mcap --csv DIR                      # one CSV per session (the simulate layout)
     aerorom replay LOG.mcap --rerun out.rrd|connect[:PORT]|serve[:PORT] [--speed X|max]
     aerorom replay LOG.mcap --zenoh [ENDPOINT] [--speed X|max]
     aerorom recover LOG.mcap -o OUT.mcap
 
-Exit codes: 0 success, 1 a difference found (``--verify``, ``--zenoh``),
-2 an unusable log or argument.
+Exit codes: 0 success, 1 a difference found (``--verify``, ``--zenoh``), or
+(``--verify``) an unreadable message or chunk, or a truncated log without
+``--allow-truncated``; 2 an unusable log or argument (one line on stderr).
 """
 
 from __future__ import annotations
@@ -45,7 +46,10 @@ def add_replay_parser(subparsers) -> argparse.ArgumentParser:
                                                          "order, or a folder of them")
     p.add_argument("--verify", action="store_true",
                    help="re-run every session through the ROM embedded in the log; exit 0 only when every recorded "
-                        "output is bit-identical")
+                        "output is bit-identical, nothing in the log is unreadable and nothing is missing")
+    p.add_argument("--allow-truncated", action="store_true",
+                   help="with --verify: a log cut short (a crash) verifies if what it holds does "
+                        "(what is missing is still listed)")
     p.add_argument("--csv", metavar="DIR", help="write one CSV per session (t, outputs, fc_*, yconv_*, out_of_box)")
     p.add_argument("--rerun", action="append", metavar="TARGET",
                    help="show the log in Rerun as if live: FILE.rrd, connect[:PORT] (a viewer on 127.0.0.1), "
@@ -68,10 +72,12 @@ def add_replay_parser(subparsers) -> argparse.ArgumentParser:
 def add_recover_parser(subparsers) -> argparse.ArgumentParser:
     p = subparsers.add_parser(
         "recover", help="rewrite a truncated MCAP log (a crash, kill -9) as a valid one",
-        description="Read LOG sequentially up to its last complete record and write those records to OUT "
-                    "with fresh indexes, summary and footer.")
+        description="Read LOG sequentially, every readable record up to where it ends, and write those records "
+                    "to OUT with fresh indexes, summary and footer; say what was dropped and why.")
     p.add_argument("log", metavar="LOG", help="the truncated (or complete) MCAP log")
     p.add_argument("-o", "--output", required=True, metavar="OUT", help="the valid MCAP file to write")
+    p.epilog = ("Damaged parts (a chunk that fails its CRC or decompression, or declares more than 64 MiB "
+                "uncompressed) are skipped and listed; every readable record after them is kept.")
     p.set_defaults(func=cmd_recover)
     return p
 
@@ -94,17 +100,29 @@ def _describe(lg) -> str:
                      + ("" if s.closed else ", not closed") + (", continued from an earlier file" if s.continued else ""))
     if lg.truncated:
         lines.append(f"  truncated: {lg.truncation} (aerorom recover writes a valid copy)")
+    if lg.bad:
+        lines.append(f"  unreadable: {len(lg.bad)} part(s) skipped (aerorom replay --verify lists them)")
     return "\n".join(lines)
+
+
+def _error(e: BaseException) -> str:
+    """An error as one line: an OSError as 'FILE: what', anything else as its message."""
+    if isinstance(e, OSError) and e.strerror:
+        return f"{e.filename}: {e.strerror}" if e.filename else e.strerror
+    return " ".join(str(e).split()) or type(e).__name__
 
 
 def cmd_replay(args: argparse.Namespace) -> int:
     from .reader import LogError, read_log
 
     os.environ.setdefault("RERUN_ANALYTICS", "0")
+    if args.allow_truncated and not args.verify:
+        print("aerorom replay: error: --allow-truncated applies to --verify only", file=sys.stderr)
+        return 2
     try:
         lg = read_log(args.logs)
-    except (LogError, OSError) as e:
-        print(f"aerorom replay: error: {e}", file=sys.stderr)
+    except (LogError, OSError, MemoryError) as e:
+        print(f"aerorom replay: error: {_error(e)}", file=sys.stderr)
         return 2
     rc = 0
     acted = False
@@ -112,14 +130,22 @@ def cmd_replay(args: argparse.Namespace) -> int:
         from .replay import verify
 
         acted = True
-        report = verify(lg)
+        report = verify(lg, allow_truncated=args.allow_truncated)
         print(report.summary())
         rc = max(rc, 0 if report.ok else 1)
     if args.csv:
         from .replay import write_csv
 
         acted = True
-        paths = write_csv(lg, args.csv)
+        try:
+            paths = write_csv(lg, args.csv)
+        except OSError as e:
+            print(f"aerorom replay: error: {_error(e)}", file=sys.stderr)
+            return 2
+        except (KeyError, TypeError, ValueError) as e:  # a recorded reply without its fields (a damaged log)
+            print(f"aerorom replay: error: cannot write CSV from this log: a recorded reply lacks or garbles a "
+                  f"field ({type(e).__name__}: {_error(e)})", file=sys.stderr)
+            return 2
         print(f"wrote {len(paths)} CSV file(s) to {args.csv}")
     if args.rerun:
         from .replay import replay_rerun
@@ -183,8 +209,8 @@ def cmd_recover(args: argparse.Namespace) -> int:
 
     try:
         report = recover(args.log, args.output)
-    except (LogError, OSError) as e:
-        print(f"aerorom recover: error: {e}", file=sys.stderr)
+    except (LogError, OSError, MemoryError) as e:
+        print(f"aerorom recover: error: {_error(e)}", file=sys.stderr)
         return 2
     print(report.summary())
     return 0

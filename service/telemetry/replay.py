@@ -7,7 +7,11 @@
   ``n`` (and ``fc_variance``), the corrections' ``y_lin``, ``y_corr``,
   ``q0``. A request the service refused for its inputs (``bad_input``,
   ``out_of_box``) must be refused offline too; refusals of the protocol
-  (``seq_gap``, ...) changed nothing and are skipped.
+  (``seq_gap``, ...) changed nothing and are skipped. What the reader could
+  not read or decode is listed and the rest verified (an exchange as far as
+  it can be; after a step that cannot be re-run, a session until its next
+  reset); a truncated log lists what it is missing and fails unless
+  ``allow_truncated``.
 * :func:`write_csv`: one CSV per session in the column layout of
   ``aerorom simulate`` (``t``, outputs, ``fc_*``, ``yconv_*``, ``out_of_box``).
 * :func:`replay_rerun`: the log through :class:`~.rerun_stream.RerunStreamer`
@@ -68,25 +72,46 @@ class SessionReport:
     mismatches: list[Mismatch] = field(default_factory=list)
     n_mismatches: int = 0
     problem: str = ""  # why the session could not be (fully) verified
+    unverified: int = 0  # exchanges that could not be checked (unreadable messages, after a gap)
+    notes: list[str] = field(default_factory=list)  # why (the first few)
 
     @property
     def ok(self) -> bool:
-        return not self.problem and self.n_mismatches == 0 and self.identical == self.steps
+        return not self.problem and self.n_mismatches == 0 and self.identical == self.steps and not self.unverified
 
     def add(self, m: Mismatch) -> None:
         self.n_mismatches += 1
         if len(self.mismatches) < _KEEP:
             self.mismatches.append(m)
 
+    def cannot(self, note: str | None) -> None:
+        """One exchange not verified (``note`` says why; None: for the reason already given)."""
+        self.unverified += 1
+        if note and len(self.notes) < _KEEP:
+            self.notes.append(note)
+
+
+_LIST = 50  # unreadable parts listed in the summary (all are counted)
+
 
 @dataclass
 class VerifyReport:
     sessions: list[SessionReport]
     truncated: str = ""
+    bad: list = field(default_factory=list)  # reader.BadRecord: what could not be read or decoded
+    missing: list[str] = field(default_factory=list)  # what a truncated log lacks
+    notes: list[str] = field(default_factory=list)  # what a recovered log lost, sessions left open, ...
+    allow_truncated: bool = False
+
+    @property
+    def verified(self) -> bool:
+        """Every session present re-ran bit for bit."""
+        return bool(self.sessions) and all(s.ok for s in self.sessions)
 
     @property
     def ok(self) -> bool:
-        return bool(self.sessions) and all(s.ok for s in self.sessions)
+        """Verified, nothing unreadable, and nothing missing (unless ``allow_truncated``)."""
+        return self.verified and not self.bad and (not self.missing or self.allow_truncated)
 
     @property
     def steps(self) -> int:
@@ -95,25 +120,50 @@ class VerifyReport:
     def summary(self) -> str:
         lines = []
         for s in self.sessions:
-            state = "bit-identical" if s.ok else ("NOT VERIFIED" if s.problem else "DIFFERS")
+            state = "bit-identical" if s.ok else ("NOT VERIFIED" if s.problem or (s.unverified and not s.n_mismatches)
+                                                  else "DIFFERS")
             line = f"session {s.sid} ({s.rom_id}): {s.identical}/{s.steps} step(s) bit-identical"
             if s.refused:
                 line += f", {s.refused} refusal(s) reproduced"
             if s.skipped:
                 line += f", {s.skipped} protocol refusal(s) skipped"
+            if s.unverified:
+                line += f", {s.unverified} exchange(s) not verifiable"
             lines.append(f"{line}: {state}")
             if s.problem:
                 lines.append(f"  {s.problem}")
+            for n in s.notes:
+                lines.append(f"  {n}")
+            if s.unverified and len(s.notes) >= _KEEP:
+                lines.append("  ... (more not listed)")
             for m in s.mismatches:
                 lines.append(f"  {m}")
             if s.n_mismatches > len(s.mismatches):
                 lines.append(f"  ... {s.n_mismatches - len(s.mismatches)} more difference(s)")
-        if self.truncated:
-            lines.append(f"note: the log is truncated ({self.truncated}); verified what it holds")
         if not self.sessions:
             lines.append("no sessions in the log")
-        lines.append(f"{'OK' if self.ok else 'FAILED'}: {sum(s.identical for s in self.sessions)}/{self.steps} "
-                     f"step(s) in {len(self.sessions)} session(s) bit-identical")
+        if self.bad:
+            lines.append(f"UNREADABLE: {len(self.bad)} part(s) of the log could not be read or decoded "
+                         "(skipped; the rest was verified):")
+            lines.extend(f"  {b}" for b in self.bad[:_LIST])
+            if len(self.bad) > _LIST:
+                lines.append(f"  ... {len(self.bad) - _LIST} more")
+        if self.missing:
+            head = "TRUNCATED" if not self.allow_truncated else "truncated (accepted: --allow-truncated)"
+            lines.append(f"{head}: the log is cut short; verified what it holds; missing:")
+            lines.extend(f"  {m}" for m in self.missing)
+        for n in self.notes:
+            lines.append(f"note: {n}")
+        tail = f"{sum(s.identical for s in self.sessions)}/{self.steps} step(s) in {len(self.sessions)} session(s) " \
+               "bit-identical"
+        if self.bad:
+            n_msg = sum(b.count for b in self.bad if b.kind == "message")
+            n_other = sum(1 for b in self.bad if b.kind != "message")
+            tail += f"; {n_msg} unreadable message(s), {n_other} unreadable record(s)/chunk(s)"
+        if self.missing:
+            tail += ("; truncated, accepted" if self.allow_truncated
+                     else "; the log is truncated (--allow-truncated accepts that)")
+        lines.append(f"{'OK' if self.ok else 'FAILED'}: {tail}")
         return "\n".join(lines)
 
 
@@ -149,10 +199,11 @@ def _simulation(log: Log, s: LoggedSession, roms: dict):
     return Simulation(roms[h], opts)
 
 
-def _compare(rep: SessionReport, x: Exchange, r) -> None:
+def _compare(rep: SessionReport, x: Exchange, r, *, reply: bool = True, corrections: bool = True) -> bool:
+    """Compare a re-run step with the recorded reply and corrections (each unless False); True: same bits."""
     same = True
-    recorded = x.reply
-    for f in REPLY_FIELDS:
+    recorded = x.reply or {}
+    for f in REPLY_FIELDS if reply else ():
         mine = getattr(r, f)
         theirs = recorded.get(f)
         if f == "fc_variance" and mine is None and theirs is None:
@@ -172,6 +223,8 @@ def _compare(rep: SessionReport, x: Exchange, r) -> None:
             rep.add(Mismatch(x.seq, f, i, None if i is None else float(a[i]),
                              None if i is None else float(np.asarray(mine).reshape(-1)[i])))
             same = False
+    if not corrections:
+        return same
     c = x.corrections
     if c is None:
         rep.add(Mismatch(x.seq, "corrections", None, None, "(not recorded)"))
@@ -183,17 +236,72 @@ def _compare(rep: SessionReport, x: Exchange, r) -> None:
                 rep.add(Mismatch(x.seq, f, i, None if i is None else float(np.asarray(c[f])[i]),
                                  None if i is None else float(getattr(r, f)[i])))
                 same = False
-    rep.steps += 1
-    rep.identical += same
+    return same
 
 
-def verify(log_or_paths) -> VerifyReport:
-    """Re-run every session of the log offline and compare (see the module docstring)."""
-    from ..online.evaluator import InputError, OutOfBoxError
+def _when(x: Exchange) -> str:
+    from .reader import format_log_time
 
+    return f"exchange {x.k} at log time {format_log_time(x.log_time)}"
+
+
+def _missing(lg: Log) -> list[str]:
+    """What the log says of itself it lacks: files cut short, sessions left open (their last known step)."""
+    out = []
+    for fs in lg.files:
+        if fs.truncated:
+            out.append(f"{fs.path.name}: {fs.reason}; it has no summary or footer; {fs.size - fs.end} of its "
+                       f"{fs.size} bytes (from byte {fs.end}) are not a complete record")
+    for sid, s in lg.sessions.items():
+        if s.closed:
+            continue
+        steps = s.steps
+        seqs = [x.seq for k, x in s.records if k == "exchange" and x.request]
+        text = (f"session {sid}: not closed (no close event); its last recorded step is "
+                + (f"seq {steps[-1].seq} at log time {_fmt(steps[-1].log_time)}" if steps else "none"))
+        if seqs and max(seqs) > (steps[-1].seq if steps else 0):
+            text += f", its last request seen seq {max(seqs)}"
+        if s.cut:
+            text += f"; {s.cut} exchange(s) cut between their messages are left out"
+        out.append(text + "; whatever came after that is not in the log")
+    return out
+
+
+def _fmt(ns) -> str:
+    from .reader import format_log_time
+
+    return format_log_time(ns)
+
+
+def _run_step(rep: SessionReport, sim, x: Exchange):
+    """``sim.step`` of the recorded inputs; None when refused offline (counted as a mismatch)."""
+    from ..online.evaluator import InputError
+
+    try:
+        return sim.step(x.conditions, x.q)
+    except InputError as e:
+        rep.steps += 1
+        rep.add(Mismatch(x.seq, "refusal", None, "applied", f"refused offline: {e}"))
+    except Exception as e:  # inputs of the wrong shape or type in a damaged log
+        rep.steps += 1
+        rep.add(Mismatch(x.seq, "request", None, "applied", f"cannot be re-run ({type(e).__name__}: {e})"))
+    return None
+
+
+def verify(log_or_paths, *, allow_truncated: bool = False) -> VerifyReport:
+    """Re-run every session of the log offline and compare (see the module docstring).
+
+    Unreadable messages and chunks are listed (``VerifyReport.bad``) and the rest is
+    verified: an exchange with an unreadable message is checked as far as it can
+    be, and after an applied step that cannot be re-run (its request unreadable,
+    or steps missing) the session's steps are not verifiable until its next reset.
+    A truncated log lists what is missing (``missing``) and is not ``ok`` unless
+    ``allow_truncated``; a log written by ``recover`` notes what it lost (``notes``).
+    """
     lg = _as_log(log_or_paths)
     roms: dict = {}
     reports = []
+    damaged = bool(lg.bad) or lg.truncated or lg.recovered or bool(lg.recovery)
     for sid, s in lg.sessions.items():
         rep = SessionReport(sid, rom_id=str(s.info.get("rom_id", "")))
         reports.append(rep)
@@ -203,44 +311,150 @@ def verify(log_or_paths) -> VerifyReport:
             continue
         try:
             sim = _simulation(lg, s, roms)
-        except (LogError, ValueError) as e:
-            rep.problem = f"cannot re-run: {e}"
+        except Exception as e:  # LogError, ValueError, a damaged ROM attachment
+            first = s.records[0][1] if s.records and s.records[0][0] == "event" else None
+            if not s.info and first is not None and first.get("kind") == "unreadable":
+                rep.problem = (f"cannot re-run: its first event (its open, with the ROM and options) is "
+                               f"unreadable: {first['detail']['reason']}")
+            else:
+                rep.problem = f"cannot re-run: {e}"
             continue
-        for kind, x in s.records:
-            if kind == "event":
-                if x.get("kind") == "reset":
-                    sim.reset()
-                continue
-            if x.applied:
-                if x.seq != sim.n + 1:  # the service applies seq n+1 only; the recorder logs each application once
+        _verify_session(rep, s, sim, damaged)
+    missing = _missing(lg) if lg.truncated else []
+    notes = []
+    if lg.recovery:
+        r = lg.recovery
+        lost = []
+        if r.get("truncated") == "true":
+            lost.append(f"the log it came from was truncated ({r.get('reason', '')})")
+        if r.get("dropped", "0") not in ("", "0"):
+            lost.append(f"{r['dropped']} unreadable part(s) were dropped: {r.get('dropped_detail', '')}")
+        notes.append(f"written by aerorom recover from {r.get('source', '?')}"
+                     + (": " + "; ".join(lost) if lost else "") + "; what the recovery lost is not verified")
+        if r.get("truncated") == "true":
+            notes.extend(m for m in _missing(lg) if m.startswith("session "))
+    elif not lg.truncated:
+        open_ = [sid for sid, s in lg.sessions.items() if not s.closed]
+        if open_:
+            notes.append(f"session(s) {', '.join(open_)} not closed in this log (a rotated log continues in its "
+                         "next file)")
+    return VerifyReport(reports, truncated=lg.truncation if lg.truncated else "", bad=list(lg.bad),
+                        missing=missing, notes=notes, allow_truncated=allow_truncated)
+
+
+def _verify_session(rep: SessionReport, s: LoggedSession, sim, damaged: bool) -> None:
+    from ..online.evaluator import InputError, OutOfBoxError
+
+    blind = ""  # why the run's state is unknown from here on (until a reset)
+    for kind, x in s.records:
+        if kind == "event":
+            k = x.get("kind")
+            if k == "reset":
+                sim.reset()
+                blind = ""
+            elif k == "unreadable":
+                rep.notes.append(f"an event message at log time {_fmt(x['detail'].get('log_time'))} is unreadable "
+                                 "(a reset there would be inferred from the next step's seq)")
+            continue
+        if x.unreadable:
+            blind = _verify_unreadable(rep, sim, x, blind, damaged)
+            continue
+        if x.applied:
+            if x.seq != sim.n + 1:  # the service applies seq n+1 only; the recorder logs each application once
+                if damaged and x.seq == 1 and sim.n > 0:
+                    sim.reset()  # its reset event was in a damaged part of the log
+                    blind = ""
+                    rep.notes.append(f"seq 1 after step {sim.n}: a reset whose event is unreadable, inferred")
+                elif blind:
+                    rep.cannot(None)
+                    continue
+                elif damaged and x.seq > sim.n + 1:
+                    blind = f"steps seq {sim.n + 1}..{x.seq - 1} are missing"
+                    rep.cannot(f"{_when(x)}: steps seq {sim.n + 1}..{x.seq - 1} are missing (in an unreadable "
+                               "part of the log): the session's steps from seq "
+                               f"{x.seq} on cannot be re-run until its next reset")
+                    continue
+                else:
                     rep.steps += 1
                     rep.add(Mismatch(x.seq, "seq", None, x.seq, f"the run is at step {sim.n}, so seq {sim.n + 1}"))
+                    blind = "a step out of sequence"
                     continue
+            if blind:
+                rep.cannot(None)
+                continue
+            r = _run_step(rep, sim, x)
+            if r is None:
+                continue
+            if x.corrections is None and damaged:  # its corrections were in an unreadable part of the log
                 try:
-                    r = sim.step(x.conditions, x.q)
-                except InputError as e:
-                    rep.steps += 1
-                    rep.add(Mismatch(x.seq, "refusal", None, "applied", f"refused offline: {e}"))
-                    continue
-                _compare(rep, x, r)
-            elif x.error is not None:
-                code = x.error.get("error")
-                if code not in _INPUT_REFUSALS:
-                    rep.skipped += 1
-                    continue
-                try:
-                    sim.step(x.conditions, x.q)
-                except OutOfBoxError:
-                    ok = code == "out_of_box"
-                except InputError:
-                    ok = code == "bad_input"
-                else:
-                    ok = False
-                if ok:
-                    rep.refused += 1
-                else:
-                    rep.add(Mismatch(x.seq, "refusal", None, code, "not refused the same way offline"))
-    return VerifyReport(reports, truncated=lg.truncation if lg.truncated else "")
+                    _compare(rep, x, r, corrections=False)
+                except Exception as e:
+                    rep.add(Mismatch(x.seq, "reply", None, "(unusable)", f"{type(e).__name__}: {e}"))
+                rep.cannot(f"{_when(x)} (seq {x.seq}): its corrections are not in the log (in an unreadable part?); "
+                           "re-run, its reply compared")
+                continue
+            try:
+                same = _compare(rep, x, r)
+            except Exception as e:  # recorded values of the wrong shape or type
+                rep.add(Mismatch(x.seq, "reply", None, "(unusable)", f"{type(e).__name__}: {e}"))
+                same = False
+            rep.steps += 1
+            rep.identical += same
+        elif x.error is not None:
+            code = x.error.get("error")
+            if code not in _INPUT_REFUSALS:
+                rep.skipped += 1
+                continue
+            if blind:
+                rep.cannot(None)
+                continue
+            try:
+                sim.step(x.conditions, x.q)
+            except OutOfBoxError:
+                ok = code == "out_of_box"
+            except InputError:
+                ok = code == "bad_input"
+            except Exception:
+                ok = False
+            else:
+                ok = False
+            if ok:
+                rep.refused += 1
+            else:
+                rep.add(Mismatch(x.seq, "refusal", None, code, "not refused the same way offline"))
+        elif damaged:  # neither reply nor error: they were in an unreadable part of the log
+            rep.cannot(f"{_when(x)} (seq {x.seq}): its reply is not in the log (in an unreadable part?); "
+                       "whether it was applied shows in the next step's seq")
+        # else: its reply is in a file not given; left alone
+
+
+def _verify_unreadable(rep: SessionReport, sim, x: Exchange, blind: str, damaged: bool) -> str:
+    """An exchange with an undecodable message: checked as far as it can be; the new ``blind``."""
+    what = ", ".join(f"{k} ({b.reason})" for k, b in sorted(x.unreadable.items()))
+    head = f"{_when(x)}: unreadable {what}"
+    if "inputs" in x.unreadable:
+        if x.error is not None or "errors" in x.unreadable:
+            rep.cannot(f"{head}; it was refused, which changed nothing")
+            return blind
+        rep.cannot(f"{head}; it was applied, so the session's steps after it cannot be re-run until its next reset")
+        return blind or f"the request of exchange {x.k} is unreadable"
+    if "errors" in x.unreadable:
+        rep.cannot(f"{head}; a refusal changes nothing; not checked")
+        return blind
+    # its reply or corrections are unreadable: it was applied; re-run it to keep the state, compare the rest
+    if blind or x.seq != sim.n + 1:
+        rep.cannot(f"{head}; cannot be re-run here")
+        return blind or f"exchange {x.k} cannot be re-run"
+    r = _run_step(rep, sim, x)
+    if r is None:
+        return blind
+    try:
+        _compare(rep, x, r, reply="outputs" not in x.unreadable and x.reply is not None,
+                 corrections="corrections" not in x.unreadable and x.corrections is not None)
+    except Exception as e:
+        rep.add(Mismatch(x.seq, "reply", None, "(unusable)", f"{type(e).__name__}: {e}"))
+    rep.cannot(f"{head}; re-run (the rest of its record compared)")
+    return blind
 
 
 def _safe(name: str) -> str:
