@@ -162,9 +162,7 @@ def cold_costs(folder: Path | None, measured: dict[str, float]) -> dict[str, flo
 
 
 def store_validation(folder: Path, rom, val: dict) -> None:
-    """The OpenFOAM validation runs and the ROM's hash beside the campaign, so tests need no OpenFOAM."""
-    from aerorom_service.rom.file import save_rom
-
+    """The OpenFOAM validation runs and the ROM's reference outputs beside the campaign, so tests need no OpenFOAM."""
     cases, cmp = val["cases"], val["cmp"]
     m = len(rom.modes)
     np.savez_compressed(
@@ -173,14 +171,64 @@ def store_validation(folder: Path, rom, val: dict) -> None:
         omegas=np.array([c.omegas for c in cases]),
         offsets=np.array([c.offsets or (0.0,) * m for c in cases]),
         phases=np.array([c.phases or (0.0,) * m for c in cases]))
-    (folder / "validation.json").write_text(json.dumps({
-        "outputs": list(rom.outputs), "n_cases": len(cases), "n_steps": cases[0].n_steps,
-        "mean_l1": {v: cmp.l1[v].mean(0).tolist() for v in cmp.l1},
-        "mean_linf": {v: cmp.linf[v].mean(0).tolist() for v in cmp.linf}}, indent=1))
-    import tempfile
+    write_stored_reference(folder, rom.outputs, cases, cmp.l1, cmp.linf)
 
-    with tempfile.TemporaryDirectory() as tmp:  # the ROM as `aerorom build CONFIG --campaign-in` makes it, from the repo root
-        (folder / "rom_hash.txt").write_text(save_rom(rom_from_stored_campaign(folder), Path(tmp) / "rom.arom") + "\n")
+
+REFERENCE_CASES, REFERENCE_STEPS = (0, 1), 400  # the fixed runs whose ROM outputs every machine must reproduce
+
+
+def stored_validation_cases(folder: Path = CAMPAIGN):
+    """The stored OpenFOAM validation runs: ``(cases, truth)``."""
+    from aerorom_service.validation import SinusoidCase
+
+    data = np.load(folder / "validation.npz", allow_pickle=False)
+    truth = data["truth"]
+    n = truth.shape[1]
+    cases = [SinusoidCase(tuple(c), tuple(a), tuple(w), n, tuple(o) if any(o) else (), tuple(p) if any(p) else ())
+             for c, a, w, o, p in zip(*(data[k].tolist() for k in ("conditions", "amplitudes", "omegas", "offsets",
+                                                                   "phases")))]
+    return cases, truth
+
+
+def write_stored_reference(folder: Path, outputs, cases, l1: dict, linf: dict) -> None:
+    """validation.json (the errors of each variant) and the reference outputs of the ROM the stored campaign builds.
+
+    The reference runs are what tests on any machine compare their own build against, within the
+    cross-machine tolerance of docs/rom-file.md; the hash beside them holds on the machine that wrote them only.
+    """
+    import tempfile
+    from dataclasses import replace
+
+    from aerorom_service.build.builder import machine_provenance
+    from aerorom_service.rom.file import save_rom
+    from aerorom_service.validation import simulate_cases
+
+    rom = rom_from_stored_campaign(folder)
+    ref_cases = [replace(cases[i], n_steps=REFERENCE_STEPS) for i in REFERENCE_CASES]
+    ref = np.stack(simulate_cases(rom, ref_cases, variant="C"))
+    np.savez_compressed(folder / "reference_outputs.npz", outputs=ref, cases=np.array(REFERENCE_CASES))
+    with tempfile.TemporaryDirectory() as tmp:  # the ROM as `aerorom build CONFIG --campaign-in` makes it
+        rom_hash = save_rom(rom, Path(tmp) / "rom.arom")
+    (folder / "validation.json").write_text(json.dumps({
+        "outputs": list(outputs), "n_cases": len(cases), "n_steps": cases[0].n_steps,
+        "mean_l1": {v: l1[v].mean(0).tolist() for v in l1},
+        "mean_linf": {v: linf[v].mean(0).tolist() for v in linf},
+        "reference": {"variant": "C", "cases": list(REFERENCE_CASES), "n_steps": REFERENCE_STEPS,
+                      "rom_hash_on_writer": rom_hash, "writer": machine_provenance()}}, indent=1) + "\n")
+    (folder / "rom_hash.txt").unlink(missing_ok=True)
+
+
+def restore_stored(folder: Path = CAMPAIGN) -> dict:
+    """Recompute validation.json and the reference outputs from the stored campaign and runs (no OpenFOAM)."""
+    from aerorom_service.validation import errors, simulate_cases
+
+    rom = rom_from_stored_campaign(folder)
+    cases, truth = stored_validation_cases(folder)
+    l1, linf = {}, {}
+    for v in ("C", "B", "D"):
+        l1[v], linf[v] = errors(simulate_cases(rom, cases, variant=v), list(truth))
+    write_stored_reference(folder, rom.outputs, cases, l1, linf)
+    return {v: l1[v].mean(0) for v in l1}
 
 
 def rom_from_stored_campaign(folder: Path = CAMPAIGN):
@@ -413,7 +461,13 @@ def main(argv=None) -> int:
     ap.add_argument("--skip-mesh", action="store_true", help="skip the mesh and deconvolution checks")
     ap.add_argument("--campaign-out", default=None, help="where to store the campaign (default: examples/campaigns/"
                     "openfoam_halfdiamond, or none with --quick)")
+    ap.add_argument("--restore", action="store_true", help="only recompute validation.json and the reference "
+                    "outputs from the stored campaign and validation runs (after a builder change; no OpenFOAM)")
     a = ap.parse_args(argv)
+    if a.restore:
+        for v, l1 in restore_stored().items():
+            print(f"ROM {v} mean L1 %: " + " ".join(f"{x:.3f}" for x in l1))
+        return 0
     from aerorom_service.fom.openfoam import openfoam_available
     from aerorom_service.fom.openfoam.solver import INSTALL_HINT
 

@@ -38,30 +38,56 @@ def test_the_campaign_records_its_provenance(cfd_rom):
     assert campaign.samples["fom"][0].shape[0] >= 20
 
 
-def test_the_stored_campaign_rebuilds_the_same_rom_bit_for_bit(cfd_rom, tmp_path):
+def test_the_stored_campaign_rebuilds_the_same_rom_bit_for_bit_on_one_machine(cfd_rom, tmp_path):
     from aerorom_service.rom.file import save_rom
 
     build, _ = cfd_rom
     a, b = save_rom(build(), tmp_path / "a.arom"), save_rom(build(), tmp_path / "b.arom")
     assert (tmp_path / "a.arom").read_bytes() == (tmp_path / "b.arom").read_bytes()
-    assert a == b == (CAMPAIGN / "rom_hash.txt").read_text().strip()
+    assert a == b
+
+
+def test_the_rom_reproduces_the_stored_reference_outputs_within_the_cross_machine_tolerance(cfd_rom):
+    """The stored outputs were written on another machine: the same ROM within the stated tolerance, not its hash."""
+    from dataclasses import replace
+
+    from aerorom_service.build.kriging import CROSS_MACHINE_OUTPUT_TOLERANCE
+    from aerorom_service.validation import simulate_cases
+
+    build, _ = cfd_rom
+    ref = np.load(CAMPAIGN / "reference_outputs.npz", allow_pickle=False)
+    cases = _validation_cases()
+    mine = np.stack(simulate_cases(build(), [replace(cases[i], n_steps=ref["outputs"].shape[1])
+                                             for i in ref["cases"].tolist()], variant="C"))
+    span = np.ptp(ref["outputs"], axis=(0, 1))
+    assert np.all(np.abs(mine - ref["outputs"]) <= CROSS_MACHINE_OUTPUT_TOLERANCE * span)
+
+
+def _validation_cases():
+    from aerorom_service.validation import SinusoidCase
+
+    data = np.load(CAMPAIGN / "validation.npz", allow_pickle=False)
+    n = data["truth"].shape[1]
+    return [SinusoidCase(tuple(c), tuple(a), tuple(w), n, tuple(o) if any(o) else (), tuple(p) if any(p) else ())
+            for c, a, w, o, p in zip(*(data[k].tolist() for k in ("conditions", "amplitudes", "omegas", "offsets",
+                                                                  "phases")))]
 
 
 def test_the_cfd_rom_matches_the_stored_openfoam_validation_runs(cfd_rom):
-    """ROM C against the stored OpenFOAM sinusoidal runs: the errors the study reports, recomputed."""
-    from aerorom_service.validation import SinusoidCase, errors, simulate_cases
+    """ROM C against the stored OpenFOAM sinusoidal runs: the errors the study reports, recomputed.
+
+    The L1 errors (a few % of range) move by at most the cross-machine output tolerance, so 1e-5 relative
+    holds on any machine.
+    """
+    from aerorom_service.validation import errors, simulate_cases
 
     build, _ = cfd_rom
     rom = build()
-    data = np.load(CAMPAIGN / "validation.npz", allow_pickle=False)
-    truth = data["truth"]
-    n = truth.shape[1]
-    cases = [SinusoidCase(tuple(c), tuple(a), tuple(w), n, tuple(o) if any(o) else (), tuple(p) if any(p) else ())
-             for c, a, w, o, p in zip(*(data[k].tolist() for k in ("conditions", "amplitudes", "omegas", "offsets",
-                                                                   "phases")))]
+    truth = np.load(CAMPAIGN / "validation.npz", allow_pickle=False)["truth"]
+    cases = _validation_cases()
     l1_c, _ = errors(simulate_cases(rom, cases, variant="C"), list(truth))
     l1_d, _ = errors(simulate_cases(rom, cases, variant="D"), list(truth))
     k_cd = rom.outputs.index("cd")
     stored = json.loads((CAMPAIGN / "validation.json").read_text())
-    np.testing.assert_allclose(l1_c.mean(0), stored["mean_l1"]["C"], rtol=1e-9)
+    np.testing.assert_allclose(l1_c.mean(0), stored["mean_l1"]["C"], rtol=1e-5)
     assert l1_c[:, k_cd].mean() < 0.5 * l1_d[:, k_cd].mean()  # the correction matters for drag (seed fig. 3.14)

@@ -50,10 +50,11 @@ from typing import Any, Callable, Mapping, Sequence
 import numpy as np
 from scipy import linalg, optimize
 from scipy.stats import qmc
+from threadpoolctl import threadpool_limits
 
 from ..online.kriging import KrigingSurfaces
 from ..progress import Progress
-from .kriging import SMT_THETA_BOUNDS, fit_surfaces, refit_with_theta
+from .kriging import SMT_THETA_BOUNDS, ReducedLikelihood, optimal_log10_theta, refit_with_theta
 
 __all__ = ["MSEField", "mle_theta", "max_mse_search", "adaptive_sample", "AdaptiveResult", "SearchResult", "fc_targets"]
 
@@ -142,33 +143,6 @@ def standardise(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return off, sc
 
 
-def _neg_likelihood(log_theta: np.ndarray, D: np.ndarray, y: np.ndarray, F: np.ndarray, nugget: float):
-    """``log sigma^2 + log|R| / n`` (smt's reduced likelihood, negated and divided by n) and its gradient in log10 theta."""
-    n = y.size
-    theta = 10.0**log_theta
-    R = np.exp(-np.tensordot(theta, D, axes=1))
-    R[np.diag_indices(n)] = 1.0 + nugget
-    try:
-        C = linalg.cholesky(R, lower=True)
-    except linalg.LinAlgError:
-        return 1e10, np.zeros_like(log_theta)
-    Ft = linalg.solve_triangular(C, F, lower=True)
-    yt = linalg.solve_triangular(C, y, lower=True)
-    beta = np.linalg.lstsq(Ft, yt, rcond=None)[0]
-    rho = yt - Ft @ beta
-    sigma2 = float(rho @ rho) / n
-    if not sigma2 > 0.0:
-        return 1e10, np.zeros_like(log_theta)
-    value = np.log(sigma2) + 2.0 * np.sum(np.log(np.diag(C))) / n
-    alpha = linalg.solve_triangular(C.T, rho, lower=False)  # R^-1 (y - F beta)
-    Rinv = linalg.cho_solve((C, True), np.eye(n))
-    grad = np.empty_like(log_theta)
-    for k in range(theta.size):
-        A = D[k] * R  # -dR/dtheta_k
-        grad[k] = (alpha @ A @ alpha / sigma2 - np.sum(Rinv * A)) / n
-    return value, grad * theta * np.log(10.0)
-
-
 def mle_theta(
     x: np.ndarray,
     y: np.ndarray,
@@ -181,26 +155,18 @@ def mle_theta(
 ) -> tuple[np.ndarray, float]:
     """Maximum-likelihood theta (d,) of one surface over ``x`` (n, d), ``y`` (n,), in smt's standardised units.
 
-    The likelihood is smt ``KRG``'s reduced likelihood (concentrated over
-    beta and sigma^2; what ``fit_surfaces`` maximizes); here SLSQP with its
-    analytic gradient in log10 theta from each row of ``starts`` (k, d),
-    within smt's bounds. Returns theta and ``-(log sigma^2 + log|R| / n)``.
+    smt ``KRG``'s reduced likelihood maximised as ``fit_surfaces`` does
+    (:func:`.kriging.optimal_log10_theta`) from each row of ``starts`` (k, d),
+    within ``bounds``. Returns theta and the likelihood there.
     """
     off, sc = standardise(x)
     xn = (x - off) / sc
     ys = (y - y.mean()) / (y.std(ddof=1) if y.size > 1 and y.std() > 0 else 1.0)
-    D = np.abs(xn[None, :, :] - xn[:, None, :]).transpose(2, 0, 1) ** power  # (d, n, n)
-    one = np.ones((x.shape[0], 1))
-    F = one if poly == "constant" else np.hstack([one, xn[:, np.ptp(xn, axis=0) > 0]])
-    lb = np.log10(bounds)
-    best_v, best_t = np.inf, None
-    for z0 in np.atleast_2d(starts):
-        z0 = np.clip(np.log10(np.clip(z0, *bounds)), *lb)
-        res = optimize.minimize(_neg_likelihood, z0, args=(D, ys, F, nugget), jac=True, method="SLSQP",
-                                bounds=[tuple(lb)] * z0.size, options={"maxiter": 200, "ftol": 1e-10})
-        if res.fun < best_v:
-            best_v, best_t = float(res.fun), 10.0**res.x
-    return best_t, -best_v
+    lik = ReducedLikelihood(xn, ys, power=power, nugget=nugget, poly=poly)
+    with threadpool_limits(1, "blas"):
+        u = optimal_log10_theta(lik, np.log10(np.clip(np.atleast_2d(starts), *bounds)), bounds)
+        value = -lik(u)[0]
+    return 10.0**u, value
 
 
 @dataclass

@@ -31,7 +31,7 @@ from ..fom import create_model
 from ..rom.file import content_hash
 from ..rom.model import CorrectionSet, ReducedOrderModel
 from .config import BuildConfig
-from .kriging import fit_surfaces
+from .kriging import ROBUST_HYPER_OPT, fit_surfaces
 from .sampling import sample_points
 
 __all__ = ["run_campaign", "build_rom", "build_from_config", "build_from_campaign", "settled_length", "choose_delta", "q0_at"]
@@ -276,7 +276,7 @@ def build_rom(
 ) -> ReducedOrderModel:
     """The ROM of ``campaign``: trimmed step-response offsets, ``Q0`` table, ``delta`` and ``f_c`` surfaces."""
     campaign.validate()
-    kr = dict(corr="squar_exp", poly="constant", n_start=5, hyper_opt="Cobyla", nugget=1e-10, region_edges=[])
+    kr = dict(corr="squar_exp", poly="constant", n_start=5, hyper_opt=ROBUST_HYPER_OPT, nugget=1e-10, region_edges=[])
     kr.update(kriging or {})
     S, m = campaign.step_machs.size, len(campaign.modes)
     has_mach = bool(campaign.conditions)
@@ -339,6 +339,7 @@ def build_rom(
         "aerorom_version": __version__,
         "python": platform.python_version(),
         "numpy": np.__version__,
+        "machine": machine_provenance(),
         "campaign": campaign.provenance,
         "sample_counts": {k: int(len(v[0])) for k, v in campaign.samples.items()},
         **({"sample_baselines": {k: ("own" if k in campaign.baselines else "campaign") for k in campaign.samples}}
@@ -366,6 +367,25 @@ def build_rom(
         provenance=prov,
     ).validate()
     return _with_hash(rom)
+
+
+def machine_provenance() -> dict[str, Any]:
+    """What a build's last bits depend on: the CPU and the BLAS library and kernel it picked.
+
+    Builds repeat bit for bit on one machine; across machines the kriging optimum is the same
+    and outputs agree within rounding (docs/rom-file.md, "Across machines").
+    """
+    from threadpoolctl import threadpool_info
+
+    cpu = ""
+    try:
+        with open("/proc/cpuinfo", encoding="ascii", errors="replace") as f:
+            cpu = next((ln.split(":", 1)[1].strip() for ln in f if ln.startswith("model name")), "")
+    except OSError:
+        pass
+    blas = sorted({f"{i.get('internal_api')} {i.get('version')} {i.get('architecture')}"
+                   for i in threadpool_info() if i.get("user_api") == "blas"})
+    return {"arch": platform.machine(), "cpu": cpu or platform.processor(), "blas": blas}
 
 
 def _fit_one(job: tuple) -> tuple:

@@ -89,7 +89,11 @@ def _declare_sections() -> dict[str, Options]:
     kriging.declare("poly", "constant", values=("constant", "linear"), desc="Kriging regression model.")
     kriging.declare("n_start", 5, types=int, check=_positive, check_desc="must be > 0",
                     desc="Hyperparameter optimizer starts.")
-    kriging.declare("hyper_opt", "Cobyla", values=("Cobyla", "TNC"), desc="Hyperparameter optimizer.")
+    kriging.declare("hyper_opt", "L-BFGS-B", values=("L-BFGS-B", "Cobyla", "TNC"),
+                    desc="Hyperparameter optimizer: 'L-BFGS-B' is aerorom's deterministic multistart with the "
+                    "analytic likelihood gradient and a Newton polish (the same optimum on any CPU, within "
+                    "rounding); 'Cobyla' and 'TNC' are smt's own (as in ROMs built before 0.2; their optimum "
+                    "can move with the CPU's BLAS rounding).")
     kriging.declare("nugget", 1e-10, types=float, check=lambda v: v >= 0, check_desc="must be >= 0",
                     desc="Nugget added to the correlation matrix diagonal.")
     kriging.declare("region_edges", [], types=list,

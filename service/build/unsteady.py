@@ -30,6 +30,7 @@ from ..online.convolution import SignedConvolution
 from ..online.unsteady_correction import EXTRA_INPUTS, SCHEMES, ResidualSet, UnsteadyCorrection, UnsteadyState, lag_functions
 from ..options import Options
 from ..rom.model import ReducedOrderModel
+from .kriging import ROBUST_HYPER_OPT
 
 __all__ = ["declare_options", "attach_unsteady", "run_features", "farthest_points", "anchored_regions"]
 
@@ -318,7 +319,7 @@ def attach_unsteady(rom: ReducedOrderModel, cfg, *, progress: bool | None = None
                 old = boxes.get(key)
                 boxes[key] = (lo, hi) if old is None else (np.minimum(old[0], lo), np.maximum(old[1], hi))
         features_s = time.perf_counter() - t0
-        fit_kw = dict(corr="squar_exp", poly=opts["poly"], n_start=opts["n_start"], hyper_opt="Cobyla",
+        fit_kw = dict(corr="squar_exp", poly=opts["poly"], n_start=opts["n_start"], hyper_opt=ROBUST_HYPER_OPT,
                       nugget=opts["nugget"], seed=opts["seed"])
         t1 = time.perf_counter()
         workers = cfg["build"]["workers"]

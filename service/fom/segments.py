@@ -175,7 +175,7 @@ class MethodOfSegments(FullOrderModel):
         )
         options.declare(
             "kriging_optimize", False, types=bool,
-            desc="Optimize theta by smt's likelihood (Cobyla) on the middle segment, per region and quantity, "
+            desc="Optimize theta by maximum likelihood (fit_surfaces) on the middle segment, per region and quantity, "
             "instead of kriging_theta (a few seconds more; slow on a busy machine).",
         )
         options.declare(
@@ -333,7 +333,7 @@ class MethodOfSegments(FullOrderModel):
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore", KrigingFitWarning)
                 if o["kriging_optimize"]:
-                    theta = fit_surfaces(xr, slope[mid][:, rows], n_start=o["kriging_starts"], hyper_opt="Cobyla",
+                    theta = fit_surfaces(xr, slope[mid][:, rows], n_start=o["kriging_starts"],
                                          nugget=1e-8, seed=1).theta
                 else:
                     theta = np.asarray(o["kriging_theta"], dtype=float)
