@@ -33,7 +33,6 @@ from __future__ import annotations
 
 import io
 import os
-import re
 import struct
 import time
 import zlib
@@ -62,7 +61,7 @@ _OP_NAMES = {_OP_HEADER: "header", _OP_FOOTER: "footer", _OP_SCHEMA: "schema", _
              _OP_SUMMARY_OFFSET: "summary offset", _OP_DATA_END: "data end"}
 _COMPRESSIONS = ("", "zstd", "lz4")
 # records the reader looks for to resume after lost framing
-_RESYNC = re.compile(b"[\x02\x06\x09\x0c\x0f]")
+_RESYNC_OPS = np.array([0x02, 0x06, 0x09, 0x0C, 0x0F], dtype=np.uint8)
 _WINDOW = 1 << 20
 
 
@@ -291,6 +290,14 @@ def _chunk_records(body, cap: int) -> list:
     return out
 
 
+def _le(arr: np.ndarray, at: np.ndarray, n: int) -> np.ndarray:
+    """The little-endian unsigned ``n``-byte integers of ``arr`` at offsets ``at`` (uint64)."""
+    out = np.zeros(len(at), dtype=np.uint64)
+    for k in range(n):
+        out |= arr[at + k].astype(np.uint64) << np.uint64(8 * k)
+    return out
+
+
 class _File:
     """One MCAP file read record by record (the module docstring)."""
 
@@ -375,16 +382,41 @@ class _File:
         return False
 
     def resync(self, start: int) -> int | None:
-        """The offset of the next record from ``start`` on that checks out (``plausible``), or None."""
+        """The offset of the next record from ``start`` on that checks out (``plausible``), or None.
+
+        The candidates' opcode and length are screened in bulk (numpy) first: in
+        compressed or random bytes almost no length fits what is left of the file.
+        """
         p = start
         while p < self.size:
-            window = self.read_at(p, _WINDOW)
-            for m in _RESYNC.finditer(window):
-                c = p + m.start()
-                if self.plausible(c):
-                    return c
-            p += len(window)
+            window = self.read_at(p, _WINDOW + 80)
+            arr = np.frombuffer(window, dtype=np.uint8)
+            pos = np.flatnonzero(np.isin(arr[:_WINDOW], _RESYNC_OPS))
+            pos = pos[pos + 9 <= len(arr)]
+            if len(pos):
+                op, ln = arr[pos], _le(arr, pos + 1, 8)
+                left = (self.size - p - 9 - pos).astype(np.uint64)
+                keep = (ln <= left) & (((op == _OP_FOOTER) & (ln == 20)) | ((op == _OP_DATA_END) & (ln == 4))
+                                       | ((op == _OP_CHUNK) & (ln >= 40)) | ((op == _OP_ATTACHMENT) & (ln >= 36))
+                                       | ((op == _OP_METADATA) & (ln >= 8)))
+                pos, op, ln = pos[keep], op[keep], ln[keep]
+                # a chunk's compression name ("", "lz4", "zstd") and data length must fit its record length
+                full = pos + 9 + 48 <= len(arr)
+                chunk = (op == _OP_CHUNK) & full
+                if chunk.any():
+                    clen = np.zeros(len(pos), dtype=np.uint64)
+                    clen[chunk] = _le(arr, pos[chunk] + 9 + 28, 4)
+                    fits = chunk & ((clen == 0) | (clen == 3) | (clen == 4))
+                    dlen = np.zeros(len(pos), dtype=np.uint64)
+                    dlen[fits] = _le(arr, pos[fits] + 9 + 32 + clen[fits].astype(np.int64), 8)
+                    bad = chunk & ~(fits & (dlen == ln - np.uint64(40) - clen))
+                    pos = pos[~bad]
+                for c in pos:
+                    if self.plausible(p + int(c)):
+                        return p + int(c)
+            p += _WINDOW
         return None
+
 
     # -- the data section ----------------------------------------------------------------------------
     def records(self) -> Iterator[Any]:
