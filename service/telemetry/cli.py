@@ -91,7 +91,7 @@ def _describe(lg) -> str:
         lines.append(f"  ROM {h} ({len(lg.roms[h]) / 1024:.1f} KiB attached)")
     for sid, s in lg.sessions.items():
         n = len(s.steps)
-        refused = sum(1 for k, x in s.records if k == "exchange" and not x.applied)
+        refused = sum(1 for k, x in s.records if k == "exchange" and x.error is not None)
         resets = sum(1 for k, x in s.records if k == "event" and x.get("kind") == "reset")
         o = s.info.get("options", {})
         lines.append(f"  session {sid}: ROM {s.info.get('rom_id', '?')}, "
