@@ -470,3 +470,31 @@ def test_the_writer_stores_what_the_loader_would_take_for_a_bomb(riccati, monkey
     assert "arrays/step_plus.npy" in stored and "arrays/box_lo.npy" not in stored
     assert rom_from_bytes(data).content_hash == rom.content_hash
     assert dataclasses.replace(rom).content_hash == rom.content_hash
+
+
+def test_a_zip_directory_of_millions_of_tiny_entries_is_refused_unparsed(tmp_path):
+    """zipfile makes an object per directory entry: 400k entries would be ~200 MB before any check of ours."""
+    n = 400_000
+    names = [f"e{k}".encode() for k in range(n)]
+    local = b"".join(struct.pack("<4s2B4HL2L2H", b"PK\x03\x04", 20, 0, 0, 0, 0, 33, 0, 0, 0, len(nm), 0) + nm
+                     for nm in names)
+    offsets, at = [], 0
+    for nm in names:
+        offsets.append(at)
+        at += 30 + len(nm)
+    central = b"".join(struct.pack("<4s4B4HL2L5H2L", b"PK\x01\x02", 20, 3, 20, 0, 0, 0, 0, 33, 0, 0, 0, len(nm),
+                                   0, 0, 0, 0, 0, off) + nm for nm, off in zip(names, offsets))
+    eocd = struct.pack("<4s4H2LH", b"PK\x05\x06", 0, 0, 0xFFFF, 0xFFFF, len(central), len(local), 0)
+    path = tmp_path / "directory-bomb.arom"
+    path.write_bytes(local + central + eocd)
+    refused(path.read_bytes(), "ZIP directory is")
+    assert_refused_by_cli(path, "ZIP directory is")
+
+
+@pytest.mark.parametrize("how", ["nan-edges", "dt"])
+def test_aerorom_info_on_a_bad_rom_exits_2_with_one_line(hyp, tmp_path, how):
+    data = (forge(hyp, {"corrections/fom/region_edges": np.array([5.0, np.nan])}) if how == "nan-edges"
+            else forge(hyp, manifest=lambda m: m.update(dt=1e308)))
+    path = tmp_path / f"{how}.arom"
+    path.write_bytes(data)
+    assert_refused_by_cli(path, "region edges" if how == "nan-edges" else "'dt'")

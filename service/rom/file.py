@@ -49,6 +49,7 @@ MAX_RATIO = 200  # unpacked / compressed size of an entry larger than RATIO_FREE
 RATIO_FREE_BYTES = 1 << 20
 MAX_NPY_HEADER = 4096  # an array entry is its data and a header of at most this many bytes
 MAX_NDIM = 8
+_MAX_DIRECTORY_ENTRY = 256  # bytes of ZIP directory per entry at most (46 and the name; aerorom's names are short)
 _ZIP_DATE = (1980, 1, 1, 0, 0, 0)
 _TOP_ARRAYS = ("box_lo", "box_hi", "step_machs", "step_plus", "step_minus", "q0_machs", "q0_values", "delta")
 
@@ -200,6 +201,25 @@ def _json_int(s: str) -> int:
 
 def _json_constant(s: str) -> Any:
     raise ValueError(f"{s} is not a JSON number")
+
+
+def _directory_size(data: bytes) -> int:
+    """The size of the ZIP central directory its end records declare (the largest any of them says), or 0.
+
+    Read before ``zipfile`` parses the directory, which makes an object per
+    entry: a directory of millions of tiny entries is refused unparsed.
+    """
+    size = 0
+    for at in {len(data) - 22, data.rfind(b"PK\x05\x06", max(0, len(data) - (1 << 16) - 22))}:
+        if at < 0 or data[at : at + 4] != b"PK\x05\x06" or at + 22 > len(data):
+            continue
+        size = max(size, struct.unpack_from("<L", data, at + 12)[0])
+        loc = at - 20  # the Zip64 end-record locator, if any
+        if loc >= 0 and data[loc : loc + 4] == b"PK\x06\x07":
+            rec = struct.unpack_from("<Q", data, loc + 8)[0]
+            if rec + 56 <= len(data) and data[rec : rec + 4] == b"PK\x06\x06":
+                size = max(size, struct.unpack_from("<Q", data, rec + 40)[0])
+    return size
 
 
 def _check_archive(infos: list[zipfile.ZipInfo], size: int, fail) -> dict[str, zipfile.ZipInfo]:
@@ -386,6 +406,9 @@ def rom_from_bytes(data: bytes, source: str = "<bytes>") -> ReducedOrderModel:
         raise fail("empty file; not an aerorom ROM")
     if len(data) > MAX_FILE_BYTES:
         raise fail(f"the file is {len(data)} bytes, more than the cap of {MAX_FILE_BYTES} (MAX_FILE_BYTES); refused")
+    cd_size = _directory_size(data)
+    if cd_size > MAX_ENTRIES * _MAX_DIRECTORY_ENTRY:
+        raise fail(f"its ZIP directory is {cd_size} bytes, more than {MAX_ENTRIES} entries need; refused")
     try:
         zf = zipfile.ZipFile(io.BytesIO(data))
         infos = zf.infolist()
