@@ -275,6 +275,8 @@ def test_a_surface_grid_of_the_wrong_size_is_refused_before_building(ric):
 
 
 @pytest.mark.parametrize("meta", [{"dtype": "|O", "shape": [1], "sha256": "0" * 64},
+                                  {"dtype": "<f1", "shape": [1], "sha256": "0" * 64},
+                                  {"dtype": "<b8", "shape": [1], "sha256": "0" * 64},
                                   {"dtype": "<f8", "shape": [-1], "sha256": "0" * 64},
                                   {"dtype": "<f8", "shape": [True], "sha256": "0" * 64},
                                   {"dtype": "<f8", "shape": [1] * 20, "sha256": "0" * 64},

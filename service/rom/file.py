@@ -318,7 +318,10 @@ def _array_plan(manifest: dict, by_name: dict[str, zipfile.ZipInfo], fail) -> di
             raise fail(f"manifest entry of array '{name}' has a malformed shape")
         if not isinstance(sha, str) or not _SHA256.fullmatch(sha):
             raise fail(f"manifest entry of array '{name}' has a malformed sha256")
-        dtype = np.dtype(dt)
+        try:
+            dtype = np.dtype(dt)
+        except TypeError:
+            raise fail(f"array '{name}' has unsupported dtype {dt!r} in the manifest") from None
         count = math.prod(shape)
         nbytes = count * dtype.itemsize
         total += nbytes
