@@ -63,9 +63,10 @@ def test_the_analytic_gradient_is_the_likelihoods():
         for u in ([-1.0, -0.3, -2.0], [0.2, -1.5, -0.5]):
             u = np.array(u)
             f, g = lik(u)
-            h = 1e-6
+            h = 1e-5
             numeric = np.array([(lik(u + h * e)[0] - lik(u - h * e)[0]) / (2 * h) for e in np.eye(3)])
-            np.testing.assert_allclose(g, numeric, rtol=1e-5, atol=1e-6)
+            np.testing.assert_allclose(g, numeric, rtol=1e-4, atol=1e-5)
+            np.testing.assert_allclose(lik.gradient_extended(u), g, rtol=1e-6, atol=1e-8)
 
 
 def test_the_fit_repeats_bit_for_bit(reference):

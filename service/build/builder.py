@@ -373,7 +373,7 @@ def machine_provenance() -> dict[str, Any]:
     """What a build's last bits depend on: the CPU and the BLAS library and kernel it picked.
 
     Builds repeat bit for bit on one machine; across machines the kriging optimum is the same
-    and outputs agree within rounding (docs/rom-file.md, "Across machines").
+    and outputs agree within rounding (docs/decisions.md, "Hyperparameter optimizer").
     """
     from threadpoolctl import threadpool_info
 

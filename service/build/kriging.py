@@ -37,7 +37,7 @@ ROBUST_HYPER_OPT = "L-BFGS-B"
 # What a ROM built from the same campaign and config may differ by on another CPU (another BLAS
 # kernel, another rounding): each output by this fraction of its range over a run. The optimum
 # itself agrees to ~1e-8 in log10 theta; what is left is the final double-precision solve of
-# ill-conditioned surfaces (docs/rom-file.md, "Across machines"). On one machine: the same bits.
+# ill-conditioned surfaces (docs/decisions.md, "Hyperparameter optimizer"). On one machine: the same bits.
 CROSS_MACHINE_OUTPUT_TOLERANCE = 1e-7
 HYPER_OPTS = (ROBUST_HYPER_OPT, "TNC", "Cobyla", "NoOp")
 _CHOLESKY_FAILURE = "exception : "
@@ -290,9 +290,9 @@ _TIE_RELATIVE = 1e-9  # optima whose likelihoods differ by less (relative) are t
 class ReducedLikelihood:
     """smt's reduced likelihood of one output (sec. 2.3) and its gradient, in u = log10(theta).
 
-    ``L(u) = -(n - p) log10(sigma2) - log10 det R`` with ``R_ij = exp(-sum_k theta_k |x_ik - x_jk|^power)
-    + nugget delta_ij`` over standardised inputs, ``sigma2`` the generalised-least-squares residual
-    variance and ``p`` the regression terms: what smt ``KRG`` maximises, written here with its
+    ``L(u) = -n log10(sigma2) - log10 det R`` with ``R_ij = exp(-sum_k theta_k |x_ik - x_jk|^power)
+    + nugget delta_ij`` over standardised inputs and ``sigma2 = |y - F beta|^2_{R^-1} / n`` the
+    generalised-least-squares residual variance: what smt ``KRG`` maximises (its ``p = q = 0``), written here with its
     analytic gradient ``dL/du_k = theta_k (sum (R^-1 o M_k) - alpha^T M_k alpha / sigma2)``,
     ``M_k = |dx_k|^power o R``, ``alpha = R^-1 (y - F beta)``.
     """
@@ -324,7 +324,7 @@ class ReducedLikelihood:
         Yt = linalg.solve_triangular(C, self.y, lower=True, check_finite=False)
         beta = linalg.solve_triangular(G, Q.T @ Yt, check_finite=False)
         rho = Yt - Ft @ beta
-        dof = self.n - self.p
+        dof = self.n
         sigma2 = float(rho @ rho) / dof
         if not (sigma2 > 0.0 and np.isfinite(sigma2)):
             return np.inf, np.zeros(self.d)
@@ -368,7 +368,7 @@ class ReducedLikelihood:
         beta = _solve_spd_extended(F.T @ RiF, RiF.T @ y)
         resid = y - F @ beta
         alpha = Rinv @ resid
-        sigma2 = (resid @ alpha) / ld(self.n - self.p)
+        sigma2 = (resid @ alpha) / ld(self.n)
         M = dist * R
         dL = theta * (np.einsum("kij,ij->k", M, Rinv) - np.einsum("i,kij,j->k", alpha, M, alpha) / sigma2)
         return -np.asarray(dL, dtype=np.float64)
