@@ -91,3 +91,28 @@ def test_a_scheme_the_rom_cannot_run_is_bad_option_at_open(served_riccati, rom, 
         with pytest.raises(OptionRejected) as e:
             service.open(rom, fc_scheme=scheme)
     assert e.value.code == "bad_option" and word in str(e.value)
+
+
+def test_every_scheme_a_session_asked_for_is_recorded_and_replays_bit_for_bit(riccati, tmp_path):
+    """The log keeps ``fc_scheme``: replay --verify re-runs each session with the scheme it ran (it once used the
+    ROM's own for all of them, and every step of a 'steady' or 'lagged' session failed)."""
+    import json
+
+    from aerorom_service.rom.file import save_rom
+    from aerorom_service.telemetry.reader import read_log
+    from aerorom_service.telemetry.replay import verify
+
+    save_rom(riccati[0], tmp_path / "riccati.arom")
+    q = inputs(150)
+    schemes = [None, "steady", "lagged", "augmented"]
+    with ServiceProcess([tmp_path / "riccati.arom"], extra=["--record", str(tmp_path / "rec")]) as proc:
+        with connect(proc.endpoint) as service:
+            for scheme in schemes:
+                with service.open("riccati", fc_scheme=scheme) as session:
+                    session.run({"q": q, "t": np.arange(len(q)) * riccati[0].dt})
+    (log,) = sorted((tmp_path / "rec").glob("*.mcap"))
+    lg = read_log(log)
+    recorded = [s.info["options"].get("fc_scheme") for s in lg.sessions.values()]
+    assert sorted(map(str, recorded)) == sorted(map(str, schemes)), json.dumps(recorded)
+    rep = verify(log)
+    assert rep.ok and rep.steps == len(schemes) * len(q), rep.summary()

@@ -85,6 +85,8 @@ def session_info(rom, rom_id: str, options: Mapping[str, Any], *, client: str | 
         "out_of_box": str(options.get("out_of_box", "clamp")),
         "fc_variance": bool(options.get("fc_variance", False)),
     }
+    if options.get("fc_scheme") is not None:  # None (the ROM's own scheme) logs what it logged before
+        opts["fc_scheme"] = str(options["fc_scheme"])
     if options.get("convolution", "exact") != "exact":  # exact sessions log what they logged before
         opts.update(convolution=str(options["convolution"]),
                     realization_tol=float(options.get("realization_tol", 1e-6)),

@@ -195,7 +195,8 @@ def _simulation(log: Log, s: LoggedSession, roms: dict):
     opts = SimulationOptions(variant=o.get("variant", "corrected"), blend=str(o.get("blend", "1")),
                              out_of_box=o.get("out_of_box", "clamp"), fc_variance=bool(o.get("fc_variance", False)),
                              convolution=o.get("convolution", "exact"), realization_tol=o.get("realization_tol", 1e-6),
-                             realization_max_order=o.get("realization_max_order", 64))
+                             realization_max_order=o.get("realization_max_order", 64),
+                             fc_scheme=o.get("fc_scheme"))
     return Simulation(roms[h], opts)
 
 
@@ -608,7 +609,8 @@ def replay_zenoh(log_or_paths, endpoint: str | Sequence[str], *, speed: float | 
                                                  fc_variance=bool(o.get("fc_variance", False)),
                                                  convolution=o.get("convolution", "exact"),
                                                  realization_tol=o.get("realization_tol"),
-                                                 realization_max_order=o.get("realization_max_order"))
+                                                 realization_max_order=o.get("realization_max_order"),
+                                                 fc_scheme=o.get("fc_scheme"))
                     except AeroromError as e:
                         rep.problem = f"the service refused to open it: {e}"
                     continue
@@ -628,6 +630,9 @@ def replay_zenoh(log_or_paths, endpoint: str | Sequence[str], *, speed: float | 
                 x: Exchange = payload
                 if not x.applied:
                     rep.skipped += 1
+                    continue
+                if "inputs" in x.unreadable:  # nothing to re-send: its request is in an unreadable part of the log
+                    rep.cannot(f"{_when(x)}: its request is unreadable ({x.unreadable['inputs'].reason}); not re-sent")
                     continue
                 if x.seq != sess.next_seq:
                     rep.steps += 1
