@@ -18,7 +18,18 @@ from aerorom_client.protocol import DEFAULT_ENDPOINT, DEFAULT_PREFIX, MAX_MESSAG
 
 from ..options import OptionError, Options
 
-__all__ = ["ServeConfig", "declare_serve_options", "ConfigFileError"]
+__all__ = ["ServeConfig", "declare_serve_options", "ConfigFileError", "zenoh_rx_limit", "RX_LIMIT_FACTOR"]
+
+#: Zenoh's ``transport/link/rx/max_message_size`` of an instance is this many times ``max_message_bytes``:
+#: a message up to it is received and answered ``too_large``; a larger one is dropped by Zenoh, unanswered,
+#: before Python sees (or copies) it (docs/reliability.md, "Hostile peers")
+RX_LIMIT_FACTOR = 4
+
+
+def zenoh_rx_limit(max_message_bytes: int) -> int:
+    """The largest Zenoh message an instance receives (bytes, Zenoh headers included): ``RX_LIMIT_FACTOR`` times
+    ``max_message_bytes``, at least 64 KiB (one Zenoh batch)."""
+    return max(RX_LIMIT_FACTOR * max_message_bytes, 65536)
 
 
 class ConfigFileError(OptionError):
@@ -77,12 +88,19 @@ def declare_serve_options(opts: Options) -> Options:
     d("instance_id", None, types=str, check=_id_ok, check_desc="must be 1-64 letters, digits, '_' or '-'",
       desc="this instance's id in keys (default: random)")
     d("max_sessions", 1000, types=int, check=_positive, check_desc="must be > 0", desc="sessions this instance holds at most")
+    d("max_sessions_per_client", 256, types=int, check=_positive, check_desc="must be > 0",
+      desc="sessions one client id (the open request's 'client') holds at most on this instance; more get "
+           "too_many_sessions")
     d("idle_timeout", 600.0, types=float, check=_non_negative, check_desc="must be >= 0",
       desc="seconds without a step or control request before a session is freed (0: never)")
     d("client_grace", 1.0, types=float, check=_non_negative, check_desc="must be >= 0",
       desc="seconds a client's liveliness token may be gone before its sessions are freed")
+    d("tokenless_grace", 10.0, types=float, check=_non_negative, check_desc="must be >= 0",
+      desc="seconds without a request before a session is freed when its client shows no liveliness token "
+           "(declared none, or it is gone); 0: only idle_timeout applies")
     d("max_message_bytes", MAX_MESSAGE_BYTES, types=int, check=_positive, check_desc="must be > 0",
-      desc="largest payload accepted; larger ones get a too_large error")
+      desc="largest payload accepted; larger ones get a too_large error (Zenoh itself drops messages larger "
+           "than 4 times this before they reach Python)")
     d("reply_cache", 64, types=int, check=_positive, check_desc="must be > 0",
       desc="step replies kept per session for retries of the same seq (>= the clients' pipelining window)")
     d("queue_depth", 4096, types=int, check=_positive, check_desc="must be > 0",
@@ -174,7 +192,13 @@ class ServeConfig:
         return self.instance_id or secrets.token_hex(6)
 
     def zenoh(self):
-        """The ``zenoh.Config`` of this instance (scouting off, endpoints and TLS files as configured)."""
+        """The ``zenoh.Config`` of this instance (scouting off, endpoints and TLS files as configured).
+
+        Receive limits bound what a peer can make the instance hold (docs/reliability.md, "Hostile peers"):
+        ``transport/link/rx/max_message_size`` is :func:`zenoh_rx_limit` (or the Zenoh file's, if smaller), so
+        Zenoh drops a larger message before Python copies it; shared memory is off, since a shared-memory
+        payload is mapped in whole, whatever its size, and would bypass that limit.
+        """
         import zenoh
 
         from aerorom_client.config import tls_settings
@@ -200,4 +224,11 @@ class ServeConfig:
         conf.insert_json5("connect/endpoints", json.dumps(list(self.connect)))
         for key, value in tls.items():
             conf.insert_json5(f"transport/link/tls/{key}", json.dumps(value))
+        limit = zenoh_rx_limit(self.max_message_bytes)
+        try:
+            given = int(json.loads(conf.get_json("transport/link/rx/max_message_size")))
+        except (TypeError, ValueError):
+            given = limit
+        conf.insert_json5("transport/link/rx/max_message_size", str(min(limit, given)))
+        conf.insert_json5("transport/shared_memory/enabled", "false")
         return conf

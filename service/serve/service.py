@@ -19,6 +19,18 @@ Zenoh's own threads, never a dropped message):
 * the caller's thread (``serve_forever``) waits for SIGINT/SIGTERM and frees
   idle sessions.
 
+Hostile peers (docs/reliability.md, "Hostile peers"): the instance acts only
+on the concrete keys it declared. A put on an ``in`` key, or a query on a
+``step``/``batch``/``ctl`` key, whose key names no session (or operation) of
+this instance, a wildcard (``*``, ``**``) or a ``$*`` chunk, is counted in
+:attr:`Service.dropped` and dropped, with at most one log line per kind every
+``PeerLog.INTERVAL`` seconds, never a traceback and never a sleep; a reply is
+only ever sent on a concrete key. The one pub/sub answer to a session it does
+not hold, ``unknown_session``, goes on the concrete ``out`` key of a session
+this instance closed recently (it declared that key). Sessions per client id
+are capped (``max_sessions_per_client``); a session whose client shows no
+liveliness token is freed after ``tokenless_grace`` seconds without a request.
+
 Shutdown, in this order: stop opening sessions; tell every session
 (``closed`` event, reason ``shutdown``) and undeclare its publisher and
 token; undeclare the instance token; close the Zenoh session (which ends
@@ -37,8 +49,12 @@ every step get ``not_recording`` (docs/reliability.md).
 
 from __future__ import annotations
 
+import collections
+import ctypes
+import ctypes.util
 import logging
 import os
+import re
 import secrets
 import signal
 import threading
@@ -61,6 +77,70 @@ __all__ = ["Service", "RecordingError", "SnapshotError"]
 log = logging.getLogger("aerorom.serve")
 
 _ENCODING = zenoh.Encoding(P.ENCODING)
+
+
+#: what each kind of dropped peer message is, for the log line
+_DROPPED = {
+    "in_key": "put(s) on an 'in' key naming no session of this instance (wildcard, '$*' or unknown id)",
+    "in_delete": "delete(s) on an 'in' key (only puts are step requests)",
+    "step_key": "step query(ies) on a key naming no session (wildcard or '$*')",
+    "batch_key": "batch query(ies) on another key than this instance's batch key (wildcard or '$*')",
+    "ctl_key": "control query(ies) on a key naming no operation of this instance (wildcard or '$*')",
+    "reply_refused": "reply(ies) Zenoh refused (the query's key does not take it)",
+    "client_token": "client liveliness token(s) whose key holds no client id",
+}
+#: closed sessions whose concrete 'in' key still gets an ``unknown_session`` answer (their 'out' key was ours)
+_RECENTLY_CLOSED = 4096
+
+
+class PeerLog:
+    """Counts the messages the instance drops from peers; one log line per kind at most every ``INTERVAL`` s."""
+
+    INTERVAL = 10.0
+
+    def __init__(self, interval: float | None = None):
+        self.interval = self.INTERVAL if interval is None else interval
+        self.counts: collections.Counter = collections.Counter()
+        self._since: collections.Counter = collections.Counter()
+        self._last: dict[str, float] = {}
+        self._lock = threading.Lock()
+
+    def note(self, kind: str, detail: str) -> None:
+        now = time.monotonic()
+        with self._lock:
+            self.counts[kind] += 1
+            self._since[kind] += 1
+            last = self._last.get(kind)
+            if last is not None and now - last < self.interval:
+                return
+            self._last[kind] = now
+            n, self._since[kind] = self._since[kind], 0
+            total = self.counts[kind]
+        log.warning("dropped %d %s (%d in all; at most one such line every %g s), e.g. %.160s",
+                    n, _DROPPED.get(kind, kind), total, self.interval, detail)
+
+
+_ID = re.compile(r"[A-Za-z0-9_-]{1,64}")  # an instance, session or client id (protocol.check_id)
+
+
+def _is_id(x: str) -> bool:
+    return _ID.fullmatch(x) is not None
+
+
+def _concrete(key: str) -> bool:
+    """A key with no wildcard: no ``*`` (nor ``**``) and no ``$*`` chunk."""
+    return "*" not in key and "$" not in key
+
+
+def _malloc_trim():
+    """glibc's ``malloc_trim`` (give freed heap pages back to the system), or None where there is none."""
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+        trim = libc.malloc_trim
+    except (OSError, AttributeError):
+        return None
+    trim.argtypes, trim.restype = [ctypes.c_size_t], ctypes.c_int
+    return trim
 
 
 class RecordingError(OptionError):
@@ -87,6 +167,13 @@ class Service:
         self._stop_requested = threading.Event()
         self._stopped = False
         self._client_gone: dict[str, float] = {}
+        self._clients_alive: set[str] = set()  # client ids whose liveliness token is up
+        self._per_client: collections.Counter = collections.Counter()  # client id -> sessions held
+        self._closed_in: collections.OrderedDict[str, str] = collections.OrderedDict()  # in key -> sid, recent closes
+        self.peers = PeerLog()
+        self._trim = _malloc_trim()
+        self._trim_due = False  # sessions were closed: give the freed memory back once closing settles
+        self._last_close = 0.0
         self._threads: list[threading.Thread] = []
         self._z: zenoh.Session | None = None
         self.recorder = None  # telemetry.Recorders, when recording
@@ -283,6 +370,9 @@ class Service:
             th.join(timeout=5.0)
         if self.recorder is not None:  # sessions told first, then the logs closed
             self.recorder.close()
+        if self.peers.counts:
+            log.info("instance %s dropped from peers: %s", self.iid,
+                     ", ".join(f"{k} {n}" for k, n in sorted(self.peers.counts.items())))
         log.info("instance %s stopped", self.iid)
 
     def __enter__(self) -> "Service":
@@ -311,9 +401,29 @@ class Service:
                 log.exception("%s: unexpected error; going on", name)
             self._stopping.wait(0.1)  # never a hot loop of failures
 
+    @property
+    def dropped(self) -> dict[str, int]:
+        """Messages dropped from peers so far, by kind (see ``_DROPPED``)."""
+        return dict(self.peers.counts)
+
+    def _in_session(self, sample) -> ServedSession | None:
+        """The session a put on an ``in`` key is for; None (answered or dropped, and counted) if none of ours."""
+        key = str(sample.key_expr)
+        if sample.kind != zenoh.SampleKind.PUT:
+            self.peers.note("in_delete", key)
+            return None
+        sess = self._by_in.get(key)  # the concrete keys of the open sessions: a wildcard is never one
+        if sess is not None:
+            return sess
+        if key in self._closed_in:  # a session of ours, closed: answered on its concrete out key
+            self._answer_unknown(key)
+        else:
+            self.peers.note("in_key", key)
+        return None
+
     def _step_loop(self) -> None:
         """Apply step requests; whatever has queued up meanwhile is taken as one batch (step_many)."""
-        recv, try_recv, by_in = self._step_sub.recv, self._step_sub.try_recv, self._by_in
+        recv, try_recv = self._step_sub.recv, self._step_sub.try_recv
         max_batch = self.config.max_batch
         while True:
             sample = recv()
@@ -323,27 +433,22 @@ class Service:
                 if more is None:
                     break
                 batch.append(more)
-            if len(batch) == 1:
-                key = str(sample.key_expr)
-                sess = by_in.get(key)
-                if sess is not None:
-                    with sess.lock:
-                        if not sess.closed:
-                            reply = self._not_recording(sess.sid) or sess.handle_step(sample.payload.to_bytes())
-                            self._persist(sess)
-                            sess.publisher.put(reply)
-                            continue
-                self._answer_unknown(key)
-                continue
             items = []
             for s in batch:
-                key = str(s.key_expr)
-                sess = by_in.get(key)
-                if sess is None:
-                    self._answer_unknown(key)
-                else:
+                sess = self._in_session(s)
+                if sess is not None:
                     items.append((sess, s.payload.to_bytes()))
-            self._run_batch(items, publish=True)
+            if len(items) == 1:
+                sess, data = items[0]
+                with sess.lock:
+                    if not sess.closed:
+                        reply = self._not_recording(sess.sid) or sess.handle_step(data)
+                        self._persist(sess)
+                        sess.publisher.put(reply)
+                        continue
+                self._answer_unknown(self.keys.session_in(self.iid, sess.sid))
+            elif items:
+                self._run_batch(items, publish=True)
 
     def _run_batch(self, items: list, publish: bool) -> list:
         """``step_batch`` under every session's lock (taken in sid order, so threads never deadlock).
@@ -378,12 +483,22 @@ class Service:
             for sess in sessions:
                 sess.lock.release()
 
+    def _reply(self, query, key, payload: bytes) -> None:
+        """``query.reply``; a reply Zenoh refuses is counted, never raised (the control plane never stalls)."""
+        try:
+            query.reply(key, payload, encoding=_ENCODING)
+        except zenoh.ZError as e:
+            self.peers.note("reply_refused", f"{query.key_expr}: {e}")
+
     def _batch_loop(self) -> None:
         """One step of many sessions per query: ``[session, step bytes]`` in, the replies' bytes out."""
         recv, reply_key = self._batch_qable.recv, self.keys.batch(self.iid)
         while True:
             query = recv()
             with query:
+                if str(query.key_expr) != reply_key:
+                    self.peers.note("batch_key", str(query.key_expr))
+                    continue
                 payload = query.payload
                 data = payload.to_bytes() if payload is not None else b""
                 try:
@@ -392,7 +507,7 @@ class Service:
                         raise P.ProtocolError(P.ErrorCode.TOO_LARGE.value,
                                               f"batch of {len(entries)} steps; at most {self.config.max_batch}")
                 except P.ProtocolError as e:
-                    query.reply(reply_key, P.encode(e.reply()), encoding=_ENCODING)
+                    self._reply(query, reply_key, P.encode(e.reply()))
                     continue
                 replies: list = [None] * len(entries)
                 items, where = [], []
@@ -406,12 +521,24 @@ class Service:
                 for k, (sid, _) in enumerate(entries):
                     if replies[k] is None:
                         replies[k] = self._unknown_session(self.keys.session_step(self.iid, sid))
-                query.reply(reply_key, P.encode(P.batch_reply(replies)), encoding=_ENCODING)
+                self._reply(query, reply_key, P.encode(P.batch_reply(replies)))
 
     def _answer_unknown(self, in_key: str) -> None:
-        """An unknown or closed session's step: answered on the out key next to the in key."""
-        self._z.put(in_key[: -len("in")] + "out", self._unknown_session(in_key), encoding=_ENCODING,
-                    congestion_control=zenoh.CongestionControl.BLOCK)
+        """The step of a session of ours that is closed: answered on the concrete out key next to its in key."""
+        if not _concrete(in_key):  # never on a wildcard: every session's subscriber would get it
+            self.peers.note("in_key", in_key)
+            return
+        try:
+            self._z.put(in_key[: -len("in")] + "out", self._unknown_session(in_key), encoding=_ENCODING,
+                        congestion_control=zenoh.CongestionControl.BLOCK)
+        except zenoh.ZError:
+            if not self._stopping.is_set():
+                raise
+
+    def _is_session_key(self, key: str, make) -> bool:
+        """``key`` is ``make(iid, sid)`` for a well-formed session id (so concrete), open or not."""
+        sid = self.keys.session_of(key)
+        return sid is not None and _is_id(sid) and key == make(self.iid, sid)
 
     def _step_query_loop(self) -> None:
         recv, by_step = self._step_qable.recv, self._by_step
@@ -420,6 +547,9 @@ class Service:
             with query:
                 key = str(query.key_expr)
                 sess = by_step.get(key)
+                if sess is None and not self._is_session_key(key, self.keys.session_step):
+                    self.peers.note("step_key", key)  # a wildcard or '$*': names no session
+                    continue
                 reply = None
                 if sess is not None:
                     payload = query.payload
@@ -428,9 +558,9 @@ class Service:
                         if not sess.closed:
                             reply = self._not_recording(sess.sid) or sess.handle_step(data)
                             self._persist(sess)
-                if reply is None:
+                if reply is None:  # a concrete key of a session not (or no longer) open: only the querier hears
                     reply = self._unknown_session(key)
-                query.reply(query.key_expr, reply, encoding=_ENCODING)
+                self._reply(query, key, reply)
 
     def _not_recording(self, sid: str | None) -> bytes | None:
         """The ``not_recording`` reply while the MCAP log fails under ``--on-record-error refuse``, else None."""
@@ -450,18 +580,26 @@ class Service:
             session=sid))
 
     def _ctl_loop(self) -> None:
+        """Control queries, each answered or dropped in microseconds: never a sleep, never a traceback for a peer's
+        mistake. ``catalog`` answers any key that reaches it (``{prefix}/i/*/ctl/catalog`` is how clients discover
+        instances), on this instance's concrete catalog key; every other operation only its concrete key;
+        a concrete key of an unknown operation gets ``unknown_op``; anything else (``**``, ``op$*``) is dropped."""
         recv = self._ctl_qable.recv
         handlers = {"catalog": self._op_catalog, "open": self._op_open, "close": self._op_close, "reset": self._op_reset}
         while True:
             query = recv()
             with query:
-                op = str(query.key_expr).rsplit("/", 1)[-1]
-                reply_key = self.keys.ctl(self.iid, op if "*" not in op else "unknown")
+                key = str(query.key_expr)
+                op = key.rsplit("/", 1)[-1]
+                reply_key = self.keys.ctl(self.iid, op)
                 handler = handlers.get(op)
-                if handler is None:
-                    reply = P.error_reply(P.ErrorCode.UNKNOWN_OP.value,
-                                          f"no control operation {op!r}; known: {sorted(handlers)}")
-                    query.reply(reply_key, P.encode(reply), encoding=_ENCODING)
+                if handler is None or (op != "catalog" and key != reply_key):
+                    if handler is None and key == reply_key and _concrete(key):
+                        reply = P.error_reply(P.ErrorCode.UNKNOWN_OP.value,
+                                              f"no control operation {op!r}; known: {sorted(handlers)}")
+                        self._reply(query, reply_key, P.encode(reply))
+                    else:
+                        self.peers.note("ctl_key", key)
                     continue
                 payload = query.payload
                 data = payload.to_bytes() if payload is not None else b""
@@ -476,17 +614,23 @@ class Service:
                 except Exception as e:  # a bug: say so, keep serving
                     log.exception("control %s failed", op)
                     reply = P.error_reply(P.ErrorCode.INTERNAL.value, f"{op} failed: {type(e).__name__}: {e}")
-                query.reply(reply_key, P.encode(reply), encoding=_ENCODING)
+                self._reply(query, reply_key, P.encode(reply))
 
     def _clients_loop(self) -> None:
         recv = self._clients_sub.recv
         while True:
             sample = recv()
-            cid = str(sample.key_expr).rsplit("/", 1)[-1]
+            key = str(sample.key_expr)
+            cid = key.rsplit("/", 1)[-1]
+            if not _is_id(cid) or key != self.keys.alive_client(cid):
+                self.peers.note("client_token", key)
+                continue
             with self._lock:
                 if sample.kind == zenoh.SampleKind.DELETE:
+                    self._clients_alive.discard(cid)
                     self._client_gone[cid] = time.monotonic()
                 else:
+                    self._clients_alive.add(cid)
                     self._client_gone.pop(cid, None)
 
     def _sweep(self) -> None:
@@ -501,19 +645,27 @@ class Service:
             else:
                 log.error("%s: serving on, UNLOGGED (--on-record-error continue)", failure)
         now = time.monotonic()
-        grace, idle = self.config.client_grace, self.config.idle_timeout
+        grace, idle, tokenless = self.config.client_grace, self.config.idle_timeout, self.config.tokenless_grace
         doomed: list[tuple[ServedSession, str, str]] = []
         with self._lock:
             gone = {c for c, t in self._client_gone.items() if now - t >= grace}
             for c in gone:
                 del self._client_gone[c]
+            alive = self._clients_alive
             for s in self._sessions.values():
                 if s.client in gone:
                     doomed.append((s, "client_gone", f"client {s.client}'s liveliness token is gone"))
                 elif idle > 0 and now - s.last_active > idle:
                     doomed.append((s, "idle", f"no request for {idle:g} s"))
+                elif tokenless > 0 and s.client not in alive and now - s.last_active > tokenless:
+                    doomed.append((s, "idle", f"no request for {tokenless:g} s from client {s.client}, which shows "
+                                              f"no liveliness token (--tokenless-grace)"))
         for s, reason, message in doomed:
             self._close(s, reason, message)
+        if self._trim_due and now - self._last_close >= 1.0:  # once a burst of closes has settled
+            self._trim_due = False
+            if self._trim is not None:
+                self._trim(0)  # the closed sessions' memory back to the system (glibc keeps freed heap otherwise)
 
     # -- control operations --------------------------------------------------------
     def _op_catalog(self, msg: dict) -> dict:
@@ -543,6 +695,11 @@ class Service:
         if len(self._sessions) >= self.config.max_sessions:
             raise P.ProtocolError(P.ErrorCode.TOO_MANY_SESSIONS.value,
                                   f"instance {self.iid} holds its maximum of {self.config.max_sessions} sessions")
+        quota = self.config.max_sessions_per_client
+        if self._per_client[client] >= quota:
+            raise P.ProtocolError(P.ErrorCode.TOO_MANY_SESSIONS.value,
+                                  f"client {client!r} holds its maximum of {quota} sessions on instance {self.iid} "
+                                  f"(--max-sessions-per-client)")
         owner = None
         if self.config.session_ids == "owner":  # docs/deployment.md: a router ACL per identity
             owner = P.session_owner(client)
@@ -575,6 +732,8 @@ class Service:
             self._sessions[sid] = sess
             self._by_in[keys.session_in(iid, sid)] = sess
             self._by_step[keys.session_step(iid, sid)] = sess
+            self._per_client[client] += 1
+            self._closed_in.pop(keys.session_in(iid, sid), None)
         log.info("opened session %s on %s for client %s (%s)", sid, entry.id, client,
                  ", ".join(f"{k}={v}" for k, v in options.items()))
         return sess.describe(iid, keys)
@@ -606,8 +765,17 @@ class Service:
         with self._lock:
             if self._sessions.pop(sess.sid, None) is None:
                 return
-            self._by_in.pop(keys.session_in(iid, sess.sid), None)
+            in_key = keys.session_in(iid, sess.sid)
+            self._by_in.pop(in_key, None)
             self._by_step.pop(keys.session_step(iid, sess.sid), None)
+            self._per_client[sess.client] -= 1
+            if self._per_client[sess.client] <= 0:
+                del self._per_client[sess.client]
+            self._closed_in[in_key] = sess.sid
+            while len(self._closed_in) > _RECENTLY_CLOSED:
+                self._closed_in.popitem(last=False)
+            self._last_close = time.monotonic()
+            self._trim_due = True
         with sess.lock:
             sess.closed = True
             if sess.recorder is not None:
