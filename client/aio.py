@@ -49,7 +49,7 @@ class AsyncSession(_SessionBase):
         self.window = window
         sync = aservice.sync
         z = sync.zenoh
-        self._sub = z.declare_subscriber(self._out_key, zenoh.handlers.FifoChannel(max(1024, 4 * window)))
+        self._sub = z.declare_subscriber(self._out_key, zenoh.handlers.RingChannel(max(1024, 4 * window)))
         self._pub = z.declare_publisher(self.keys["in"], encoding=_ENCODING,
                                         congestion_control=zenoh.CongestionControl.BLOCK, express=False)
         self._alive = z.liveliness().declare_subscriber(self.keys["alive"], zenoh.handlers.RingChannel(8))
@@ -110,6 +110,7 @@ class AsyncSession(_SessionBase):
         payload = self._request(seq, t, q, conditions, named)
         end = time.monotonic() + (self.timeout if timeout is None else timeout)
         self._pub.put(payload)
+        copies = 1
         retry_at = time.monotonic() + self.retry_interval
         while True:
             msg = await self._next(min(end, retry_at))
@@ -117,24 +118,31 @@ class AsyncSession(_SessionBase):
                 if time.monotonic() >= end:
                     raise StepTimeout(f"session {self.id}: no reply within the timeout (seq {seq})", session=self.id, seq=seq)
                 self._pub.put(payload)
+                copies += 1
                 retry_at = time.monotonic() + self.retry_interval
+                continue
+            if self._leftover is not None and self._is_leftover(msg):
                 continue
             rseq = msg.get("seq")
             if "error" in msg:
                 if rseq == seq:
+                    self._refused(seq, copies - 1)
                     raise error_from_reply(msg)
                 if rseq is None:  # for this session but for no step: the service's word on this very step decides
                     answer = await asyncio.to_thread(self._confirm, seq, payload, end)
                     if answer is not None and "error" in answer:
+                        self._refused(seq, copies)
                         raise error_from_reply(answer)
                     self._drop("no_seq_error")
                     if answer is None:
                         continue
+                    self._settled(seq)
                     self.next_seq = seq + 1
                     return StepReply(answer, self.outputs, self.inputs)
                 self._drop("unexpected_seq")
                 continue
             if rseq == seq:
+                self._settled(seq)
                 self.next_seq = seq + 1
                 return StepReply(msg, self.outputs, self.inputs)
             self._drop("unexpected_seq")
@@ -150,9 +158,11 @@ class AsyncSession(_SessionBase):
         sent = done = 0
         end = time.monotonic() + per_step
         retry_at = time.monotonic() + self.retry_interval
+        rounds, sent_in = 0, [0] * N  # resend rounds so far; the round request i was first sent in
         while done < N:
             while sent < N and sent - done < W:
                 self._pub.put(payloads[sent])
+                sent_in[sent] = rounds
                 sent += 1
             msg = await self._next(min(end, retry_at))
             if msg is None:
@@ -162,20 +172,27 @@ class AsyncSession(_SessionBase):
                                       session=self.id, seq=base + done, completed=done)
                 for i in range(done, sent):
                     self._pub.put(payloads[i])
+                rounds += 1
                 retry_at = time.monotonic() + self.retry_interval
                 continue
+            if self._leftover is not None and self._is_leftover(msg):
+                continue
             rseq = msg.get("seq")
+            via_query = False
             if rseq is None and "error" in msg:  # for this session but for no step: ask about the first one pending
                 answer = await asyncio.to_thread(self._confirm, base + done, payloads[done], end)
                 if answer is None or "error" not in answer:
                     self._drop("no_seq_error")
                 if answer is None:
                     continue
-                msg, rseq = answer, answer.get("seq")
+                msg, rseq, via_query = answer, answer.get("seq"), True
             i = -1 if rseq is None else rseq - base
             if "error" in msg:
                 if rseq is None or i == done:
                     self.next_seq = base + done
+                    if done:
+                        self._settled(base + done - 1)
+                    self._refused(base + done, 1 + rounds - sent_in[done] - (0 if via_query else 1))
                     await self._drain(base + sent - 1)
                     err = error_from_reply(msg)
                     err.details["completed"] = done
@@ -191,6 +208,8 @@ class AsyncSession(_SessionBase):
             else:
                 self._drop("unexpected_seq")
         self.next_seq = base + N
+        if N:
+            self._settled(base + N - 1)
         return RunReply(results, self.outputs)
 
     async def _drain(self, last_seq: int) -> None:
@@ -200,6 +219,8 @@ class AsyncSession(_SessionBase):
             msg = await self._next(end)
             if msg is None:
                 return
+            if self._leftover is not None:
+                self._is_leftover(msg)  # a retry's refusal of the refused step: one less to come
             rseq = msg.get("seq")
             if type(rseq) is int and rseq >= last_seq:
                 return

@@ -1,7 +1,7 @@
 """The synchronous client: ``connect()`` -> :class:`Service` -> :class:`Session` -> ``step`` / ``run``.
 
 Per step the session publishes the request on its ``in`` key and blocks in
-``recv()`` on a FIFO-channel subscriber of its ``out`` key (the fastest
+``recv()`` on a ring-channel subscriber of its ``out`` key (the fastest
 receive path in zenoh-python). Zenoh's ``recv()`` has no timeout, so a
 watchdog thread, one per :class:`Service`, wakes a waiting session with a
 session-local marker when its deadline passes; the session then resends
@@ -336,14 +336,15 @@ class _SessionBase:
         self.timeout = timeout
         self.retry_interval = retry_interval
         self.closed = False
-        #: messages dropped on this session's subscriber, by reason (``DROP_REASONS``) and in all (``"dropped"``):
-        #: other keys (wildcard puts), undecodable payloads, other sessions' errors and events, malformed
-        #: replies, seqs not waited for (retries' duplicates too), errors without seq the service did not confirm
-        self.stats: dict[str, int] = dict.fromkeys(("dropped",) + DROP_REASONS, 0)
+        self._dropped: dict[str, int] = dict.fromkeys(DROP_REASONS, 0)
         self._out_key: str = self.keys["out"]
         self._step_key: str = self.keys["step"]
         self._p = len(self.outputs)
         self._retry_at = 0.0
+        # (seq, n): a step refused at ``seq`` still has ``n`` answers to come on the subscriber (refusals of copies
+        # sent before the client raised: retries, or the copy a confirmation overtook); errors are not cached,
+        # so a retry of that seq with corrected inputs must not take one of them for its own answer
+        self._leftover: tuple[int, int] | None = None
         # one packer per session: a session is stepped from one thread at a time
         self._pack = msgpack.Packer(use_bin_type=True, use_single_float=False, autoreset=True).pack
 
@@ -406,10 +407,17 @@ class _SessionBase:
                            session=self.id)
 
     # -- what a reply must be to be taken -----------------------------------------
+    @property
+    def stats(self) -> dict[str, int]:
+        """Messages dropped on this session's subscriber (never raised, never taken as an answer), by reason
+        (``DROP_REASONS``: other keys, e.g. wildcard puts; undecodable payloads; other sessions' errors and
+        events; malformed replies; seqs not waited for, retries' duplicates too; errors without seq the
+        service did not confirm) and in all (``"dropped"``)."""
+        counts = dict(self._dropped)
+        return {"dropped": sum(counts.values()), **counts}
+
     def _drop(self, reason: str) -> None:
-        st = self.stats
-        st[reason] += 1
-        st["dropped"] += 1
+        self._dropped[reason] += 1
         return None
 
     def _accept(self, key: str, data: bytes, expect: str) -> dict | None:
@@ -464,6 +472,24 @@ class _SessionBase:
             pass
         return None
 
+    def _is_leftover(self, msg: dict) -> bool:
+        """``msg`` is a refusal of copies of a step already refused (see ``_leftover``): counted and dropped."""
+        lo = self._leftover
+        if lo is not None and "error" in msg and msg.get("seq") == lo[0]:
+            self._leftover = (lo[0], lo[1] - 1) if lo[1] > 1 else None
+            self._drop("unexpected_seq")
+            return True
+        return False
+
+    def _refused(self, seq: int, in_flight: int) -> None:
+        """Step ``seq`` is raised as refused with ``in_flight`` copies' answers still to come on the subscriber."""
+        self._leftover = (seq, in_flight) if in_flight > 0 else None
+
+    def _settled(self, seq: int) -> None:
+        """Step ``seq`` was applied: no refusal of it can come any more."""
+        if self._leftover is not None and self._leftover[0] == seq:
+            self._leftover = None
+
     def _release_local(self, wait: float = 1.0) -> None:
         """Undeclare this session's Zenoh entities (no message to the service); ``wait``: for a reader thread."""
         raise NotImplementedError
@@ -487,7 +513,10 @@ class Session(_SessionBase):
         z = service.zenoh
         self.rpc = rpc
         self.window = window
-        self._sub = z.declare_subscriber(self._out_key, zenoh.handlers.FifoChannel(max(1024, 4 * window)))
+        # a ring (oldest dropped when full), never a FIFO: a flood of foreign messages on the out key while the
+        # session is not reading (between steps, or rpc=True) must not back-pressure this client's Zenoh link;
+        # its own replies (at most `window` in flight) never fill it
+        self._sub = z.declare_subscriber(self._out_key, zenoh.handlers.RingChannel(max(1024, 4 * window)))
         self._pub = z.declare_publisher(self.keys["in"], encoding=_ENCODING, congestion_control=_BLOCK, express=False)
         self._querier = z.declare_querier(self._step_key, timeout=retry_interval,
                                           congestion_control=_BLOCK) if rpc else None
@@ -558,24 +587,35 @@ class Session(_SessionBase):
         now = _mono()
         deadline = now + (self.timeout if timeout is None else timeout)
         self._retry_at = now + self.retry_interval
-        resend = lambda: put(payload)  # noqa: E731
+        copies = [1]
+
+        def resend() -> None:
+            put(payload)
+            copies[0] += 1
+
         while True:
             msg = self._recv(resend, deadline)
+            if self._leftover is not None and self._is_leftover(msg):
+                continue
             rseq = msg.get("seq")
             if "error" in msg:
                 if rseq == seq:
+                    self._refused(seq, copies[0] - 1)
                     raise error_from_reply(msg)
                 if rseq is None:  # for this session but for no step: the service's word on this very step decides
                     answer = self._confirm(seq, payload, deadline)
                     if answer is not None and "error" in answer:
+                        self._refused(seq, copies[0])
                         raise error_from_reply(answer)
                     self._drop("no_seq_error")
                     if answer is None:
                         continue
+                    self._settled(seq)
                     return answer
                 self._drop("unexpected_seq")
                 continue
             if rseq == seq:
+                self._settled(seq)
                 return msg
             self._drop("unexpected_seq")  # a duplicate reply to an earlier retry, or not ours
 
@@ -625,8 +665,12 @@ class Session(_SessionBase):
         first_error: dict | None = None
         deadline = _mono() + per_step
         self._retry_at = _mono() + self.retry_interval
+        rounds = [0]  # resend rounds so far; sent_in[i]: the round request i was first sent in
+        sent_in = [0] * N
+        answered = 0  # answers of the first refused request's copies taken off the subscriber (see _leftover)
 
         def resend() -> None:
+            rounds[0] += 1
             for i in range(done, sent):
                 if results[i] is None:
                     put(payloads[i])
@@ -635,6 +679,7 @@ class Session(_SessionBase):
             if first_error is None:
                 while sent < N and sent - done < W:
                     put(payloads[sent])
+                    sent_in[sent] = rounds[0]
                     sent += 1
             try:
                 msg = self._recv(resend, deadline)
@@ -644,6 +689,8 @@ class Session(_SessionBase):
                 self.next_seq = base + done
                 raise StepTimeout(f"session {self.id}: no reply for seq {base + done} within the timeout",
                                   session=self.id, seq=base + done, completed=done) from None
+            if self._leftover is not None and self._is_leftover(msg):
+                continue
             rseq = msg.get("seq")
             if rseq is None and "error" in msg:  # for this session but for no step: ask about the first one pending
                 answer = None if first_error is not None else self._confirm(base + done, payloads[done], deadline)
@@ -652,14 +699,19 @@ class Session(_SessionBase):
                 if answer is None:
                     continue
                 msg, rseq = answer, answer.get("seq")
+                if "error" in msg:
+                    answered -= 1  # the confirmation's refusal came by query: no copy's answer used up
             i = -1 if rseq is None else rseq - base
             if "error" in msg:
                 if first_error is None and (rseq is None or i == done):
                     first_error = msg
+                    answered += 1
                     deadline = _mono() + min(per_step, 1.0)  # drain the replies still in flight
                 elif first_error is not None and done < i < sent and results[i] is None:
                     results[i] = msg  # a follow-on seq_gap: counted, then dropped below
                 else:
+                    if first_error is not None and i == done:
+                        answered += 1  # a retry's refusal: one less to come
                     self._drop("unexpected_seq")
                 if first_error is not None and all(r is not None for r in results[done + 1:sent]):
                     break
@@ -676,7 +728,10 @@ class Session(_SessionBase):
             if first_error is not None and all(r is not None for r in results[done + 1:sent]):
                 break
         self.next_seq = base + done
+        if done:
+            self._settled(base + done - 1)
         if first_error is not None:
+            self._refused(base + done, 1 + rounds[0] - sent_in[done] - answered)
             err = error_from_reply(first_error)
             err.details["completed"] = done
             raise err
