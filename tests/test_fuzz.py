@@ -249,3 +249,20 @@ def test_the_service_answers_3000_hostile_messages_with_documented_codes_and_the
     assert "internal" not in d["answers"]
     assert {"bad_message", "unsupported_version", "too_large", "seq_gap", "bad_input", "unknown_session",
             "unknown_op"} <= set(d["answers"])
+
+
+@pytest.mark.slow
+def test_the_service_drops_hostile_keys_floods_and_oversized_puts_and_stays_exact(served_rom_file, tmp_path):
+    """Half the messages hostile-peer cases (issue 18): wildcard and ``$*`` keys in every key position, ctl
+    floods, puts past Zenoh's receive limit, session floods with and without a liveliness token."""
+    from aerorom_service.serve.fuzz import run
+
+    report = run(served_rom_file, 300, seed=5, hostile_fraction=0.5, log_path=tmp_path / "service.log")
+    d = report.as_dict()
+    assert d["mismatches"] == 0, d["first_mismatches"]
+    assert d["unanswered"] == 0
+    assert d["service_alive"] and d["tracebacks_in_service_log"] == 0
+    assert d["reference_steps"] > 0 and d["reference_bit_equal"] is True
+    assert {"hostile_put_key", "hostile_query_key", "hostile_ctl_flood", "hostile_oversized_put",
+            "hostile_session_flood_token", "hostile_session_flood_tokenless"} <= set(d["kinds"])
+    assert d["answers"]["dropped"] == sum(n for k, n in d["kinds"].items() if k.startswith("hostile_"))

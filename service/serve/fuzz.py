@@ -14,6 +14,18 @@ else is a *mismatch*. At the end the service process must still be alive,
 its log must hold no traceback, and the reference session's outputs must
 equal an in-process :class:`Simulation` of the same inputs bit for bit.
 
+A share of the messages (``--hostile-fraction``) are *hostile peer* cases
+(docs/reliability.md, "Hostile peers"), sent from a second, attacker's Zenoh
+session: puts and queries on keys with a wildcard (``*``, ``**``) or a ``$*``
+chunk in every key position, or naming an unknown session (a put must go
+unanswered and apply nothing: the next ordinary step on the fuzz session must
+be answered first and exactly; a query must get no reply at all); floods of
+``ctl/op$*`` queries (none answered, and a catalog query right after them is);
+puts larger than Zenoh's receive limit (unanswered; the session goes on); and
+session floods by one client id, with and without a liveliness token (exactly
+``--max-sessions-per-client`` opened, the rest ``too_many_sessions``, all of
+them closed again).
+
 No pickle, nothing leaves 127.0.0.1; the run is bounded by ``--messages``.
 """
 
@@ -40,10 +52,14 @@ import zenoh
 from aerorom_client import protocol as P
 from aerorom_client.config import zenoh_config
 
+from .config import zenoh_rx_limit
+
 __all__ = ["Fuzzer", "FuzzReport", "run", "main"]
 
 SERVICE_CODES = frozenset(c for c, (where, _) in P.ERROR_CODES.items() if where == "service")
 OK = "ok"  # a step reply
+#: the fuzzed instance's --max-sessions-per-client (the session floods open one more than this, and two)
+FLOOD_QUOTA = 6
 
 
 def _free_port() -> int:
@@ -260,6 +276,18 @@ class Fuzzer:
         return "step_query_no_payload", self.session["keys"]["step"], None, frozenset(("bad_message", "unsupported_version"))
 
 
+def hostile_keys(prefix: str, iid: str, sid: str, leaf: str) -> list[str]:
+    """``{prefix}/i/{iid}/s/{sid}/{leaf}`` with a wildcard or ``$*`` chunk in each key position, and unknown ids."""
+    chunks = [prefix, "i", iid, "s", sid, leaf]
+    out = []
+    for k, c in enumerate(chunks):
+        for w in ("*", f"{c[:1]}$*", "**"):
+            out.append("/".join([*chunks[:k], w, *chunks[k + 1:]]))
+    out += [f"{prefix}/**", "**", f"{prefix}/i/{iid}/s/{sid}$*/{leaf}", f"{prefix}/i/{iid}/s/{sid}/{leaf}$*",
+            f"{prefix}/i/{iid}/s/{sid}/{leaf}/**"]
+    return out
+
+
 def _answer(reply: dict) -> str:
     if "error" in reply:
         return str(reply["error"])
@@ -305,7 +333,7 @@ def _reference_thread(endpoint: str, rom_id: str, rom, stop: threading.Event, ou
 
 def run(rom_path: str | Path, messages: int, seed: int = 0, pubsub_fraction: float = 0.25,
         max_message_bytes: int = P.MAX_MESSAGE_BYTES, log_path: str | Path | None = None,
-        progress: bool = False) -> FuzzReport:
+        progress: bool = False, hostile_fraction: float = 0.02, hostile_out_keys: bool = False) -> FuzzReport:
     """Start a service on loopback, fuzz it with ``messages`` messages, return the report (the service is stopped)."""
     from ..rom.file import load_rom
 
@@ -315,13 +343,14 @@ def run(rom_path: str | Path, messages: int, seed: int = 0, pubsub_fraction: flo
     log_path = Path(log_path) if log_path else Path(os.devnull)
     errf = open(log_path, "w") if log_path != Path(os.devnull) else None
     cmd = [sys.executable, "-m", "aerorom_service.serve", "--listen", ep, "--roms", str(rom_path),
-           "--log-level", "warning", "--max-message-bytes", str(max_message_bytes), "--instance-id", "fuzz"]
+           "--log-level", "warning", "--max-message-bytes", str(max_message_bytes), "--instance-id", "fuzz",
+           "--max-sessions-per-client", str(FLOOD_QUOTA)]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=errf or subprocess.DEVNULL, text=True,
                             env={**os.environ, "PYTHONUNBUFFERED": "1"})
     report = FuzzReport()
     stop = threading.Event()
     ref_out: dict = {}
-    z = None
+    z = evil = None
     try:
         deadline = time.monotonic() + 120
         while True:  # the ready line
@@ -331,7 +360,9 @@ def run(rom_path: str | Path, messages: int, seed: int = 0, pubsub_fraction: flo
             if not line or time.monotonic() > deadline:
                 raise RuntimeError(f"the service did not start: {line!r}")
         z = zenoh.open(zenoh_config(ep, mode="client"))
+        evil = zenoh.open(zenoh_config(ep, mode="client"))  # the attacker's own session, for the hostile cases
         keys = P.Keys()
+        token = z.liveliness().declare_token(keys.alive_client("fuzz"))  # noqa: F841 (held for the run)
 
         def query(key: str, payload: bytes | None) -> list[dict]:
             kw = {"timeout": 10.0}
@@ -349,8 +380,17 @@ def run(rom_path: str | Path, messages: int, seed: int = 0, pubsub_fraction: flo
         ref = threading.Thread(target=_reference_thread, args=(ep, rom_desc["id"], rom, stop, ref_out), daemon=True)
         ref.start()
         fz = Fuzzer(random.Random(seed), session, rom_desc, "fuzz", keys, max_message_bytes)
+        hostile = _Hostile(fz, z, evil, pub, inbox, session, keys, zenoh_rx_limit(max_message_bytes),
+                           out_keys=hostile_out_keys)
         t0 = time.monotonic()
         for i in range(messages):
+            if fz.rng.random() < hostile_fraction:
+                kind, problems = hostile.one()
+                report.messages += 1
+                report.by_kind[kind] += 1
+                report.by_answer["dropped" if not problems else "mismatch"] += 1
+                report.mismatches.extend(f"#{i} {kind}: {p}" for p in problems)
+                continue
             rr = fz.rng.random()
             if rr < 0.15:
                 kind, key, payload, allowed = fz.other_message()
@@ -398,8 +438,9 @@ def run(rom_path: str | Path, messages: int, seed: int = 0, pubsub_fraction: flo
         report.service_alive = proc.poll() is None
     finally:
         stop.set()
-        if z is not None:
-            z.close()
+        for session_ in (evil, z):
+            if session_ is not None:
+                session_.close()
         if proc.poll() is None:
             proc.send_signal(signal.SIGTERM)
             try:
@@ -411,6 +452,122 @@ def run(rom_path: str | Path, messages: int, seed: int = 0, pubsub_fraction: flo
             errf.close()
             report.tracebacks = log_path.read_text().count("Traceback")
     return report
+
+
+class _Hostile:
+    """The hostile-peer cases: ``one()`` runs a random one and returns ``(kind, problems)`` (empty: as documented)."""
+
+    def __init__(self, fz: Fuzzer, z, evil, pub, inbox, session: dict, keys: P.Keys, rx_limit: int,
+                 out_keys: bool = False):
+        self.fz, self.z, self.evil, self.pub, self.inbox = fz, z, evil, pub, inbox
+        self.session, self.keys, self.rx_limit = session, keys, rx_limit
+        p, iid, sid = keys.prefix, fz.iid, session["session"]
+        every_out = zenoh.KeyExpr(f"{p}/i/*/s/*/out")
+        # puts: unless out_keys, not those that also reach the sessions' out keys (the reference client's too): what a
+        # client does with an attacker's bytes on its out key is the client's business (tests/test_hostile_peers.py)
+        self.in_keys = [k for k in hostile_keys(p, iid, sid, "in") + [f"{p}/i/{iid}/s/ffffffffffff/in"]
+                        if out_keys or not zenoh.KeyExpr(k).intersects(every_out)]
+        self.query_keys = hostile_keys(p, iid, sid, "step")
+        self.query_keys += [k.replace("/s/X/batch", "/batch") for k in hostile_keys(p, iid, "X", "batch")
+                            if "/s/X/batch" in k]
+        self.query_keys += [f"{p}/i/{iid}/ctl/op$*", f"{p}/i/{iid}/ctl/*", f"{p}/i/{iid}/ctl/**", f"{p}/i/*/ctl/*",
+                            f"{p}/i/*/batch", f"{p}/i/{iid}/bat$*", f"{p}/i/{iid}/ctl/cat$*", f"{p}/i/{iid}/*",
+                            f"{p}/i/{iid}/ctl/open$*", f"{p}/i/*/ctl/open", f"{p}/i/{iid[:1]}$*/ctl/close"]
+        self.floods = 0
+
+    def one(self) -> tuple[str, list[str]]:
+        r = self.fz.rng.random()
+        if r < 0.4:
+            return self.wild_put()
+        if r < 0.7:
+            return self.wild_query()
+        if r < 0.8:
+            return self.ctl_flood()
+        if r < 0.9:
+            return self.oversized_put()
+        return self.session_flood(with_token=self.fz.rng.random() < 0.5)
+
+    def _payload(self) -> bytes:
+        fz = self.fz
+        return fz.rng.choice([fz.valid(), b"\x80", b"\xc1", os.urandom(fz.rng.randrange(1, 40))])
+
+    def probe(self, sent: set) -> list[str]:
+        """An ordinary step on the fuzz session: its reply must be the first thing the service publishes on out."""
+        fz = self.fz
+        payload = fz.valid()
+        self.pub.put(payload)
+        deadline = time.monotonic() + 10.0
+        while time.monotonic() < deadline:
+            data = _recv(self.inbox, max(0.0, deadline - time.monotonic()))
+            if data is None:
+                break
+            if data in sent:  # the attacker's own put, delivered by Zenoh to an intersecting subscriber
+                continue
+            reply = P.decode(data, 1 << 30)
+            if "error" in reply or reply.get("seq") != fz.next_seq:
+                return [f"the service published {reply!r:.160} before the next step's reply"]
+            fz.note_reply("valid", payload, reply)
+            return []
+        return ["the next ordinary step was not answered"]
+
+    def wild_put(self) -> tuple[str, list[str]]:
+        key = self.fz.rng.choice(self.in_keys)
+        payload = self._payload()
+        self.evil.put(key, payload)
+        return "hostile_put_key", self.probe({payload})
+
+    def wild_query(self) -> tuple[str, list[str]]:
+        key = self.fz.rng.choice(self.query_keys)
+        got = list(self.evil.get(key, payload=self._payload(), timeout=10.0, target=zenoh.QueryTarget.ALL,
+                                 consolidation=zenoh.ConsolidationMode.NONE))
+        return "hostile_query_key", [f"{key}: {len(got)} replies, none expected"] if got else []
+
+    def ctl_flood(self) -> tuple[str, list[str]]:
+        key = f"{self.keys.prefix}/i/{self.fz.iid}/ctl/op$*"
+        handles = [self.evil.get(key, payload=b"\x80", timeout=20.0) for _ in range(200)]
+        problems = []
+        cat = [r for r in self.z.get(self.keys.ctl(self.fz.iid, "catalog"), timeout=10.0) if r.ok is not None]
+        if len(cat) != 1:
+            problems.append(f"the catalog query right after the flood got {len(cat)} replies")
+        replies = sum(1 for h in handles for _ in h)  # a timeout is an error reply too
+        if replies:
+            problems.append(f"{replies} of 200 flood queries got a reply (or timed out)")
+        return "hostile_ctl_flood", problems
+
+    def oversized_put(self) -> tuple[str, list[str]]:
+        payload = os.urandom(self.rx_limit + self.fz.rng.randrange(1, 65536))
+        self.pub.put(payload)  # on the fuzz session's own concrete key: Zenoh drops it before the service sees it
+        return "hostile_oversized_put", self.probe(set())
+
+    def session_flood(self, with_token: bool) -> tuple[str, list[str]]:
+        self.floods += 1
+        cid = f"flood-{self.floods}"
+        token = self.evil.liveliness().declare_token(self.keys.alive_client(cid)) if with_token else None
+        problems, opened, codes = [], [], []
+        try:
+            for _ in range(FLOOD_QUOTA + 2):
+                got = [P.decode(r.ok.payload.to_bytes(), 1 << 30) for r in
+                       self.evil.get(self.keys.ctl(self.fz.iid, "open"), timeout=10.0,
+                                     payload=P.encode(P.open_request(self.fz.rom["id"], cid))) if r.ok is not None]
+                if len(got) != 1:
+                    problems.append(f"open: {len(got)} replies")
+                    continue
+                if "session" in got[0]:
+                    opened.append(got[0]["session"])
+                else:
+                    codes.append(got[0].get("error"))
+            if len(opened) != FLOOD_QUOTA or codes != ["too_many_sessions"] * 2:
+                problems.append(f"opened {len(opened)} of {FLOOD_QUOTA + 2} (quota {FLOOD_QUOTA}), refused with {codes}")
+            for sid in opened:
+                got = [P.decode(r.ok.payload.to_bytes(), 1 << 30) for r in
+                       self.evil.get(self.keys.ctl(self.fz.iid, "close"), timeout=10.0,
+                                     payload=P.encode(P.session_request(sid))) if r.ok is not None]
+                if len(got) != 1 or got[0].get("closed") is not True:
+                    problems.append(f"close {sid}: {got!r:.120}")
+        finally:
+            if token is not None:
+                token.undeclare()
+        return "hostile_session_flood_" + ("token" if with_token else "tokenless"), problems
 
 
 def _recv(sub, timeout: float) -> bytes | None:
@@ -430,12 +587,17 @@ def main(argv=None) -> int:
     ap.add_argument("--rom", default=None, help="ROM file (default: the embedded default ROM)")
     ap.add_argument("--log", default="fuzz-service.log", help="the service's stderr goes here")
     ap.add_argument("--json", default=None, help="write the report as JSON here too")
+    ap.add_argument("--hostile-fraction", type=float, default=0.02,
+                    help="share of hostile-peer cases (wildcard and $* keys, floods, oversized puts)")
+    ap.add_argument("--hostile-out-keys", action="store_true",
+                    help="hostile puts on keys that also reach the sessions' out keys (a test of the client too)")
     a = ap.parse_args(argv)
     if a.rom is None:
         from ..defaults import ensure_default_rom
 
         a.rom = str(ensure_default_rom())
-    report = run(a.rom, a.messages, seed=a.seed, log_path=a.log, progress=True)
+    report = run(a.rom, a.messages, seed=a.seed, log_path=a.log, progress=True, hostile_fraction=a.hostile_fraction,
+                 hostile_out_keys=a.hostile_out_keys)
     d = report.as_dict()
     text = json.dumps(d, indent=2)
     print(text)
