@@ -24,6 +24,15 @@ def _cmd_build(args) -> int:
         cfg["build"]["workers"] = args.workers
     if args.executor:
         cfg["build"]["executor"] = args.executor
+    if args.estimate or not args.no_preflight:
+        # before any full-order run: refuse what the machine (or --max-memory / --max-runs) cannot take
+        from .build.preflight import check, estimate
+
+        est = estimate(cfg, campaign_in=bool(args.campaign_in))
+        if args.estimate:
+            print(est.table())
+            return 0
+        check(est, max_memory=args.max_memory, max_runs=args.max_runs)
     t0 = time.perf_counter()
     if args.campaign_in:
         from .build.builder import build_from_campaign
@@ -72,7 +81,7 @@ def _cmd_info(args) -> int:
     rom = load_rom(args.rom)
     s = _rom_summary(rom)
     if args.json:
-        print(json.dumps(s, indent=1))
+        print(json.dumps(_strict_json(s), indent=1, allow_nan=False))
         return 0
     print(f"{s['name']}  ({s['content_hash']})")
     print(f"  dt            {s['dt']:g} s, memory {s['memory_length']} steps")
@@ -89,6 +98,18 @@ def _cmd_info(args) -> int:
     return 0
 
 
+def _strict_json(obj):
+    """``obj`` with every non-finite float as the string ``"inf"``, ``"-inf"`` or ``"nan"`` (strict JSON has none;
+    ``float()`` reads those strings back)."""
+    if isinstance(obj, float) and not np.isfinite(obj):
+        return "nan" if np.isnan(obj) else ("inf" if obj > 0 else "-inf")
+    if isinstance(obj, dict):
+        return {k: _strict_json(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_strict_json(v) for v in obj]
+    return obj
+
+
 def _simplified_settings(rom) -> dict | None:
     """The simplified model recorded in a ROM's provenance (for variant A), if any."""
     simplified = (rom.provenance.get("campaign") or {}).get("simplified")
@@ -103,7 +124,6 @@ def _cmd_simulate(args) -> int:
 
     rom = load_rom(args.rom)
     opts = SimulationOptions(variant=args.variant, blend=args.blend, out_of_box=args.out_of_box)
-    hist = read_inputs(args.inputs, rom.conditions, rom.modes, rom.dt)
     fc_source = None
     if args.variant == "A":
         simplified = _simplified_settings(rom)
@@ -113,8 +133,13 @@ def _cmd_simulate(args) -> int:
         from .build.direct import DirectCorrection
 
         fc_source = DirectCorrection(rom, simplified)
+    try:
+        sim = Simulation(rom, opts, fc_source=fc_source)
+    except ValueError as e:  # a variant (or option) this ROM cannot run, e.g. B without a simplified set
+        raise RomError(f"{args.rom}: {e}") from None
+    hist = read_inputs(args.inputs, rom.conditions, rom.modes, rom.dt)
     t0 = time.perf_counter()
-    res = Simulation(rom, opts, fc_source=fc_source).run(hist.conditions, hist.q)
+    res = sim.run(hist.conditions, hist.q)
     elapsed = time.perf_counter() - t0
     write_outputs(args.output, hist.t, rom.outputs, res.outputs,
                   {"fc": res.fc, "yconv": res.y_conv, "out_of_box": res.out_of_box})
@@ -160,12 +185,23 @@ def build_parser() -> argparse.ArgumentParser:
                    "process pool (overrides build.executor)")
     b.add_argument("--campaign-out", metavar="DIR", help="also write the full-order campaign as CSV files")
     b.add_argument("--campaign-in", metavar="DIR", help="build from a campaign folder (your own CFD) instead of running the model")
+    b.add_argument("--max-memory", type=_size, default=None, metavar="SIZE",
+                   help="preflight bound on the build's estimated peak memory, e.g. 8G or 512M (default: what this "
+                   "process can get: MemAvailable, the cgroup limit, RLIMIT_AS)")
+    b.add_argument("--max-runs", type=_positive_int, default=None, metavar="N",
+                   help="preflight bound on the number of full-order runs (default: none)")
+    b.add_argument("--no-preflight", action="store_true",
+                   help="skip the preflight estimate and build whatever the config asks (docs/configuration.md)")
+    b.add_argument("--estimate", action="store_true",
+                   help="print the preflight estimate (memory, runs and run cache per option) and exit without building")
     b.add_argument("-q", "--quiet", action="store_true", help="no progress bar or summary")
     b.set_defaults(func=_cmd_build)
 
     i = sub.add_parser("info", help="show a ROM's names, box, step Machs, dt")
     i.add_argument("rom", help="ROM file (.arom)")
-    i.add_argument("--json", action="store_true", help="machine-readable output")
+    i.add_argument("--json", action="store_true",
+                   help="machine-readable output, strict JSON (RFC 8259): non-finite numbers, such as the unbounded "
+                   "Mach region edges of a ROM without conditions, are the strings \"inf\", \"-inf\" (\"nan\")")
     i.set_defaults(func=_cmd_info)
 
     s = sub.add_parser("simulate", help="run a ROM on an input CSV")
@@ -203,6 +239,25 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _size(text: str) -> int:
+    from .build.preflight import parse_size
+
+    try:
+        return parse_size(text)
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
+
+
+def _positive_int(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        v = 0
+    if v <= 0:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
+    return v
+
+
 def _version() -> str:
     from . import __version__
 
@@ -222,11 +277,20 @@ def main(argv: list[str] | None = None) -> int:
     try:
         return int(args.func(args) or 0)
     except (ConfigError, CampaignError, RomError, TimeSeriesError, InputError, OptionError) as e:
-        print(f"aerorom {args.command}: error: {e}", file=sys.stderr)
+        print(f"aerorom {args.command}: error: {_one_line(e)}", file=sys.stderr)
+        return 2
+    except MemoryError as e:  # numpy's ArrayMemoryError included: an input larger than this machine
+        print(f"aerorom {args.command}: error: out of memory ({_one_line(e) or 'no detail'}); "
+              "for a build, see aerorom build --estimate", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print(f"aerorom {args.command}: interrupted", file=sys.stderr)
         return 130
+
+
+def _one_line(e: BaseException) -> str:
+    """The message of ``e`` on one line (a message's own line breaks joined by spaces)."""
+    return " ".join(line.strip() for line in str(e).splitlines() if line.strip())
 
 
 if __name__ == "__main__":

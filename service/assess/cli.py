@@ -81,10 +81,16 @@ def _command(args) -> str:
 
 
 def cmd_assess(args) -> int:
-    from .core import AssessError, assess, load_target
+    from .core import AssessError, assess, check_arguments, load_target
     from .report import write_report
 
     progress = False if args.quiet else None
+    try:  # before a config is built
+        check_arguments(n_cases=args.cases, n_steps=args.steps, convergence=args.convergence, omega=args.omega,
+                        sweep=args.sweep, values=args.values, mach=args.mach, amplitude=args.amplitude)
+    except AssessError as e:
+        print(f"aerorom assess: error: {e}", file=sys.stderr)
+        return 2
     omega = sweep_omega = None
     if args.omega is not None:
         if args.sweep == "amplitude":

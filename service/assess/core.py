@@ -32,7 +32,8 @@ from ..progress import Progress
 from ..rom.model import ReducedOrderModel
 from ..validation import Comparison, SinusoidCase, compare, errors, make_case, simulate_cases, sinusoid_cases
 
-__all__ = ["Target", "Assessment", "AssessError", "load_target", "assess", "VARIANT_TEXT", "SEED_CH3_NAME",
+__all__ = ["Target", "Assessment", "AssessError", "load_target", "assess", "check_arguments", "VARIANT_TEXT",
+           "SEED_CH3_NAME",
            "reduced_frequency", "default_omega"]
 
 VARIANT_TEXT = {
@@ -211,6 +212,25 @@ def _sweep_cases(rom: ReducedOrderModel, kind: str, values: Sequence[float], *, 
                    "mach": None if mach is None else float(mach), "omega": omega, "amplitude": amplitude}
 
 
+def check_arguments(*, n_cases: int = 45, n_steps: int = 2500, convergence: int = 4,
+                    omega: Sequence[float] | None = None, sweep: str | None = None,
+                    values: Sequence[float] | None = None, mach: float | None = None,
+                    sweep_omega: float | None = None, amplitude: float | None = None) -> None:
+    """Refuse (:class:`AssessError`) counts and numbers no assessment can use, before anything is built or run."""
+    if sweep is None and n_cases < 1:
+        raise AssessError(f"--cases must be at least 1 (the Latin-hypercube test cases), got {n_cases}")
+    if n_steps < 2:
+        raise AssessError(f"--steps must be at least 2 (time steps per case), got {n_steps}")
+    if convergence < 0:
+        raise AssessError(f"--convergence must be >= 0 (0 skips the sample-count study), got {convergence}")
+    for flag, v in (("--mach", mach), ("--omega", sweep_omega), ("--amplitude", amplitude)):
+        if v is not None and not np.isfinite(v):
+            raise AssessError(f"{flag} must be a finite number, got {v!r}")
+    for flag, vs in (("--omega", omega), ("--values", values)):
+        if vs is not None and not all(np.isfinite(v) for v in vs):
+            raise AssessError(f"{flag} must be finite numbers, got {','.join(f'{v:g}' for v in vs)}")
+
+
 def assess(
     target: Target,
     *,
@@ -245,6 +265,8 @@ def assess(
     """
     rom = target.rom
     t_start = time.perf_counter()
+    check_arguments(n_cases=n_cases, n_steps=n_steps, convergence=convergence, omega=omega, sweep=sweep,
+                    values=values, mach=mach, sweep_omega=sweep_omega, amplitude=amplitude)
     if against not in ("fom", "simplified"):
         raise AssessError(f"--against must be 'fom' or 'simplified', got {against!r}")
     simplified = target.simplified_settings

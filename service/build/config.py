@@ -11,6 +11,7 @@ option with its default and description.
 from __future__ import annotations
 
 import copy
+import math
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -158,22 +159,62 @@ def parse_override(text: str) -> tuple[list[str], Any]:
         parsed = tomllib.loads(f"v = {value}")["v"]
     except tomllib.TOMLDecodeError:
         parsed = value
+    except RecursionError:
+        raise ConfigError(f"--set {key.strip()}: the value is nested too deeply to parse "
+                          f"(at most {MAX_DEPTH} levels)") from None
+    _check_values(parsed, f"--set {key.strip()}", tuple(path))
     return path, parsed
+
+
+#: deepest nesting of tables and arrays a configuration may have
+MAX_DEPTH = 32
+
+
+def _dotted(path: tuple) -> str:
+    out = ""
+    for k in path:
+        out += f"[{k}]" if isinstance(k, int) else (f".{k}" if out else str(k))
+    return out or "(top level)"
+
+
+def _check_values(node: Any, where: str, prefix: tuple = ()) -> None:
+    """Every number finite and no deeper than ``MAX_DEPTH`` levels, walked without recursion (a hostile file
+    cannot exhaust the stack); the error names the key."""
+    stack = [(prefix, node)]
+    while stack:
+        path, value = stack.pop()
+        if len(path) > MAX_DEPTH:
+            raise ConfigError(f"{where}: {_dotted(path[:MAX_DEPTH])} is nested more than {MAX_DEPTH} levels deep")
+        if isinstance(value, Mapping):
+            stack.extend((path + (str(k),), v) for k, v in reversed(list(value.items())))
+        elif isinstance(value, (list, tuple)):
+            stack.extend((path + (i,), v) for i, v in reversed(list(enumerate(value))))
+        elif isinstance(value, float) and not math.isfinite(value):
+            raise ConfigError(f"{where}: {_dotted(path)} = {value!r} is not a finite number")
 
 
 def load_config(source: str | Path | Mapping[str, Any], overrides: Sequence[str] = ()) -> BuildConfig:
     """Read, override and validate a build configuration."""
     if isinstance(source, Mapping):
-        raw = copy.deepcopy(dict(source))
         where = "<config>"
+        _check_values(source, where)
+        raw = copy.deepcopy(dict(source))
     else:
         where = str(source)
         try:
-            raw = tomllib.loads(Path(source).read_text())
+            raw = tomllib.loads(Path(source).read_text(encoding="utf-8"))
         except FileNotFoundError:
             raise ConfigError(f"config file {where} does not exist") from None
+        except UnicodeDecodeError as e:
+            raise ConfigError(f"{where}: not UTF-8 text (byte offset {e.start}); TOML files are UTF-8") from None
+        except OSError as e:
+            raise ConfigError(f"{where}: cannot read it ({e.strerror or e})") from None
         except tomllib.TOMLDecodeError as e:
             raise ConfigError(f"{where}: not valid TOML ({e})") from None
+        except RecursionError:
+            raise ConfigError(f"{where}: tables or arrays nested too deeply to parse (a configuration has at most "
+                              f"{MAX_DEPTH} levels)") from None
+        _check_values(raw, where)
     for text in overrides:
         path, value = parse_override(text)
         node = raw
@@ -249,7 +290,27 @@ own options in `service/fom/`); this page is generated from those
 declarations (`python -m aerorom_service.build.config`) and a test checks it
 lists every option. `--set` takes any key, the value parsed as TOML
 (`--set fom.alpha=0.5`, `--set "step_response.machs=[6.0, 8.0]"`,
-`--set "rom.name='x'"`); unknown sections or keys are errors.
+`--set "rom.name='x'"`); unknown sections or keys are errors, and so are
+non-finite numbers (`nan`, `inf`: the error names the key) and tables or
+arrays nested more than 32 levels deep.
+
+**Preflight.** Before any full-order run, `aerorom build` estimates from the
+configuration the memory the build holds at its peak and the number of
+full-order runs, part by part, each part naming the options that drive it
+(`service/build/preflight.py`): the step-response histories
+(`step_response.n_steps` x Machs x modes x signs, and one run inside the
+model per worker, the model's memory per step measured on a short probe run),
+the correction-factor samples and their kriging fits (`sampling.n_lhs`, or
+`sampling.budget` and `candidates` when adaptive; n^2 (12 d + 40) bytes per
+fit with Cobyla, n^2 (40 d + 80) with L-BFGS-B), the Latin hypercube's
+pairwise distances, and the `[unsteady]` training runs, features and fits
+(`unsteady.n_runs` x `unsteady.n_steps`, `unsteady.n_points`). A build that needs more memory than this process can
+get (`MemAvailable` in `/proc/meminfo`, a cgroup's `memory.max`, `RLIMIT_AS`),
+more than `--max-memory SIZE` (`8G`, `512M`), or more runs than `--max-runs
+N`, is refused at once (exit 2) with one line naming the largest part's
+option and the estimate. `aerorom build CONFIG --estimate` prints every part
+and exits; `--no-preflight` builds anyway. The estimate aims at the order of
+magnitude (within about 2x of a build's peak), not the byte.
 
 Examples: [`examples/hypersonic_halfdiamond.toml`](../examples/hypersonic_halfdiamond.toml)
 (seed chapter 3), [`examples/riccati.toml`](../examples/riccati.toml) (appendix D).
