@@ -127,6 +127,9 @@ def test_the_model_description_validates_and_names_the_rom(fmu, hypersonic_small
     assert by["input"] == list(rom.conditions) + list(rom.modes)
     assert by["output"] == list(rom.outputs) + [f"fc.{n}" for n in rom.outputs] + ["seq", "out_of_box_mask"]
     assert by["parameter"] == ["endpoint", "prefix", "rom_id", "variant", "blend", "out_of_box", "timeout"]
+    # time, declared (FMI 2.0 would imply it): in seconds; ranges and units: tests/test_fmu_ranges.py
+    assert [(v.name, v.unit) for v in md.modelVariables if v.causality == "independent"] == [("time", "s")]
+    assert all(v.min is not None and v.max is not None for v in md.modelVariables if v.causality == "input")
     start = {v.name: v.start for v in md.modelVariables}
     assert start["endpoint"] == spec["parameters"]["endpoint"] and start["rom_id"] == rom.name
     # no direct feedthrough: outputs change in doStep only, so a coupled loop through the FMU is not algebraic
@@ -173,6 +176,9 @@ def test_fmpy_results_equal_the_clients_step_for_step(fmu, served):
     assert res["seq"][1:].tolist() == list(range(1, N + 1))
     assert res["out_of_box_mask"][1:].tolist() == [r.out_of_box for r in ref]
     assert any(r.out_of_box for r in ref) and not all(r.out_of_box for r in ref)  # the ramp left the box
+    # past the inputs' declared max: clamped by the service (the default policy), flagged, not an FMI error
+    hi = spec["rom"]["box"][rom["conditions"][0]][1]
+    assert sig[rom["conditions"][0]].max() > hi
 
 
 def test_a_step_of_k_dt_is_k_served_steps_with_the_inputs_held(fmu, served):

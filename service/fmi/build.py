@@ -20,6 +20,7 @@ from __future__ import annotations
 import importlib.util
 import json
 import math
+import re
 import shutil
 import sys
 import tempfile
@@ -34,6 +35,7 @@ __all__ = [
     "make_spec",
     "build_fmu",
     "fmu_variables",
+    "default_units",
     "MODEL_NAME",
     "RESERVED",
 ]
@@ -47,9 +49,26 @@ CLIENT_SKIP = ("aio.py",)
 VARIANTS = ("corrected", "linear", "B", "C", "D")
 OUT_OF_BOX = ("clamp", "extrapolate", "error")
 #: FMU variable names besides the ROM's own (parameters and diagnostics)
-RESERVED = ("endpoint", "prefix", "rom_id", "variant", "blend", "out_of_box", "timeout", "seq", "out_of_box_mask")
+RESERVED = ("endpoint", "prefix", "rom_id", "variant", "blend", "out_of_box", "timeout", "seq", "out_of_box_mask",
+            "time")
 #: what the slave and the client copy import from the host's Python
 REQUIREMENTS = ("eclipse-zenoh>=1.10,<2", "msgpack>=1.0", "numpy>=2.0")
+#: what the importing machine needs, said in the FMU's description (modelDescription.xml)
+HOST_NEEDS = ("Needs on the importing machine: a Python 3.10+ that the host loads, with eclipse-zenoh, msgpack and "
+              "numpy (the light client distribution aerorom-client brings exactly these: pip install ./client "
+              "from the aerorom repository; or pythonfmu deploy -f on this FMU), and a running 'aerorom serve' "
+              "that serves this ROM, reachable at the 'endpoint' parameter (default {endpoint}, prefix {prefix}).")
+#: what happens to an input outside the ROM's sampled box (inputs' min/max), per out_of_box policy
+OUT_OF_BOX_POLICY = {
+    "clamp": "f_c and Q0 are looked up at the nearest point of the box, the convolution uses the true input",
+    "extrapolate": "the f_c surfaces and the Q0 table are evaluated outside the box",
+    "error": "the step is refused: fmi2DoStep fails with [out_of_box] (fmi2Fatal)",
+}
+#: the units the FMU knows without being told: the ROM files carry none, so they come from the names
+#: (Mach numbers and aerodynamic coefficients cl, cd, cm, ..., gaf1, ... are dimensionless; f_c is a ratio)
+DIMENSIONLESS_CONDITIONS = re.compile(r"^mach$", re.I)
+DIMENSIONLESS_OUTPUTS = re.compile(r"^(c[a-z]{1,3}|gaf\d+)$")
+_UNIT = re.compile(r"^[A-Za-z0-9_.*/^()+-]{1,40}$")
 
 
 class FmuBuildError(ValueError):
@@ -59,8 +78,12 @@ class FmuBuildError(ValueError):
 # -- the description ---------------------------------------------------------------
 def make_spec(entry: Mapping[str, Any], *, rom_id: str, endpoint: str, prefix: str, variant: str = "corrected",
               blend: int | str = 1, out_of_box: str = "clamp", timeout: float = 10.0, with_fc: bool = False,
-              source: str = "") -> dict:
-    """The FMU description from a catalog entry (``id``, ``name``, ``content_hash``, names, ``dt``, ``box``)."""
+              units: Mapping[str, str] | None = None, source: str = "") -> dict:
+    """The FMU description from a catalog entry (``id``, ``name``, ``content_hash``, names, ``dt``, ``box``).
+
+    ``units`` (FMU variable name -> unit string, e.g. ``{"q1": "m"}``) adds to or overrides the units the
+    FMU declares on its own (:func:`default_units`); ``""`` removes one.
+    """
     from aerorom_client import protocol as P
 
     conditions, modes, outputs = (list(entry[k]) for k in ("conditions", "modes", "outputs"))
@@ -86,6 +109,20 @@ def make_spec(entry: Mapping[str, Any], *, rom_id: str, endpoint: str, prefix: s
         raise FmuBuildError(f"ROM {rom_id!r}: FMU variable name(s) {clash} would be used twice "
                             f"(inputs, outputs, fc.<output> and the FMU's own {list(RESERVED)} share one namespace)")
     box = {k: [float(v[0]), float(v[1])] for k, v in dict(entry.get("box", {})).items()}
+    for n, (lo, hi) in box.items():
+        if not (math.isfinite(lo) and math.isfinite(hi) and lo <= hi):
+            raise FmuBuildError(f"ROM {rom_id!r}: the box of {n!r} is [{lo!r}, {hi!r}]; an FMU needs lo <= hi, finite")
+    unit_of = default_units(conditions, outputs, with_fc)
+    for n, u in dict(units or {}).items():
+        if n not in names and n not in ("timeout", "time"):
+            raise FmuBuildError(f"--unit {n}={u}: {n!r} is not a Real variable of this FMU "
+                                f"(inputs, outputs, fc.<output>, timeout, time)")
+        if u == "":
+            unit_of.pop(n, None)
+        elif not _UNIT.match(str(u)):
+            raise FmuBuildError(f"--unit {n}={u}: a unit is 1-40 characters of letters, digits and _.*/^()+-")
+        else:
+            unit_of[n] = str(u)
     start = {}
     for n in conditions:
         lo, hi = box.get(n, (0.0, 0.0))
@@ -113,19 +150,38 @@ def make_spec(entry: Mapping[str, Any], *, rom_id: str, endpoint: str, prefix: s
         "format": "aerorom-fmu",
         "format_version": 1,
         "model_name": MODEL_NAME,
-        "description": f"aerorom ROM '{rom_id}' served over Zenoh, one served step per dt = {dt:g} s"
-                       + (f" ({rom['content_hash']})" if rom["content_hash"] else ""),
+        "description": f"aerorom ROM '{rom_id}'" + (f" ({rom['content_hash']})" if rom["content_hash"] else "")
+                       + f" served over Zenoh: each doStep of k*dt is k served steps, dt = {dt!r} s. "
+                       + HOST_NEEDS.format(endpoint=endpoint, prefix=prefix)
+                       + " Inputs (conditions, modes) declare the ROM's sampled box as min/max; outside it the "
+                         f"'out_of_box' parameter (default '{out_of_box}') decides: "
+                       + "; ".join(f"{k}: {v}" for k, v in OUT_OF_BOX_POLICY.items())
+                       + ". Every policy flags the input in out_of_box_mask.",
         "version": _version(),
         "rom": rom,
         "with_fc": bool(with_fc),
         "parameters": parameters,
         "inputs_start": start,
+        "units": dict(sorted(unit_of.items())),
+        "out_of_box_policy": dict(OUT_OF_BOX_POLICY),
         "source": source,
         "built_with": {"aerorom": _version(), "pythonfmu": _pythonfmu_version(), "protocol": P.PROTOCOL_VERSION},
     }
     # the same description gives the same GUID (no clock, no MAC address)
     spec["guid"] = "{" + str(uuid.uuid5(uuid.NAMESPACE_URL, "aerorom-fmu:" + _canonical(spec))) + "}"
     return spec
+
+
+def default_units(conditions, outputs, with_fc: bool = False) -> dict[str, str]:
+    """The units an FMU declares unasked: ``s`` for time and ``timeout``, ``1`` (dimensionless) for Mach,
+    the aerodynamic coefficients (``cl``, ``cd``, ``cm``, ..., ``gaf1``, ...) and every ``fc.<output>``.
+    Modal amplitudes have none: their scale is the mode shape's, which the ROM does not record."""
+    units = {"time": "s", "timeout": "s"}
+    units.update({n: "1" for n in conditions if DIMENSIONLESS_CONDITIONS.match(n)})
+    units.update({n: "1" for n in outputs if DIMENSIONLESS_OUTPUTS.match(n)})
+    if with_fc:
+        units.update({f"fc.{n}": "1" for n in outputs})
+    return units
 
 
 def spec_from_catalog(rom: str, *, endpoint: str, prefix: str = "aerorom", timeout: float = 10.0,
@@ -170,7 +226,7 @@ def fmu_variables(spec: Mapping[str, Any]) -> dict[str, list[str]]:
     if len(rom["conditions"]) + len(rom["modes"]) <= 31:
         outputs.append("out_of_box_mask")
     return {"inputs": list(rom["conditions"]) + list(rom["modes"]), "outputs": outputs,
-            "parameters": list(spec["parameters"])}
+            "parameters": list(spec["parameters"]), "independent": ["time"]}
 
 
 # -- the FMU ----------------------------------------------------------------------------

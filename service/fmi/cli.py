@@ -36,6 +36,9 @@ def add_fmu_parser(subparsers) -> argparse.ArgumentParser:
     b.add_argument("--timeout", type=float, default=10.0,
                    help="seconds to wait for the service, at build time and the FMU's default (default: 10)")
     b.add_argument("--with-fc", action="store_true", help="also output the correction factor f_c of every output")
+    b.add_argument("--unit", action="append", default=[], metavar="NAME=UNIT",
+                   help="declare (or with NAME= remove) the unit of a Real variable, e.g. q1=m; repeatable. "
+                        "Unasked the FMU declares s for time and timeout, 1 for Mach, the coefficients and fc.*")
     b.add_argument("-o", "--output", required=True, metavar="FILE.fmu", help="FMU to write")
     b.add_argument("-q", "--quiet", action="store_true", help="no summary")
     b.set_defaults(func=cmd_fmu)
@@ -51,6 +54,13 @@ def cmd_fmu(args: argparse.Namespace) -> int:
     options = {"variant": args.variant, "blend": int(args.blend), "out_of_box": args.out_of_box,
                "with_fc": args.with_fc, "timeout": args.timeout}
     try:
+        units = {}
+        for item in args.unit:
+            name, eq, unit = item.partition("=")
+            if not eq or not name:
+                raise FmuBuildError(f"--unit {item!r}: give NAME=UNIT (e.g. q1=m), or NAME= to declare none")
+            units[name] = unit
+        options["units"] = units
         if args.rom_file:
             spec = spec_from_rom_file(args.rom_file, rom=args.rom, endpoint=args.endpoint, prefix=args.prefix,
                                       **options)
@@ -66,7 +76,13 @@ def cmd_fmu(args: argparse.Namespace) -> int:
         rom, v = spec["rom"], fmu_variables(spec)
         print(f"built {path}: FMI 2.0 co-simulation, ROM {spec['parameters']['rom_id']} ({rom['content_hash']}), "
               f"step dt = {rom['dt']:g} s (or a whole multiple)")
-        print(f"  inputs      {', '.join(v['inputs'])}")
+        box, units = rom["box"], spec["units"]
+        print("  inputs      " + ", ".join(v["inputs"]))
+        for n in v["inputs"]:
+            lo, hi = box.get(n, (None, None))
+            print(f"    {n:<10} min {lo!r}, max {hi!r}" + (f" [{units[n]}]" if n in units else ""))
+        print(f"  outside the box: out_of_box = {spec['parameters']['out_of_box']!r}: "
+              f"{spec['out_of_box_policy'][spec['parameters']['out_of_box']]}")
         print(f"  outputs     {', '.join(v['outputs'])}")
         print("  parameters  " + ", ".join(f"{k}={val!r}" for k, val in spec["parameters"].items()))
     return 0

@@ -52,6 +52,13 @@ PARAMETERS = {
     "timeout": float,
 }
 OUT_OF_BOX = ("clamp", "extrapolate", "error")
+#: units the FMU can define in SI base units (FMI 2.0 BaseUnit exponents and factor); any other is defined by name
+SI_UNITS = {
+    "1": {}, "s": {"s": 1}, "ms": {"s": 1, "factor": 1e-3}, "m": {"m": 1}, "mm": {"m": 1, "factor": 1e-3},
+    "rad": {"rad": 1}, "deg": {"rad": 1, "factor": math.pi / 180.0}, "kg": {"kg": 1},
+    "N": {"kg": 1, "m": 1, "s": -2}, "Pa": {"kg": 1, "m": -1, "s": -2}, "N.m": {"kg": 1, "m": 2, "s": -2},
+    "m/s": {"m": 1, "s": -1}, "rad/s": {"rad": 1, "s": -1}, "K": {"K": 1},
+}
 #: a step size h is accepted when |h - k dt| <= STEP_TOLERANCE * dt for a whole k >= 1
 STEP_TOLERANCE = 1e-6
 
@@ -166,11 +173,19 @@ class AeroRom(Fmi2Slave):
         inp, out, par = Fmi2Causality.input, Fmi2Causality.output, Fmi2Causality.parameter
         cont, fixed, disc = Fmi2Variability.continuous, Fmi2Variability.fixed, Fmi2Variability.discrete
         rid = spec["rom"]["id"]
-        for n in self.conditions:
-            self.register_variable(Real(n, causality=inp, variability=cont, description=f"condition '{n}' of ROM {rid}",
-                                        getter=self._getter(self.u, n), setter=self._input_setter(n)), nested=False)
-        for n in self.modes:
-            self.register_variable(Real(n, causality=inp, variability=cont, description=f"modal input '{n}' of ROM {rid}",
+        self.box = {n: (float(lo), float(hi)) for n, (lo, hi) in spec["rom"].get("box", {}).items()}
+        self.units = {n: str(u) for n, u in spec.get("units", {}).items()}
+        policy = spec.get("out_of_box_policy", {})
+        default = self.par["out_of_box"]
+        for k, n in enumerate(self.conditions + self.modes):
+            what = f"condition '{n}'" if k < len(self.conditions) else f"modal input '{n}'"
+            text = f"{what} of ROM {rid}"
+            if n in self.box:
+                lo, hi = self.box[n]
+                text += (f"; min/max = the sampled box [{lo!r}, {hi!r}]; outside it the out_of_box parameter "
+                         f"applies (default '{default}': {policy.get(default, default)}) and bit {k} of "
+                         f"out_of_box_mask is set")
+            self.register_variable(Real(n, causality=inp, variability=cont, description=text,
                                         getter=self._getter(self.u, n), setter=self._input_setter(n)), nested=False)
         for n in self.outputs:
             self.register_variable(Real(n, causality=out, variability=cont,
@@ -195,7 +210,8 @@ class AeroRom(Fmi2Slave):
             "rom_id": "ROM to open (id, name or content hash); its names and dt must be the ones this FMU was built for",
             "variant": "ROM variant: corrected, B or linear (aliases C, D)",
             "blend": "Mach blending: 1 linear, 2 nearest",
-            "out_of_box": "policy for inputs outside the sampled box: clamp, extrapolate or error",
+            "out_of_box": "policy for inputs outside the sampled box (their min/max): "
+                          + ("; ".join(f"{k}: {v}" for k, v in policy.items()) or "clamp, extrapolate or error"),
             "timeout": "seconds to wait for the service (connect, open, each step) before an FMI error",
         }
         for name, kind in PARAMETERS.items():
@@ -203,8 +219,16 @@ class AeroRom(Fmi2Slave):
             self.register_variable(cls(name, causality=par, variability=fixed, initial=Fmi2Initial.exact,
                                        description=descriptions[name], getter=self._getter(self.par, name),
                                        setter=self._param_setter(name, kind)), nested=False)
+        # FMI 2.0 would imply it (name "time", unit "s"); declared, it carries its unit and description
+        # (pythonfmu 0.7 has no "independent" causality: declared local, made independent in to_xml)
+        self.register_variable(Real("time", causality=Fmi2Causality.local, variability=cont,
+                                    description="simulation time: the communication point after the last doStep",
+                                    getter=self._time), nested=False)
 
     # -- variables ------------------------------------------------------------
+    def _time(self) -> float:
+        return self._t_next if self._t_next is not None else 0.0
+
     @staticmethod
     def _getter(values: dict, name: str):
         return lambda: values[name]
@@ -232,13 +256,15 @@ class AeroRom(Fmi2Slave):
           feedthrough and a master can close a loop (structure <-> loads)
           through this FMU without an algebraic loop;
         * the naming convention is ``structured`` when every name is a plain
-          identifier (``fc.cl`` included), ``flat`` otherwise.
+          identifier (``fc.cl`` included), ``flat`` otherwise;
+        * ranges and units (:meth:`_ranges_and_units`).
         """
         from xml.etree.ElementTree import SubElement
 
         root = super().to_xml(model_options or {})
         names = [v.name for v in self.vars.values()]
         root.set("variableNamingConvention", "structured" if all(_structured(n) for n in names) else "flat")
+        self._ranges_and_units(root)
         structure = root.find("ModelStructure")
         outputs = structure.find("Outputs")
         if outputs is not None:
@@ -248,6 +274,57 @@ class AeroRom(Fmi2Slave):
             for unknown in outputs.findall("Unknown"):
                 SubElement(initial, "Unknown", {"index": unknown.get("index"), "dependencies": ""})
         return root
+
+    def _ranges_and_units(self, root) -> None:
+        """``min``/``max`` and ``unit`` attributes, and the ``UnitDefinitions`` they use (pythonfmu 0.7 has none).
+
+        * every input's ``min``/``max`` is the ROM's sampled box (what happens outside it: the
+          ``out_of_box`` parameter, said in each input's description and the model's);
+        * ``unit`` where the FMU knows it (``spec["units"]``: ``s`` for time and ``timeout``,
+          ``1`` for Mach and the coefficients, others given at build time with ``--unit``); each unit
+          used is defined once, in SI base units when it is one of :data:`SI_UNITS`, else by name only;
+        * Real ``start`` values written with ``repr`` (17 significant digits: the double itself; pythonfmu
+          writes 16);
+        * Integer ranges: ``blend`` 1-2, ``seq`` >= 0, ``out_of_box_mask`` 0 to 2^n - 1.
+        """
+        from xml.etree.ElementTree import Element, SubElement
+
+        used = []
+        n_inputs = len(self.conditions) + len(self.modes)
+        integer_range = {"blend": (1, 2), "seq": (0, None), "out_of_box_mask": (0, (1 << n_inputs) - 1)}
+        for sv, v in zip(root.find("ModelVariables"), self.vars.values()):
+            if v.name == "time":
+                sv.set("causality", "independent")
+            real = sv.find("Real")
+            if real is not None:
+                if real.get("start") is not None:
+                    real.set("start", repr(float(v.getter())))
+                unit = self.units.get(v.name)
+                if unit:
+                    real.set("unit", unit)
+                    if unit not in used:
+                        used.append(unit)
+                if v.causality == Fmi2Causality.input and v.name in self.box:
+                    lo, hi = self.box[v.name]
+                    real.set("min", repr(lo))
+                    real.set("max", repr(hi))
+            integer = sv.find("Integer")
+            if integer is not None and v.name in integer_range:
+                lo, hi = integer_range[v.name]
+                integer.set("min", str(lo))
+                if hi is not None:
+                    integer.set("max", str(hi))
+        if not used:
+            return
+        defs = Element("UnitDefinitions")
+        for unit in sorted(used):
+            u = SubElement(defs, "Unit", {"name": unit})
+            if unit in SI_UNITS:
+                SubElement(u, "BaseUnit", {k: repr(x) if isinstance(x, float) else str(x)
+                                           for k, x in SI_UNITS[unit].items()})
+        # FMI 2.0 schema order: ModelExchange?, CoSimulation?, UnitDefinitions?, TypeDefinitions?, ...
+        after = max(i for i, child in enumerate(root) if child.tag in ("ModelExchange", "CoSimulation"))
+        root.insert(after + 1, defs)
 
     # -- FMI life cycle -------------------------------------------------------
     def setup_experiment(self, start_time, stop_time=None, tolerance=None):
