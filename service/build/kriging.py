@@ -342,7 +342,7 @@ class ReducedLikelihood:
         Near the optimum the double-precision gradient is rounding noise of size ``~eps cond(R)``,
         which another CPU's BLAS draws differently; x86-64's 80-bit arithmetic is 2048 times finer
         and the same on every such CPU, so the polished optimum no longer depends on the machine.
-        Returns zeros where R cannot be factored.
+        Returns NaN where R cannot be factored.
         """
         ld = np.longdouble
         n = self.n
@@ -354,7 +354,7 @@ class ReducedLikelihood:
         for j in range(n):  # Cholesky, column by column
             dj = R[j, j] - np.dot(L[j, :j], L[j, :j])
             if not dj > 0:
-                return np.zeros(self.d)
+                return np.full(self.d, np.nan)
             L[j, j] = np.sqrt(dj)
             L[j + 1:, j] = (R[j + 1:, j] - L[j + 1:, :j] @ L[j, :j]) / L[j, j]
         Linv = np.zeros_like(R)
@@ -369,6 +369,8 @@ class ReducedLikelihood:
         resid = y - F @ beta
         alpha = Rinv @ resid
         sigma2 = (resid @ alpha) / ld(self.n)
+        if not sigma2 > 0:
+            return np.full(self.d, np.nan)
         M = dist * R
         dL = theta * (np.einsum("kij,ij->k", M, Rinv) - np.einsum("i,kij,j->k", alpha, M, alpha) / sigma2)
         return -np.asarray(dL, dtype=np.float64)
@@ -397,6 +399,8 @@ def _polish(lik: ReducedLikelihood, u: np.ndarray, lo: float, hi: float, iterati
     u = np.clip(u, lo, hi)
     g = lik.gradient_extended(u)
     for _ in range(iterations):
+        if not np.all(np.isfinite(g)):
+            break
         free = ~(((u <= lo) & (g > 0)) | ((u >= hi) & (g < 0)))
         idx = np.flatnonzero(free)
         if idx.size == 0:
@@ -410,12 +414,15 @@ def _polish(lik: ReducedLikelihood, u: np.ndarray, lo: float, hi: float, iterati
             um[k] -= h
             H[:, a] = (lik(up)[1][idx] - lik(um)[1][idx]) / (2 * h)
         H = 0.5 * (H + H.T)
-        if not np.all(np.isfinite(H)) or np.linalg.eigvalsh(H).min() <= 0.0:
-            break  # no strict local minimum along the free coordinates: keep the point
         trial = u.copy()
-        trial[idx] = np.clip(u[idx] - np.linalg.solve(H, g[idx]), lo, hi)
+        try:
+            if not np.all(np.isfinite(H)) or np.linalg.eigvalsh(H).min() <= 0.0:
+                break  # no strict local minimum along the free coordinates: keep the point
+            trial[idx] = np.clip(u[idx] - np.linalg.solve(H, g[idx]), lo, hi)
+        except np.linalg.LinAlgError:
+            break
         g_trial = lik.gradient_extended(trial)
-        if not float(np.max(np.abs(g_trial[idx]))) < gnorm:
+        if not float(np.max(np.abs(g_trial[idx]))) < gnorm:  # NaN (R not factorable there) stops too
             break
         moved = float(np.max(np.abs(trial - u)))
         u, g = trial, g_trial
