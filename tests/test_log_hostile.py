@@ -47,11 +47,14 @@ def aerorom(*args, timeout: float = 120) -> subprocess.CompletedProcess:
 
 @pytest.fixture(scope="module")
 def logs(hypersonic_small, tmp_path_factory):
-    """One small two-session log per encoding, recorded in-process as the service does."""
+    """One small two-session log per encoding, recorded in-process as the service does.
+
+    In the legacy layout (``/sessions/{sid}/...`` topics, which these tests corrupt by name); the named
+    layout's damaged messages: tests/test_telemetry_foxglove.py."""
     d = tmp_path_factory.mktemp("hostile")
     out = {}
     for enc in ("msgpack", "json"):
-        rec = McapRecorder(path=d / f"run-{enc}.mcap", encoding=enc)
+        rec = McapRecorder(path=d / f"run-{enc}.mcap", encoding=enc, layout="legacy")
         drive(rec, hypersonic_small[0], SESSIONS)
         rec.close()
         assert verify(rec.path).ok

@@ -33,8 +33,11 @@ SESSIONS = (
 )
 
 
-def record(path, rom, encoding="msgpack", sessions=SESSIONS, **kw):
-    rec = McapRecorder(path=path, encoding=encoding, service={"instance": "test", "config": {"listen": ["x"]}}, **kw)
+def record(path, rom, encoding="msgpack", sessions=SESSIONS, layout="legacy", **kw):
+    """These tests hold the legacy layout (format 1, still written on request and read); the named layout
+    (the default) has the same checks in tests/test_telemetry_foxglove.py."""
+    rec = McapRecorder(path=path, encoding=encoding, layout=layout,
+                       service={"instance": "test", "config": {"listen": ["x"]}}, **kw)
     runs = drive(rec, rom, sessions)
     rec.close()
     return rec, runs

@@ -5,6 +5,7 @@
     aerorom replay LOG.mcap --csv DIR                      # one CSV per session (the simulate layout)
     aerorom replay LOG.mcap --rerun out.rrd|connect[:PORT]|serve[:PORT] [--speed X|max]
     aerorom replay LOG.mcap --zenoh [ENDPOINT] [--speed X|max]
+    aerorom replay LOG.mcap --foxglove-layout LAYOUT.json  # a Foxglove layout for this log's ROMs and sessions
     aerorom recover LOG.mcap -o OUT.mcap
 
 Exit codes: 0 success, 1 a difference found (``--verify``, ``--zenoh``), or
@@ -65,6 +66,9 @@ def add_replay_parser(subparsers) -> argparse.ArgumentParser:
                    help="with a serve target, keep the gRPC server up this long after the replay "
                         "(default: until Ctrl-C)")
     p.add_argument("--recording-id", help="Rerun recording id (default: random)")
+    p.add_argument("--foxglove-layout", metavar="FILE",
+                   help="write a Foxglove layout (JSON; import it in Foxglove's Layouts menu) with Plot panels of the "
+                        "inputs, correction factors and outputs of the log's sessions (the first 8), by name")
     p.set_defaults(func=cmd_replay)
     return p
 
@@ -83,8 +87,11 @@ def add_recover_parser(subparsers) -> argparse.ArgumentParser:
 
 
 def _describe(lg) -> str:
+    from . import channels as C
+
     info = lg.info
-    lines = [f"{', '.join(map(str, lg.paths))}: aerorom log v{info.get('format_version', '?')}, "
+    lines = [f"{', '.join(map(str, lg.paths))}: aerorom log v{info.get('format_version', '?')} "
+             f"({info.get('layout', 'legacy')} layout), "
              f"service {info.get('service_version', '?')}, instance {info.get('instance') or '-'}, "
              f"encoding {'/'.join(sorted(lg.encodings)) or '-'}, started {info.get('started', '?')}"]
     for h in sorted(lg.roms):
@@ -97,7 +104,9 @@ def _describe(lg) -> str:
         lines.append(f"  session {sid}: ROM {s.info.get('rom_id', '?')}, "
                      + ", ".join(f"{k}={v}" for k, v in o.items())
                      + f"; {n} step(s), {refused} refused, {resets} reset(s)"
-                     + ("" if s.closed else ", not closed") + (", continued from an earlier file" if s.continued else ""))
+                     + ("" if s.closed else ", not closed") + (", continued from an earlier file" if s.continued else "")
+                     + (f"; topics /rom/{C.rom_slug(s.info.get('rom_name'))}/s{s.info['ordinal']}/*"
+                        if isinstance(s.info.get("ordinal"), int) else ""))
     if lg.truncated:
         lines.append(f"  truncated: {lg.truncation} (aerorom recover writes a valid copy)")
     if lg.bad:
@@ -166,6 +175,16 @@ def cmd_replay(args: argparse.Namespace) -> int:
         for t in targets:
             if t.kind == "file":
                 print(f"open it with: rerun {t.value}   (run `rerun analytics disable` once first)")
+    if args.foxglove_layout:
+        from .replay import write_foxglove_layout
+
+        acted = True
+        try:
+            out = write_foxglove_layout(lg, args.foxglove_layout)
+        except (LogError, OSError) as e:
+            print(f"aerorom replay: error: {_error(e)}", file=sys.stderr)
+            return 2
+        print(f"wrote the Foxglove layout {out} (Foxglove: Layouts > Import from file; then open the log)")
     if args.zenoh:
         from .replay import replay_zenoh
 

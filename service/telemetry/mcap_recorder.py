@@ -9,7 +9,11 @@ The layout (topics, schemas, encodings) is in :mod:`.channels` and
   ``aerorom.rom`` per embedded ROM (id, name, content hash, attachment);
 * each ROM served to a session, as an attachment ``roms/<hash>.arom`` (the
   ``.arom`` file's bytes), so the log alone is enough to replay and verify;
-* per session: inputs, outputs, errors, corrections and events channels.
+* per session: inputs, outputs, errors, corrections and events channels,
+  by default in the named layout (``/rom/<rom>/s<k>/...``, values keyed by
+  the ROM's names, JSON with a JSON Schema per channel: what Foxglove plots
+  by name); ``layout="legacy"`` writes the format-1 layout
+  (``/sessions/{sid}/...``, positional arrays, msgpack wire bytes verbatim).
 
 **Off the step path.** ``step`` and the others put a tuple on a bounded
 queue (:class:`~.worker.Backlog`, policy ``block``) and return; a writer
@@ -89,6 +93,8 @@ def _version() -> str:
 @dataclass
 class _Session:
     info: dict
+    slug: str = "unknown"  # named layout: the ROM's topic level and the session's ordinal among its sessions
+    ordinal: int = 0
     exchanges: int = 0  # MCAP sequence of the session's request/reply pairs
     next_seq: int = 1
     steps: int = 0
@@ -101,13 +107,17 @@ class McapRecorder:
 
     ``service``: what the ``aerorom`` metadata record says of the service
     (``version``, ``instance``, ``config`` (a mapping), anything else as
-    strings). ``encoding``: ``"msgpack"`` (wire bytes verbatim) or ``"json"``.
+    strings). ``encoding``: ``"json"`` (the default: Foxglove and PlotJuggler
+    read it) or ``"msgpack"``. ``layout``: ``"named"`` (the default) or
+    ``"legacy"`` (format 1; with msgpack, the wire bytes verbatim); see
+    :mod:`.channels`.
     ``opener(path) -> binary file`` is how files are opened (tests pass a
     slow one).
     """
 
     def __init__(self, directory: str | Path | None = None, *, path: str | Path | None = None,
-                 service: Mapping[str, Any] | None = None, encoding: str = "msgpack",
+                 service: Mapping[str, Any] | None = None, encoding: str = C.DEFAULT_ENCODING,
+                 layout: str = C.DEFAULT_LAYOUT,
                  chunk_size: int = DEFAULT_CHUNK_SIZE, compression: str = "zstd",
                  flush_interval: float = DEFAULT_FLUSH_INTERVAL, max_bytes: int = 0, max_seconds: float = 0.0,
                  queue_size: int = DEFAULT_QUEUE_SIZE, fsync: bool = False,
@@ -116,6 +126,8 @@ class McapRecorder:
 
         if encoding not in C.ENCODINGS:
             raise ValueError(f"encoding must be one of {list(C.ENCODINGS)}, got {encoding!r}")
+        if layout not in C.LAYOUTS:
+            raise ValueError(f"layout must be one of {list(C.LAYOUTS)}, got {layout!r}")
         comp = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}
         if compression not in comp:
             raise ValueError(f"compression must be one of {list(comp)}, got {compression!r}")
@@ -124,10 +136,13 @@ class McapRecorder:
         if flush_interval <= 0:
             raise ValueError(f"flush_interval must be > 0 seconds, got {flush_interval}")
         for kind in C.KINDS:
-            C.load_schema(kind)  # fail now, not on the writer thread
+            C.load_schema(kind, layout)  # fail now, not on the writer thread
         self.service = dict(service or {})
         self.service.setdefault("version", _version())
         self.encoding = encoding
+        self.layout = layout
+        self._named = layout == "named"
+        self._ordinals: dict[str, int] = {}  # named layout: ROM topic level -> sessions opened so far
         self.chunk_size = int(chunk_size)
         self.compression = comp[compression]
         self.flush_interval = float(flush_interval)
@@ -243,7 +258,7 @@ class McapRecorder:
         self._writer = w = Writer(self._stream, chunk_size=self.chunk_size, compression=self.compression)
         w.start(profile="", library=f"aerorom {self.service['version']}")
         self.files.append(path)
-        self._schema_ids: dict[str, int] = {}
+        self._schema_ids: dict[Any, int] = {}
         self._channel_ids: dict[tuple[str | None, str], int] = {}
         self._attached: set[str] = set()
         self._file_t0 = _mono_ns()
@@ -253,7 +268,8 @@ class McapRecorder:
         svc = self.service
         meta = {
             "format": C.FORMAT,
-            "format_version": str(C.FORMAT_VERSION),
+            "format_version": str(C.FORMAT_VERSION if self._named else C.LEGACY_FORMAT_VERSION),
+            "layout": self.layout,
             "service_version": str(svc.get("version", "")),
             "protocol_version": str(_protocol_version()),
             "encoding": self.encoding,
@@ -277,19 +293,44 @@ class McapRecorder:
         key = (sid, kind)
         cid = self._channel_ids.get(key)
         if cid is None:
-            sch = self._schema_ids.get(kind)
+            s = self._sessions.get(sid) if sid is not None else None
+            if self._named:
+                name, data = C.channel_schema(kind, s.info if s is not None else None)
+            else:
+                name, data = C.SCHEMA_NAMES[kind], C.load_schema(kind)
+            sch = self._schema_ids.get(name)
             if sch is None:
-                sch = self._schema_ids[kind] = self._writer.register_schema(
-                    C.SCHEMA_NAMES[kind], "jsonschema", C.load_schema(kind))
-            topic = C.SERVICE_TOPIC if sid is None else C.session_topic(sid, kind)
+                sch = self._schema_ids[name] = self._writer.register_schema(name, "jsonschema", data)
+            if sid is None:
+                topic = C.SERVICE_TOPIC
+            elif self._named:
+                if s is None:  # cannot happen: every session has its _Session before its first message
+                    s = self._sessions[sid] = self._new_session(sid, {"rom_id": "", "content_hash": "", "unknown": True})
+                topic = C.named_topic(s.slug, s.ordinal, kind)
+            else:
+                topic = C.session_topic(sid, kind)
             meta = {"kind": kind}
             if sid is not None:
                 meta["session"] = sid
-                s = self._sessions.get(sid)
                 if s is not None:
                     meta.update(rom_id=str(s.info.get("rom_id", "")), content_hash=str(s.info.get("content_hash", "")))
+                    if self._named:
+                        meta.update(rom_name=str(s.info.get("rom_name", "")), ordinal=str(s.ordinal))
             cid = self._channel_ids[key] = self._writer.register_channel(topic, self.encoding, sch, meta)
         return cid
+
+    def _new_session(self, sid: str, plain: dict) -> _Session:
+        """A session's bookkeeping; in the named layout its ROM's topic level and its ordinal (also in its info)."""
+        s = _Session(plain)
+        if self._named:
+            s.slug = C.rom_slug(plain.get("rom_name"))
+            s.ordinal = self._ordinals[s.slug] = self._ordinals.get(s.slug, 0) + 1
+            plain["ordinal"] = s.ordinal
+        return s
+
+    def _named_msg(self, sid: str, kind: str, msg: Any) -> bytes:
+        s = self._sessions.get(sid)
+        return self._encode(C.to_named(kind, msg, sid, s.info if s is not None else None))
 
     def _add(self, sid: str | None, kind: str, data: bytes, mono_ns: int, sequence: int = 0) -> None:
         t = self._wall_ns(mono_ns)
@@ -297,13 +338,21 @@ class McapRecorder:
                                  sequence=sequence & 0xFFFFFFFF)
         self._pending += 1
 
-    def _wire(self, data: bytes) -> bytes:
+    def _wire(self, data: bytes, sid: str | None = None, kind: str = "") -> bytes:
+        if self._named:
+            try:
+                msg = _unpack(data)
+            except Exception:  # not msgpack (cannot happen: the service decoded it); keep the bytes
+                msg = {"undecodable": data.hex()}
+            return self._named_msg(sid, kind, msg)
         return data if self.encoding == "msgpack" else C.wire_to_json(data)
 
     def _write_event(self, sid: str | None, kind: str, detail: Mapping[str, Any], mono_ns: int,
                      sequence: int = 0) -> None:
         msg = {"v": C.RECORD_VERSION, "kind": kind, "session": sid, "wall_time": self._wall_ns(mono_ns) / 1e9,
                "detail": _plain(detail)}
+        if self._named:
+            msg = C.to_named("events", msg, sid, None)
         self._add(sid, "events", self._encode(msg), mono_ns, sequence)
         self._events_written += 1
 
@@ -376,7 +425,7 @@ class McapRecorder:
             rom = info.get("rom")
             plain = plain_info(info)
             plain["attachment"] = C.attachment_name(str(plain.get("content_hash") or ""))
-            self._sessions[sid] = _Session(plain)
+            self._sessions[sid] = self._new_session(sid, plain)
             self._attach(plain, rom)
             self._write_event(sid, "open", plain, ts)
         elif op == "flush":
@@ -423,7 +472,7 @@ class McapRecorder:
             _, sid, info, _ts = item
             plain = plain_info(info)
             plain["attachment"] = C.attachment_name(str(plain.get("content_hash") or ""))
-            self._sessions[sid] = _Session(plain)
+            self._sessions[sid] = self._new_session(sid, plain)
             h, rom = str(plain.get("content_hash") or ""), info.get("rom")
             if h and rom is not None and h not in self._rom_bytes:
                 from ..rom.file import rom_bytes
@@ -470,19 +519,19 @@ class McapRecorder:
     def _write_step(self, sid: str, request: bytes, reply: bytes, t: float, seq: int, result, ts: int) -> None:
         s = self._sessions.get(sid)
         if s is None:  # a step of a session opened before the recorder started
-            s = self._sessions[sid] = _Session({"rom_id": "", "content_hash": "", "unknown": True})
+            s = self._sessions[sid] = self._new_session(sid, {"rom_id": "", "content_hash": "", "unknown": True})
             log.warning("MCAP recorder: step of session %s, whose opening was not recorded", sid)
         s.exchanges += 1
         k = s.exchanges
-        self._add(sid, "inputs", self._wire(request), ts, k)
+        self._add(sid, "inputs", self._wire(request, sid, "inputs"), ts, k)
         if result is None:
-            self._add(sid, "errors", self._wire(reply), ts, k)
-            err = C.decoder("msgpack")(reply)
+            self._add(sid, "errors", self._wire(reply, sid, "errors"), ts, k)
+            err = _unpack(reply)
             if isinstance(err, dict):
                 self._write_event(sid, "error", {"code": err.get("error"), "message": err.get("message"),
                                                  "seq": err.get("seq", seq)}, ts, k)
             return
-        self._add(sid, "outputs", self._wire(reply), ts, k)
+        self._add(sid, "outputs", self._wire(reply, sid, "outputs"), ts, k)
         mask = int(result.out_of_box)
         rec = {
             "v": C.RECORD_VERSION, "seq": seq, "t": t, "n": int(result.n),
@@ -492,7 +541,8 @@ class McapRecorder:
         }
         if result.fc_variance is not None:
             rec["fc_variance"] = result.fc_variance.tolist()
-        self._add(sid, "corrections", self._encode(rec), ts, k)
+        self._add(sid, "corrections", self._named_msg(sid, "corrections", rec) if self._named else self._encode(rec),
+                  ts, k)
         if mask != s.last_mask:
             names = list(s.info.get("conditions", [])) + list(s.info.get("modes", []))
             self._write_event(sid, "out_of_box", {
@@ -561,6 +611,9 @@ class McapRecorder:
             return
         self._writer = None
         log.info("MCAP recorder: %d step(s) in %s", self._steps_written, ", ".join(str(p) for p in self.files))
+
+
+_unpack = C.decoder("msgpack")
 
 
 def _protocol_version() -> int:

@@ -3,8 +3,12 @@
 :func:`read_log` reads one file, or the files of a rotated log in order,
 sequentially, so it also reads a log cut short by a crash: every complete
 record up to the cut is kept and ``Log.truncated`` says so. It decodes both
-encodings (``msgpack``, ``json``) into the same Python values, so json and
-msgpack logs replay the same.
+encodings (``msgpack``, ``json``) and both layouts (``named``: topics
+``/rom/<rom>/s<k>/...``, values keyed by name, the session id from the
+channel's metadata; ``legacy``: ``/sessions/{sid}/...``, positional arrays)
+into the same Python values (the legacy shapes: wire requests and replies,
+corrections with arrays in the ROM's output order), so every log replays the
+same.
 
 A hostile or damaged file costs bounded time and memory and loses only what
 is damaged. :func:`iter_records` (the raw layer, also used by ``recover``)
@@ -683,7 +687,7 @@ def _decode(dec, data: bytes) -> tuple[Any, str]:
 
 
 class _Channels:
-    """A file's channels by id: ``(sid, kind, decoder or None, encoding, topic)``; foreign topics: None."""
+    """A file's channels by id: ``(sid, kind, decoder or None, encoding, topic, named)``; foreign topics: None."""
 
     def __init__(self, status: dict):
         self.known: dict[int, Any] = {}
@@ -698,7 +702,12 @@ class _Channels:
             dec = C.decoder(rec.message_encoding)
         except ValueError:
             dec = None
-        self.known[rec.id] = (*parsed, dec, rec.message_encoding, rec.topic)
+        key, kind = parsed
+        named = C.topic_layout(rec.topic) == "named"
+        if named:  # the topic names the ROM and the ordinal; the session id is in the channel's metadata
+            sid = (rec.metadata or {}).get("session")
+            key = sid if isinstance(sid, str) and sid else key
+        self.known[rec.id] = (key, kind, dec, rec.message_encoding, rec.topic, named)
 
     def get(self, cid: int):
         """The channel, from the summary when its own record was lost (KeyError: known nowhere)."""
@@ -749,12 +758,14 @@ def read_log(paths: str | Path | Iterable[str | Path], *, max_chunk_bytes: int =
                     continue
                 if ch is None:
                     continue  # not an aerorom topic
-                sid, kind, dec, encoding, topic = ch
+                sid, kind, dec, encoding, topic, named = ch
                 if dec is None:
                     value, why = None, (f"its channel's message encoding {encoding!r} is not one aerorom "
                                         f"writes ({', '.join(C.ENCODINGS)})")
                 else:
                     value, why = _decode(dec, rec.data)
+                if named and not why and sid is not None:
+                    value, why = _unname(log, sid, kind, value, rec.data)
                 if why:
                     b = BadRecord(path, "message", why, None, 0, topic=topic, log_time=rec.log_time,
                                   sequence=rec.sequence)
@@ -793,6 +804,15 @@ def read_log(paths: str | Path | Iterable[str | Path], *, max_chunk_bytes: int =
     if log.truncated or log.recovered:
         _drop_cut_exchanges(log)
     return log
+
+
+def _unname(log: Log, sid: str, kind: str, value: dict, data: bytes) -> tuple[Any, str]:
+    """A named-layout message in the legacy shapes (the session's ``open`` names order the values)."""
+    s = log.sessions.get(sid)
+    try:
+        return C.from_named(kind, value, s.info if s is not None else None), ""
+    except (ValueError, TypeError) as e:
+        return None, f"does not fit the named layout ({reason_of(e)}; {_preview(data)})"
 
 
 def _add_unreadable(log: Log, sid: str | None, kind: str, bad: BadRecord, rec) -> None:

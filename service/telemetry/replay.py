@@ -17,6 +17,9 @@
 * :func:`replay_rerun`: the log through :class:`~.rerun_stream.RerunStreamer`
   as if live, at the recorded pace, scaled (``speed``) or as fast as
   possible (``speed=None``), never skipping.
+* :func:`foxglove_layout`: a Foxglove layout (JSON) for a log: per session
+  (the first 8), Plot panels of its inputs, correction factors and outputs
+  by name.
 * :func:`replay_zenoh`: the recorded inputs re-published against a running
   service with the client library (``aerorom_client``), session by session
   as recorded (opens by content hash, so the same numbers), comparing every
@@ -36,7 +39,7 @@ import numpy as np
 from .reader import Exchange, Log, LogError, LoggedSession, read_log
 
 __all__ = ["verify", "VerifyReport", "SessionReport", "Mismatch", "write_csv", "replay_rerun", "replay_zenoh",
-           "REPLY_FIELDS", "CORRECTION_FIELDS"]
+           "REPLY_FIELDS", "CORRECTION_FIELDS", "foxglove_layout", "layout_for", "write_foxglove_layout"]
 
 log = logging.getLogger("aerorom.telemetry")
 
@@ -672,3 +675,104 @@ def _compare_reply(rep: SessionReport, x: Exchange, msg: dict) -> None:
             same = False
     rep.steps += 1
     rep.identical += same
+
+
+# -- Foxglove layout ---------------------------------------------------------------------------------
+#: sessions a generated layout shows at most (one column of three Plot panels each)
+LAYOUT_SESSIONS = 8
+
+
+def _plot(title: str, paths: list[tuple[str, str]]) -> dict:
+    return {
+        "title": title,
+        "paths": [{"value": v, "enabled": True, "timestampMethod": "receiveTime", "label": label} for v, label in paths],
+        "showXAxisLabels": True, "showYAxisLabels": True, "showLegend": True, "legendDisplay": "floating",
+        "showPlotValuesInLegend": False, "isSynced": True, "xAxisVal": "timestamp", "sidebarDimension": 240,
+    }
+
+
+def _mosaic(items: list, direction: str):
+    """Foxglove's panel tree: nested two-way splits, each item an equal share."""
+    if len(items) == 1:
+        return items[0]
+    return {"first": items[0], "second": _mosaic(items[1:], direction), "direction": direction,
+            "splitPercentage": round(100 / len(items), 4)}
+
+
+def layout_for(sessions: Sequence[dict]) -> dict:
+    """A Foxglove layout for ``sessions``: dicts of ``prefix`` (the topics' common part), ``title``,
+    ``conditions``, ``modes``, ``outputs`` and ``named`` (False: the legacy layout's positional arrays).
+
+    Per session a column of three time-series Plot panels (inputs; correction
+    factors ``fc``; outputs), sessions side by side; every series is a message
+    path such as ``/rom/<rom>/s1/outputs.outputs.cl``.
+    """
+    from . import channels as C
+
+    config: dict[str, dict] = {}
+    columns = []
+    for i, s in enumerate(sessions, 1):
+        named = s.get("named", True)
+        inputs = list(s.get("conditions", [])) + list(s.get("modes", []))
+        outs = list(s.get("outputs", []))
+        nc = len(s.get("conditions", []))
+        if named:
+            ins = [(f"{s['prefix']}/inputs.inputs.{C.quote_field(n)}", n) for n in inputs]
+            key = lambda field, n, j: f"{s['prefix']}/outputs.{field}.{C.quote_field(n)}"  # noqa: E731
+        else:
+            ins = [(f"{s['prefix']}/inputs.conditions[{j}]" if j < nc else f"{s['prefix']}/inputs.q[{j - nc}]", n)
+                   for j, n in enumerate(inputs)]
+            key = lambda field, n, j: f"{s['prefix']}/outputs.{field}[{j}]"  # noqa: E731
+        panels = []
+        for kind, title, paths in (
+                ("inputs", "inputs", ins),
+                ("fc", "correction factors f_c", [(key("fc", n, j), n) for j, n in enumerate(outs)]),
+                ("outputs", "outputs", [(key("outputs", n, j), n) for j, n in enumerate(outs)])):
+            pid = f"Plot!{kind}{i}"
+            config[pid] = _plot(f"{s.get('title', s['prefix'])}: {title}", paths)
+            panels.append(pid)
+        columns.append(_mosaic(panels, "column"))
+    return {
+        "configById": config,
+        "globalVariables": {},
+        "userNodes": {},
+        "linkedGlobalVariables": [],
+        "playbackConfig": {"speed": 1},
+        "layout": _mosaic(columns, "row") if columns else None,
+    }
+
+
+def foxglove_layout(log_or_paths, *, max_sessions: int = LAYOUT_SESSIONS) -> dict:
+    """A Foxglove layout tailored to a log: its first ``max_sessions`` sessions, by their ROMs' names."""
+    from . import channels as C
+
+    lg = _as_log(log_or_paths)
+    sessions = []
+    for sid, s in lg.sessions.items():
+        info = s.info
+        names = C.session_names(info)
+        if names is None:
+            continue
+        conds, modes, outs = names
+        if "ordinal" in info:
+            slug = C.rom_slug(info.get("rom_name"))
+            prefix, named = f"/rom/{slug}/s{int(info['ordinal'])}", True
+            title = f"{info.get('rom_name', slug)} s{int(info['ordinal'])}"
+        else:
+            prefix, named, title = f"/sessions/{sid}", False, f"session {sid}"
+        sessions.append({"prefix": prefix, "title": title, "conditions": conds, "modes": modes, "outputs": outs,
+                         "named": named})
+        if len(sessions) >= max_sessions:
+            break
+    if not sessions:
+        raise LogError("the log has no session whose open event names its inputs and outputs")
+    return layout_for(sessions)
+
+
+def write_foxglove_layout(log_or_paths, path: str | Path) -> Path:
+    """Write :func:`foxglove_layout` of a log as JSON to ``path``."""
+    import json
+
+    out = Path(path)
+    out.write_text(json.dumps(foxglove_layout(log_or_paths), indent=2) + "\n", encoding="utf-8")
+    return out
