@@ -119,13 +119,15 @@ def _parse_fast(path: Path, text: str, expected: list[str]) -> np.ndarray | None
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # "input contained no data": the row reader says it better
-            data = np.loadtxt(io.StringIO(text[body:], newline=None), delimiter=",", comments=None,
-                              dtype=np.float64, ndmin=2)
+            lines = text[body:]
+            # a lone \r ends a row for csv too; without one, no newline translation (it would copy the text)
+            data = np.loadtxt(io.StringIO(lines, newline=None if "\r" in lines else "\n"), delimiter=",",
+                              comments=None, dtype=np.float64, ndmin=2)
     except ValueError:
         return None
     if data.shape[0] == 0 or data.shape[1] != len(expected) or not np.isfinite(data).all():
         return None
-    return np.ascontiguousarray(data[:, cols])
+    return data if cols == list(range(len(expected))) else data[:, cols]
 
 
 def _parse_rows(path: Path, text: str, expected: list[str]) -> np.ndarray:
