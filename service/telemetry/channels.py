@@ -234,11 +234,15 @@ def _finite(obj: Any) -> Any:
     return obj
 
 
+_JSON = json.JSONEncoder(separators=(",", ":"), allow_nan=False, default=_json_default)
+_JSON_NAN = json.JSONEncoder(separators=(",", ":"), default=_json_default)
+
+
 def _json_bytes(obj: Any) -> bytes:
     try:
-        return json.dumps(obj, separators=(",", ":"), allow_nan=False, default=_json_default).encode()
+        return _JSON.encode(obj).encode()
     except ValueError:  # a non-finite float somewhere
-        return json.dumps(_finite(obj), separators=(",", ":"), default=_json_default).encode()
+        return _JSON_NAN.encode(_finite(obj)).encode()
 
 
 _packer_opts = dict(use_bin_type=True, use_single_float=False)
@@ -313,25 +317,35 @@ def _number(x: Any) -> bool:
     return type(x) is int or (type(x) is float and math.isfinite(x))
 
 
-def _keyed(values: Any, names: list[str]) -> dict | None:
-    if isinstance(values, (list, tuple)) and len(values) == len(names) and all(_number(v) for v in values):
-        return dict(zip(names, values))
-    return None
+def _keyed(values: Any, names: list[str], check: bool = True) -> dict | None:
+    """``values`` keyed by ``names``; None when they do not fit (``check``: each one a finite number)."""
+    if type(values) is not list and not isinstance(values, (list, tuple)) or len(values) != len(names):
+        return None
+    if check:
+        for v in values:
+            if not (type(v) is int or (type(v) is float and math.isfinite(v))):
+                return None
+    return dict(zip(names, values))
 
 
-def to_named(kind: str, msg: Any, sid: str | None, info: Mapping[str, Any] | None) -> dict:
+_UNSET = object()
+
+
+def to_named(kind: str, msg: Any, sid: str | None, info: Mapping[str, Any] | None, names: Any = _UNSET) -> dict:
     """A wire message (request, reply, error) or a recorder record (corrections, event) in the named layout.
 
     What does not fit the session's names (a refused request with the wrong
     number of inputs or a NaN, a ROM whose names are not distinct) is kept as
-    it came under ``raw``: the named layout loses nothing.
+    it came under ``raw``: the named layout loses nothing. ``names``: the
+    session's :func:`session_names`, when the caller keeps them.
     """
     if kind == "events":
         out = strip_none(msg)
         if sid is None:
             out.pop("session", None)
         return out
-    names = session_names(info)
+    if names is _UNSET:
+        names = session_names(info)
     base = {"session": sid}
     if not isinstance(msg, dict):
         return {**base, "raw": {"value": msg}}
@@ -355,8 +369,8 @@ def to_named(kind: str, msg: Any, sid: str | None, info: Mapping[str, Any] | Non
     fields = NAMED_OUTPUT_FIELDS[kind]
     out = dict(base)
     for k, v in msg.items():
-        if k in fields:
-            v = _keyed(v, outs)
+        if k in fields:  # the service's own float64s: counted, not checked one by one
+            v = _keyed(v, outs, check=False)
             if v is None:
                 return {**base, "raw": msg}
         out[k] = v

@@ -95,6 +95,7 @@ class _Session:
     info: dict
     slug: str = "unknown"  # named layout: the ROM's topic level and the session's ordinal among its sessions
     ordinal: int = 0
+    names: Any = None  # named layout: channels.session_names(info)
     exchanges: int = 0  # MCAP sequence of the session's request/reply pairs
     next_seq: int = 1
     steps: int = 0
@@ -326,11 +327,14 @@ class McapRecorder:
             s.slug = C.rom_slug(plain.get("rom_name"))
             s.ordinal = self._ordinals[s.slug] = self._ordinals.get(s.slug, 0) + 1
             plain["ordinal"] = s.ordinal
+            s.names = C.session_names(plain)
         return s
 
     def _named_msg(self, sid: str, kind: str, msg: Any) -> bytes:
         s = self._sessions.get(sid)
-        return self._encode(C.to_named(kind, msg, sid, s.info if s is not None else None))
+        if s is None:
+            return self._encode(C.to_named(kind, msg, sid, None))
+        return self._encode(C.to_named(kind, msg, sid, s.info, s.names))
 
     def _add(self, sid: str | None, kind: str, data: bytes, mono_ns: int, sequence: int = 0) -> None:
         t = self._wall_ns(mono_ns)
