@@ -204,26 +204,65 @@ def test_a_flood_of_1000_dollar_star_control_queries_does_not_stall_a_healthy_op
 
 
 # -- 3. memory ---------------------------------------------------------------------------------
+def big_puts(svc, raw: RawClient, session: dict, out, n: int, size: int = 16 * MiB) -> tuple[float, float, float, list]:
+    """``n`` puts of ``size`` bytes on ``session``'s in key: (RSS before, peak, after in MiB, what came back on out)."""
+    pid = svc.proc.pid
+    pub = raw.z.declare_publisher(session["keys"]["in"], congestion_control=zenoh.CongestionControl.BLOCK)
+    base = peak = rss_mib(pid)
+    big = b"\x01" * size
+    for i in range(n):
+        pub.put(big)
+        if i % 10 == 9:
+            peak = max(peak, rss_mib(pid))
+    replies = drain(out, 2.0)
+    after = rss_mib(pid)
+    pub.undeclare()
+    return base, max(peak, after), after, replies
+
+
+def churn(svc, n: int, rounds: int, client: str = "raw", step: int = 20) -> tuple[list, list]:
+    """``rounds`` of ``n`` opens (the first ``step`` sessions stepped once) and closes, by one raw client id or one
+    ``aerorom_client`` connection: the service's RSS (MiB) with the sessions open and 1.6 s after closing them."""
+    pid, opened, after = svc.proc.pid, [], []
+    with RawClient(svc.endpoint) as raw:
+        service = connect(svc.endpoint, timeout=30.0) if client == "aerorom" else None
+        try:
+            for _ in range(rounds):
+                if service is not None:
+                    sessions = [service.open(ROM, timeout=30.0) for _ in range(n)]
+                    for s in sessions[:step]:
+                        assert s.step(q=[1.0, 0.0, 0.0], mach=8.0).seq == 1
+                else:
+                    sessions = [raw.open(svc.instance, ROM, client="churn") for _ in range(n)]
+                    assert all("session" in s for s in sessions), sessions[-1]
+                    for s in sessions[:step]:
+                        assert raw.step(s, P.step_request(1, 0.0, [8.0], [1.0, 0.0, 0.0]))["seq"] == 1
+                opened.append(rss_mib(pid))
+                for s in sessions:
+                    if service is not None:
+                        s.close()
+                    else:
+                        assert raw.ctl(svc.instance, "close", P.session_request(s["session"]))["closed"] is True
+                time.sleep(1.6)  # the instance gives freed memory back once closes have settled (1 s)
+                after.append(rss_mib(pid))
+        finally:
+            if service is not None:
+                service.close()
+    return opened, after
+
+
 def test_oversized_puts_are_dropped_by_zenoh_before_python_holds_them_and_rss_stays_bounded(served_rom_file):
     with ServiceProcess([served_rom_file]) as svc, RawClient(svc.endpoint) as raw:
-        pid = svc.proc.pid
+        token = raw.z.liveliness().declare_token(P.Keys().alive_client("victim"))  # noqa: F841 (however long it takes)
         s = raw.open(svc.instance, ROM, client="victim")
         out = raw.z.declare_subscriber(s["keys"]["out"], zenoh.handlers.FifoChannel(1024))
-        pub = raw.z.declare_publisher(s["keys"]["in"], congestion_control=zenoh.CongestionControl.BLOCK)
         time.sleep(0.3)
         # above --max-message-bytes but below Zenoh's receive limit (4 x): answered too_large, as documented
-        pub.put(b"\x00" * (100 * 1024))
+        raw.z.put(s["keys"]["in"], b"\x00" * (100 * 1024))
         first = drain(out, 1.5)
         assert [P.decode(x.payload.to_bytes(), 1 << 20)["error"] for x in first] == ["too_large"]
-        base = rss_mib(pid)
-        big = b"\x01" * (16 * MiB)
-        peak = base
-        for i in range(60):  # ~1 GB: before the fix, RSS rose by about as much and stayed
-            pub.put(big)
-            if i % 10 == 9:
-                peak = max(peak, rss_mib(pid))
-        replies = drain(out, 2.0)
-        peak = max(peak, rss_mib(pid))
+        # ~1 GB: before the fix, RSS rose by about as much and stayed
+        base, peak, _, replies = big_puts(svc, raw, s, out, 60)
         assert replies == []  # dropped by Zenoh: never reached the service, so never answered
         r = raw.step(s, P.step_request(1, 0.0, [8.0], [1.0, 0.0, 0.0]))
         assert r["seq"] == 1, r
@@ -234,31 +273,15 @@ def test_oversized_puts_are_dropped_by_zenoh_before_python_holds_them_and_rss_st
 
 def test_opening_and_closing_sessions_in_rounds_does_not_grow_the_services_rss(served_rom_file):
     n, rounds = 300, 5
-    with ServiceProcess([served_rom_file], extra=["--max-sessions-per-client", str(n)]) as svc, \
-            RawClient(svc.endpoint) as raw:
-        pid = svc.proc.pid
-        after = []
-        opened = []
-        for k in range(rounds):
-            sids = []
-            for _ in range(n):
-                s = raw.open(svc.instance, ROM, client="churn")
-                assert "session" in s, s
-                sids.append(s["session"])
-            step = [raw.step({"keys": {"step": P.Keys().session_step(svc.instance, sid)}},
-                             P.step_request(1, 0.0, [8.0], [1.0, 0.0, 0.0])) for sid in sids[:20]]
-            assert all(r.get("seq") == 1 for r in step)
-            opened.append(rss_mib(pid))
-            for sid in sids:
-                assert raw.ctl(svc.instance, "close", P.session_request(sid))["closed"] is True
-            time.sleep(1.6)  # the instance gives freed memory back once closes have settled (1 s)
-            after.append(rss_mib(pid))
+    with ServiceProcess([served_rom_file], extra=["--max-sessions-per-client", str(n)]) as svc:
+        opened, after = churn(svc, n, rounds)
         print(f"\n{rounds} rounds of {n} opens and closes: RSS with the sessions open {[round(x, 1) for x in opened]}"
               f" MiB, after closing {[round(x, 1) for x in after]} MiB")
         # a leak of whole sessions (~30 kB each on this ROM) would add ~9 MiB a round: 36 MiB over rounds 2-5
         assert after[-1] - after[0] < 16, after
         assert opened[-1] - opened[0] < 16, opened
-        assert raw.catalogs()[svc.instance]["sessions"] == 0
+        with RawClient(svc.endpoint) as raw:
+            assert raw.catalogs()[svc.instance]["sessions"] == 0
     assert "Traceback" not in svc.log()
 
 
@@ -337,3 +360,46 @@ def test_a_client_without_a_liveliness_token_cannot_hold_idle_sessions_past_the_
     log = svc.log()
     assert f"closed session {gone['session']} (idle)" in log
     assert "Traceback" not in log
+
+
+def main(argv=None) -> int:
+    """The memory figures of docs/reliability.md ("Hostile peers") at full size, on one fresh service process each."""
+    import argparse
+
+    ap = argparse.ArgumentParser(prog="python -m tests.test_hostile_peers", description=main.__doc__)
+    ap.add_argument("--rom", default=None, help="ROM file (default: the default ROM)")
+    ap.add_argument("--puts", type=int, default=1000, help="puts of 16 MiB on a session's in key (0: skip)")
+    ap.add_argument("--sessions", type=int, default=999, help="sessions opened and closed per round")
+    ap.add_argument("--rounds", type=int, default=10, help="rounds of opens and closes (0: skip)")
+    ap.add_argument("--client", choices=("raw", "aerorom", "both"), default="both",
+                    help="who opens: one raw client id, one aerorom_client connection, or each in turn")
+    a = ap.parse_args(argv)
+    if a.rom is None:
+        from aerorom_service.defaults import ensure_default_rom
+
+        a.rom = str(ensure_default_rom())
+    quota = ["--max-sessions-per-client", str(max(1, a.sessions)), "--max-sessions", str(max(1000, a.sessions))]
+    if a.puts:
+        with ServiceProcess([a.rom], extra=quota) as svc, RawClient(svc.endpoint) as raw:
+            token = raw.z.liveliness().declare_token(P.Keys().alive_client("victim"))  # noqa: F841 (for the run)
+            s = raw.open(svc.instance, ROM, client="victim")
+            out = raw.z.declare_subscriber(s["keys"]["out"], zenoh.handlers.FifoChannel(1024))
+            time.sleep(0.3)
+            t0 = time.monotonic()
+            base, peak, after, replies = big_puts(svc, raw, s, out, a.puts)
+            print(f"{a.puts} puts of 16 MiB in {time.monotonic() - t0:.1f} s: service RSS {base:.1f} MiB before, "
+                  f"peak {peak:.1f}, after {after:.1f}; {len(replies)} answered", flush=True)
+    for client in (("raw", "aerorom") if a.client == "both" else (a.client,)) if a.rounds else ():
+        with ServiceProcess([a.rom], extra=quota) as svc:
+            start = rss_mib(svc.proc.pid)
+            t0 = time.monotonic()
+            opened, after = churn(svc, a.sessions, a.rounds, client=client)
+            print(f"{a.rounds} rounds of {a.sessions} opens and closes ({client} client, "
+                  f"{time.monotonic() - t0:.0f} s): service RSS {start:.1f} MiB at the start; "
+                  f"with the sessions open {' '.join(f'{x:.1f}' for x in opened)}; "
+                  f"after closing {' '.join(f'{x:.1f}' for x in after)}; peak {max(opened + after):.1f}", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -38,7 +38,9 @@ import threading
 from pathlib import Path
 from typing import Iterable
 
-from aerorom_client.protocol import DEFAULT_PREFIX, check_identity, check_prefix
+from aerorom_client.protocol import DEFAULT_PREFIX, MAX_MESSAGE_BYTES, check_identity, check_prefix
+
+from .config import zenoh_rx_limit
 
 __all__ = ["router_acl", "router_config", "run_router", "make_test_pki", "ALL_MESSAGES"]
 
@@ -95,8 +97,13 @@ def router_acl(services: Iterable[str], clients: Iterable[str], prefix: str = DE
 
 
 def router_config(listen: Iterable[str], root_ca: str, certificate: str, private_key: str,
-                  acl: dict | None) -> dict:
-    """A whole router configuration: router mode, scouting off, TLS with mTLS on, ``acl`` as ``access_control``."""
+                  acl: dict | None, max_message_size: int = zenoh_rx_limit(MAX_MESSAGE_BYTES)) -> dict:
+    """A whole router configuration: router mode, scouting off, TLS with mTLS on, ``acl`` as ``access_control``.
+
+    Like an instance (docs/reliability.md, "Hostile peers"), the router receives no Zenoh message larger than
+    ``max_message_size`` (the instances' receive limit for the default ``--max-message-bytes``) and no
+    shared-memory payloads, so a client's 16 MiB put is dropped at the router, not forwarded.
+    """
     listen = list(listen)
     if not listen or not all(e.startswith(("tls/", "quic/")) for e in listen):
         raise ValueError(f"a secured router listens on tls/ (or quic/) endpoints only, got {listen}")
@@ -107,7 +114,7 @@ def router_config(listen: Iterable[str], root_ca: str, certificate: str, private
         "transport": {"link": {"tls": {
             "root_ca_certificate": str(root_ca), "listen_certificate": str(certificate),
             "listen_private_key": str(private_key), "enable_mtls": True,
-        }}},
+        }, "rx": {"max_message_size": int(max_message_size)}}, "shared_memory": {"enabled": False}},
     }
     if acl is not None:
         conf["access_control"] = acl

@@ -628,7 +628,8 @@ class Service:
             with self._lock:
                 if sample.kind == zenoh.SampleKind.DELETE:
                     self._clients_alive.discard(cid)
-                    self._client_gone[cid] = time.monotonic()
+                    self._client_gone[cid] = self._last_close = time.monotonic()
+                    self._trim_due = True  # a gone client's link state in Zenoh is freed: give it back too
                 else:
                     self._clients_alive.add(cid)
                     self._client_gone.pop(cid, None)
