@@ -131,7 +131,9 @@ def _mcap_counts(files: list[Path]) -> tuple[dict[str, int], list[str]]:
             problems.append(f"{p.name}: no summary statistics")
             continue
         for cid, cnt in summary.statistics.channel_message_counts.items():
-            sid, kind = C.parse_topic(summary.channels[cid].topic)
+            ch = summary.channels[cid]
+            key, kind = C.parse_topic(ch.topic) or (None, "")
+            sid = ch.metadata.get("session", key)  # the named layout keeps the session id in the channel metadata
             if kind == "outputs" and sid is not None:
                 counts[sid] = counts.get(sid, 0) + cnt
     return counts, problems
