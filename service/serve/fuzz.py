@@ -474,6 +474,7 @@ class _Hostile:
                             f"{p}/i/*/batch", f"{p}/i/{iid}/bat$*", f"{p}/i/{iid}/ctl/cat$*", f"{p}/i/{iid}/*",
                             f"{p}/i/{iid}/ctl/open$*", f"{p}/i/*/ctl/open", f"{p}/i/{iid[:1]}$*/ctl/close"]
         self.floods = 0
+        self.sent: collections.deque = collections.deque(maxlen=4096)  # the attacker's payloads, latest last
 
     def one(self) -> tuple[str, list[str]]:
         r = self.fz.rng.random()
@@ -489,9 +490,11 @@ class _Hostile:
 
     def _payload(self) -> bytes:
         fz = self.fz
-        return fz.rng.choice([fz.valid(), b"\x80", b"\xc1", os.urandom(fz.rng.randrange(1, 40))])
+        payload = fz.rng.choice([fz.valid(), b"\x80", b"\xc1", os.urandom(fz.rng.randrange(1, 40))])
+        self.sent.append(payload)
+        return payload
 
-    def probe(self, sent: set) -> list[str]:
+    def probe(self) -> list[str]:
         """An ordinary step on the fuzz session: its reply must be the first thing the service publishes on out."""
         fz = self.fz
         payload = fz.valid()
@@ -501,9 +504,12 @@ class _Hostile:
             data = _recv(self.inbox, max(0.0, deadline - time.monotonic()))
             if data is None:
                 break
-            if data in sent:  # the attacker's own put, delivered by Zenoh to an intersecting subscriber
+            if data in self.sent:  # an attacker's put (with --hostile-out-keys), delivered by Zenoh to our subscriber
                 continue
-            reply = P.decode(data, 1 << 30)
+            try:
+                reply = P.decode(data, 1 << 30)
+            except P.ProtocolError as e:  # the service publishes only protocol messages
+                return [f"undecodable bytes on the fuzz session's out key: {e.message}"]
             if "error" in reply or reply.get("seq") != fz.next_seq:
                 return [f"the service published {reply!r:.160} before the next step's reply"]
             fz.note_reply("valid", payload, reply)
@@ -514,7 +520,7 @@ class _Hostile:
         key = self.fz.rng.choice(self.in_keys)
         payload = self._payload()
         self.evil.put(key, payload)
-        return "hostile_put_key", self.probe({payload})
+        return "hostile_put_key", self.probe()
 
     def wild_query(self) -> tuple[str, list[str]]:
         key = self.fz.rng.choice(self.query_keys)
@@ -537,7 +543,7 @@ class _Hostile:
     def oversized_put(self) -> tuple[str, list[str]]:
         payload = os.urandom(self.rx_limit + self.fz.rng.randrange(1, 65536))
         self.pub.put(payload)  # on the fuzz session's own concrete key: Zenoh drops it before the service sees it
-        return "hostile_oversized_put", self.probe(set())
+        return "hostile_oversized_put", self.probe()
 
     def session_flood(self, with_token: bool) -> tuple[str, list[str]]:
         self.floods += 1
