@@ -174,14 +174,14 @@ _ID_RE = re.compile(r"^[A-Za-z0-9_\-]{1,64}$")
 
 def check_prefix(prefix: str) -> str:
     """A key prefix: one or more chunks of ``[A-Za-z0-9_.-]``, no wildcards, no leading/trailing ``/``."""
-    if not isinstance(prefix, str) or not _PREFIX_RE.match(prefix):
+    if not isinstance(prefix, str) or not _PREFIX_RE.fullmatch(prefix):
         raise ValueError(f"key prefix must be chunks of letters, digits, '_', '.', '-' joined by '/', got {prefix!r}")
     return prefix
 
 
 def check_id(kind: str, value: str) -> str:
     """An instance, session or client id: 1-64 of ``[A-Za-z0-9_-]``."""
-    if not isinstance(value, str) or not _ID_RE.match(value):
+    if not isinstance(value, str) or not _ID_RE.fullmatch(value):
         raise ValueError(f"{kind} id must be 1-64 letters, digits, '_' or '-', got {value!r}")
     return value
 

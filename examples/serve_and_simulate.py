@@ -44,7 +44,7 @@ def _lines(stream, into: list[str]) -> None:
 
 
 def main(rom: str | None, steps: int, plot: str | None, port: int | None = None, startup_timeout: float = 900.0,
-         record: str | None = None, rerun: str | None = None, encoding: str = "msgpack",
+         record: str | None = None, rerun: str | None = None, encoding: str = "json",
          verify: bool = True) -> dict:
     """Serve, simulate, stop; returns the simulator's summary (plus ``log``, ``rrd`` and ``verified`` when recording)."""
     os.environ.setdefault("RERUN_ANALYTICS", "0")  # nothing leaves the machine
@@ -118,7 +118,7 @@ def _how_to_open(log: str | None, rrd: str | None, encoding: str) -> None:
         if encoding == "json":
             print("    Foxglove: Open local file, pick the log (json encoding: every channel decodes with its schema)")
         else:
-            print("    Foxglove: record with --record-encoding json to decode it there (msgpack shows as raw bytes)")
+            print("    Foxglove: msgpack channels show as raw bytes there: record with the default json to plot them")
         rows = [(f"aerorom replay {log}", "sessions, steps, ROMs"),
                 (f"aerorom replay {log} --verify", "exit 0 only when every output is bit-identical"),
                 (f"aerorom replay {log} --csv out/", "one CSV per session"),
@@ -139,7 +139,7 @@ if __name__ == "__main__":
     parser.add_argument("--plot", metavar="PNG", default=None)
     parser.add_argument("--port", type=int, help="listen port on 127.0.0.1 (default: a free one)")
     parser.add_argument("--record", metavar="DIR", help="record the run to an MCAP log in DIR")
-    parser.add_argument("--record-encoding", default="msgpack", choices=["msgpack", "json"])
+    parser.add_argument("--record-encoding", default="json", choices=["json", "msgpack"])
     parser.add_argument("--rerun", metavar="FILE.rrd", help="stream the run to a Rerun recording file")
     parser.add_argument("--no-verify", action="store_true", help="do not verify the log afterwards")
     args = parser.parse_args()

@@ -196,3 +196,13 @@ def test_every_error_code_is_documented_and_has_a_typed_exception():
 
 def test_no_nan_sneaks_into_a_catalog_entry():
     assert P.finite_or_none(float("nan")) is None and P.finite_or_none(2.0) == 2.0 and not math.isnan(P.finite_or_none(0.0))
+
+
+@pytest.mark.parametrize("value", ["abc\n", "abc\r\n", "a" * 65, "", "a*", "a$*"])
+def test_ids_and_prefixes_with_a_trailing_newline_or_wildcards_are_refused(value):
+    """``$`` in a regex also matches before a final newline: a peer's id "abc\\n" must not pass as "abc"."""
+    with pytest.raises(ValueError):
+        P.check_id("client", value)
+    if value.strip("\r\n") != value or "*" in value:
+        with pytest.raises(ValueError):
+            P.check_prefix(value)

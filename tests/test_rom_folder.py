@@ -119,4 +119,10 @@ def test_serve_with_a_good_and_a_bad_rom_serves_the_good_one(folder, hypersonic_
         proc.err.wait_for("cut.arom", 30)  # logged before the ready line; the reader thread may lag
         log = proc.log()
         assert "refused ROM" in log and "bad.arom" in log and "cut.arom" in log
+        from aerorom_client import connect
+
+        with connect(proc.endpoint) as service:
+            (reply,) = service.instances().values()
+        assert [r["file"] for r in reply["refused"]] == ["bad.arom", "cut.arom"]  # names, not server paths
+        assert all(str(folder) not in r["reason"] and r["reason"] for r in reply["refused"])
         assert proc.stop() == 0

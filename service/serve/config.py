@@ -115,8 +115,9 @@ def declare_serve_options(opts: Options) -> Options:
     d("record", None, types=str,
       desc="write an MCAP log of every session, step and event to this folder (docs/telemetry.md); "
            "off unless given (`--record` alone: recordings/)")
-    d("record_encoding", "msgpack", types=str, values=("msgpack", "json"),
-      desc="encoding of the MCAP log: msgpack (the wire bytes verbatim) or json (for Foxglove)")
+    d("record_encoding", "json", types=str, values=("json", "msgpack"),
+      desc="encoding of the MCAP log: json (values under their names; Foxglove and PlotJuggler read it) or "
+           "msgpack (smaller and cheaper to write; docs/decisions.md, \"Recording encoding\")")
     d("record_max_bytes", 0, types=int, check=_non_negative, check_desc="must be >= 0",
       desc="start the next MCAP file once one reaches this size in bytes (0: never)")
     d("record_max_seconds", 0.0, types=float, check=_non_negative, check_desc="must be >= 0",

@@ -150,7 +150,7 @@ class Recorders:
         return len(self.recorders)
 
 
-def make_recorders(*, record: str | None = None, rerun: Iterable[str] = (), encoding: str = "msgpack",
+def make_recorders(*, record: str | None = None, rerun: Iterable[str] = (), encoding: str = "json",
                    max_bytes: int = 0, max_seconds: float = 0.0,
                    service: Mapping[str, Any] | None = None) -> Recorders | None:
     """The recorders ``aerorom serve`` asks for: MCAP logs under ``record``, a Rerun stream to ``rerun`` targets.

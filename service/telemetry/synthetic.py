@@ -147,7 +147,7 @@ DEMO_SESSIONS = (
 )
 
 
-def record_demo(rom, out_dir, *, n: int = 400, encoding: str = "msgpack") -> tuple:
+def record_demo(rom, out_dir, *, n: int = 400, encoding: str = "json") -> tuple:
     """An MCAP log and a Rerun ``.rrd`` of a three-session synthetic run, in ``out_dir``; returns their paths."""
     from pathlib import Path
 
@@ -175,7 +175,7 @@ def main(argv=None) -> int:
     p.add_argument("rom", nargs="?", help="ROM file (.arom); default: the service's default ROM")
     p.add_argument("--out", default="recordings", help="folder to write demo.mcap and demo.rrd to (default recordings)")
     p.add_argument("-n", "--steps", type=int, default=400, help="steps per session (default 400)")
-    p.add_argument("--encoding", default="msgpack", choices=["msgpack", "json"], help="MCAP message encoding")
+    p.add_argument("--encoding", default="json", choices=["json", "msgpack"], help="MCAP message encoding")
     args = p.parse_args(argv)
     os.environ.setdefault("RERUN_ANALYTICS", "0")
     from ..rom.file import load_rom
