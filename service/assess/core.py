@@ -359,7 +359,8 @@ def _convergence(a: Assessment, levels: int, progress: bool | None) -> dict[str,
                     try:
                         rom_n = build_rom(sub, delta=dict(zip(rom.outputs, rom.delta.tolist())),
                                           kriging=cfg["kriging"].as_dict(),
-                                          settle_tol=cfg["step_response"]["settle_tol"], seed=cfg["sampling"]["seed"])
+                                          settle_tol=cfg["step_response"]["settle_tol"], seed=cfg["sampling"]["seed"],
+                                          progress=False)  # the study's own bar counts these builds
                     except ValueError:  # e.g. a Mach region left with fewer than two points
                         bar.advance()
                         continue

@@ -349,7 +349,7 @@ def adaptive_sample(
     rng = np.random.default_rng(seed)
     lb = np.log10(SMT_THETA_BOUNDS)
 
-    def fit(warm: bool) -> None:
+    def fit(warm: bool, bar: Progress | None = None) -> None:
         t = targets(x, y)
         for r, sel in enumerate(_region_masks(x, edges)):
             if sel.sum() < 2:
@@ -366,6 +366,8 @@ def adaptive_sample(
                     rows.append(mle_theta(x[sel], t[g][j, sel], starts=starts, poly=kr["poly"], power=power,
                                           nugget=kr["nugget"])[0])
                 theta[(g, r)] = np.array(rows)
+                if bar is not None:
+                    bar.advance()
 
     def search() -> tuple[SearchResult, tuple[int, int, int]]:
         best, where = None, None
@@ -385,11 +387,13 @@ def adaptive_sample(
 
     n_initial = x.shape[0]
     history: list[dict[str, Any]] = []
-    fit(warm=False)
+    with Progress(R * targets(x, y).shape[0], "adaptive sampling: initial kriging fits", enabled=progress) as bar:
+        fit(warm=False, bar=bar)
     since, n_at_fit = 0, x.shape[0]
     fresh = True
     converged = False
-    with Progress(max(budget - n_initial, 0), "adaptive sampling", enabled=progress) as bar:
+    with Progress(max(budget - n_initial, 0), "adaptive sampling: points added (up to the budget)",
+                  enabled=progress) as bar:
         while True:
             res, (g, r, j) = search()
             history.append({"points": int(x.shape[0]), "ratio": res.ratio, "group": g, "region": r,

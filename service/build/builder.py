@@ -28,6 +28,7 @@ from .. import __version__
 from ..campaign.campaign import Campaign, SourceBaseline
 from ..campaign.runner import RunSpec, default_cache_dir, run_all
 from ..fom import create_model
+from ..progress import Progress
 from ..rom.file import content_hash
 from ..rom.model import CorrectionSet, ReducedOrderModel
 from .config import BuildConfig
@@ -273,6 +274,7 @@ def build_rom(
     workers: int = 1,
     name: str | None = None,
     provenance: Mapping[str, Any] | None = None,
+    progress: bool | None = None,
 ) -> ReducedOrderModel:
     """The ROM of ``campaign``: trimmed step-response offsets, ``Q0`` table, ``delta`` and ``f_c`` surfaces."""
     campaign.validate()
@@ -328,7 +330,7 @@ def build_rom(
                 jobs.append(((source, s, r), x[sel], np.ascontiguousarray(fc[sel].T)))
     fit_kw = dict(corr=kr["corr"], poly=kr["poly"], n_start=kr["n_start"], hyper_opt=kr["hyper_opt"],
                   nugget=kr["nugget"], seed=seed)
-    fitted = _fit_all(jobs, fit_kw, workers)
+    fitted = _fit_all(jobs, fit_kw, workers, progress=progress, label="kriging fits (f_c surfaces)")
     for source in fits:
         surfaces = tuple(
             tuple(fitted[(source, s, r)] for r in range(edges.size - 1)) for s in range(S)
@@ -393,15 +395,31 @@ def _fit_one(job: tuple) -> tuple:
     return key, fit_surfaces(x, y, **kw)
 
 
-def _fit_all(jobs: list, kw: dict, workers: int) -> dict:
-    """Kriging fits of every job, in a process pool when ``workers > 1`` (each fit is seeded: same bits)."""
-    args = [(key, x, y, kw) for key, x, y in jobs]
-    if workers <= 1 or len(args) <= 1:
-        return dict(_fit_one(a) for a in args)
-    from concurrent.futures import ProcessPoolExecutor
+def _fit_all(jobs: list, kw: dict, workers: int, *, progress: bool | None = None, label: str = "kriging fits") -> dict:
+    """Kriging fits of every job, in a process pool when ``workers > 1`` (each fit is seeded: same bits).
 
-    with ProcessPoolExecutor(max_workers=min(workers, len(args))) as pool:
-        return dict(pool.map(_fit_one, args))
+    The progress bar advances as each fit completes; the result keeps the jobs' order whatever the
+    order of completion.
+    """
+    args = [(key, x, y, kw) for key, x, y in jobs]
+    with Progress(len(args), label, enabled=progress) as bar:
+        if workers <= 1 or len(args) <= 1:
+            out = {}
+            for a in args:
+                key, value = _fit_one(a)
+                out[key] = value
+                bar.advance()
+            return out
+        from concurrent.futures import ProcessPoolExecutor, as_completed
+
+        done: dict = {}
+        with ProcessPoolExecutor(max_workers=min(workers, len(args))) as pool:
+            futures = [pool.submit(_fit_one, a) for a in args]
+            for fut in as_completed(futures):
+                key, value = fut.result()
+                done[key] = value
+                bar.advance()
+        return {a[0]: done[a[0]] for a in args}
 
 
 def _with_hash(rom: ReducedOrderModel) -> ReducedOrderModel:
@@ -423,6 +441,7 @@ def build_from_config(cfg: BuildConfig, *, progress: bool | None = None) -> tupl
         workers=cfg["build"]["workers"],
         name=cfg["rom"]["name"],
         provenance={"config": cfg.as_dict(), "config_sha256": cfg_hash, "config_source": cfg.source},
+        progress=progress,
     )
     from .unsteady import attach_unsteady
 
@@ -440,6 +459,7 @@ def build_from_campaign(cfg: BuildConfig, campaign: Campaign, source: str, *,
         campaign, delta=cfg["rom"]["delta"], kriging=cfg["kriging"].as_dict(),
         settle_tol=cfg["step_response"]["settle_tol"], seed=cfg["sampling"]["seed"], name=cfg["rom"]["name"],
         workers=cfg["build"]["workers"], provenance={"config": cfg.as_dict(), "campaign_source": str(source)},
+        progress=progress,
     )
     from .unsteady import attach_unsteady
 

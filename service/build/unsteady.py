@@ -29,6 +29,7 @@ import numpy as np
 from ..online.convolution import SignedConvolution
 from ..online.unsteady_correction import EXTRA_INPUTS, SCHEMES, ResidualSet, UnsteadyCorrection, UnsteadyState, lag_functions
 from ..options import Options
+from ..progress import Progress
 from ..rom.model import ReducedOrderModel
 from .kriging import ROBUST_HYPER_OPT
 
@@ -128,7 +129,7 @@ def run_features(rom: ReducedOrderModel, resolved, conditions: np.ndarray, q: np
     return yc, qe, r, qr, v
 
 
-def _training(rom, key, cases, histories, hp, hm, extra, anchor_of):
+def _training(rom, key, cases, histories, hp, hm, extra, anchor_of, bar=None):
     """Candidate coordinates, residual targets and anchor flags per (step Mach, region).
 
     ``anchor_of[j]`` is the step Mach index case ``j`` was run at as an anchor
@@ -170,6 +171,8 @@ def _training(rom, key, cases, histories, hp, hm, extra, anchor_of):
                 Z[(s, region)].append(z)
                 T[(s, region)].append((y - q0 + rom.delta) / (yc[:, s] + rom.delta) - base)
                 A[(s, region)].append(np.full(N, anchor_of[j] == s))
+        if bar is not None:
+            bar.advance()
     return Z, T, A
 
 
@@ -223,15 +226,18 @@ def _select_per_output(rom, uc, cfg, opts, progress):
     truth = _runs(cfg, cfg.fom, rom, cases, progress, "unsteady check runs (fom)")
     cand = replace(rom, unsteady=uc).validate()
 
-    def errors_of(model, scheme):
+    def errors_of(model, scheme, bar):
         out = []
         for c, y in zip(cases, truth):
             q = c.inputs(rom.dt)
             cond = np.tile(np.asarray(c.conditions, dtype=np.float64), (len(q), 1)) if rom.conditions else None
             out.append(l1_error(Simulation(model, fc_scheme=scheme).run(cond, q).outputs, y))
+            bar.advance()
         return np.array(out)  # (n_cases, p)
 
-    l1 = {sch: errors_of(cand, sch) for sch in SCHEMES}
+    with Progress(len(cases) * len(SCHEMES), f"unsteady check: ROM runs of {'/'.join(SCHEMES)}",
+                  enabled=progress) as bar:
+        l1 = {sch: errors_of(cand, sch, bar) for sch in SCHEMES}
     mean = np.array([l1[sch].mean(axis=0) for sch in SCHEMES])  # (3, p)
     choice = tuple(SCHEMES[int(np.argmin(mean[:, k]))] for k in range(mean.shape[1]))  # first minimum: simpler
     record = {"check_runs": len(cases), "output_schemes": list(choice),
@@ -241,7 +247,8 @@ def _select_per_output(rom, uc, cfg, opts, progress):
     if rs.anchors is not None:
         # at a step Mach the linear part is exact and the seed's form may already be the best there: per output,
         # keep it at the step Mach (tapered into the region) where its own check runs say so
-        default = errors_of(replace(rom, unsteady=uc).validate(), None)
+        with Progress(len(cases), "unsteady check: ROM runs per output", enabled=progress) as bar:
+            default = errors_of(replace(rom, unsteady=uc).validate(), None, bar)
         S, R = rs.anchor_mach.shape
         keep = np.zeros((S, R, len(rom.outputs)), dtype=bool)
         at = np.array([-1 if a is None else a for a in anchor_of])
@@ -292,7 +299,8 @@ def attach_unsteady(rom: ReducedOrderModel, cfg, *, progress: bool | None = None
             if key not in rom.corrections or settings is None:
                 continue
             hist = _runs(cfg, settings, rom, cases, progress, f"unsteady training runs ({key})")
-            Z, T, A = _training(rom, key, cases, hist, hp, hm, extra, anchor_of)
+            with Progress(len(cases), f"unsteady training features ({key})", enabled=progress) as bar:
+                Z, T, A = _training(rom, key, cases, hist, hp, hm, extra, anchor_of, bar)
             edges = rom.corrections[key].region_edges
             for sr in Z:
                 if not Z[sr]:
@@ -323,14 +331,15 @@ def attach_unsteady(rom: ReducedOrderModel, cfg, *, progress: bool | None = None
                       nugget=opts["nugget"], seed=opts["seed"])
         t1 = time.perf_counter()
         workers = cfg["build"]["workers"]
-        anchors_fit = _fit_all(anchor_jobs, fit_kw, workers) if anchor_jobs else {}
+        anchors_fit = _fit_all(anchor_jobs, fit_kw, workers, progress=progress,
+                               label="unsteady kriging fits (anchors)") if anchor_jobs else {}
         for k, (zb, tb, col) in pending.items():
             # B learns what the anchor surface A (fitted at the step Mach) leaves, in the region's other runs;
             # z is clipped to the box as online
             zc = np.clip(zb, boxes[k[0]][0], boxes[k[0]][1])
             tb = tb - anchors_fit[k].predict(np.delete(zc, col, axis=1))
             jobs.append((k, zb, np.ascontiguousarray(tb.T)))
-        fitted = _fit_all(jobs, fit_kw, workers)
+        fitted = _fit_all(jobs, fit_kw, workers, progress=progress, label="unsteady kriging fits (residuals)")
         S = rom.step_machs.size
         for key in boxes:
             edges = rom.corrections[key].region_edges

@@ -137,8 +137,9 @@ class Registry:
                 refuse(p, f"ROM path {p} is neither a file nor a folder")
         if not files and not given:
             if not default_rom_path().is_file():
-                log.info("building the default ROM %s (first use; takes a while)", default_rom_path())
-            files = [ensure_default_rom(progress=False, quiet=True)]
+                log.info("building the default ROM %s (first use; takes a while; progress of each phase on stderr)",
+                         default_rom_path())
+            files = [ensure_default_rom(progress=None, quiet=True)]  # bar on a terminal, plain lines elsewhere
         roms = []
         for f in files:
             try:
