@@ -4,13 +4,117 @@ from __future__ import annotations
 
 import argparse
 import json
+import re
 import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
-__all__ = ["main", "build_parser"]
+__all__ = ["main", "build_parser", "HelpFormatter", "plain_default", "SIMULATE_OPTION_HELP"]
+
+
+_ROLE = re.compile(r":[a-z]+:`~?([^`]*)`")
+_TICKS = re.compile(r"`([^`\n]+)`")
+
+
+def strip_markup(text: str) -> str:
+    """``text`` without reStructuredText markup (double backquotes, ``:func:`x``` roles)."""
+    return _TICKS.sub(r"\1", _ROLE.sub(r"\1", text).replace("``", ""))
+
+
+def plain_default(value) -> str:
+    """A flag's default as help shows it: plain values, lists joined by spaces (never a Python repr)."""
+    if isinstance(value, (list, tuple)):
+        return " ".join(plain_default(v) for v in value)
+    if isinstance(value, bool):
+        return "on" if value else "off"
+    if isinstance(value, float):
+        return f"{value:g}"
+    return str(value)
+
+
+class HelpFormatter(argparse.HelpFormatter):
+    """The help of every ``aerorom`` parser: each flag's default shown once, plainly; no markup.
+
+    A help text that already says ``(default...`` keeps its own wording; a default of ``None``,
+    ``""``, ``[]`` or ``False`` (a switch) is not shown. Descriptions are wrapped paragraph by
+    paragraph; a paragraph with indented lines (a usage block) is kept as written.
+    """
+
+    def _fill_text(self, text, width, indent):
+        out = []
+        for para in re.split(r"\n\s*\n", strip_markup(text).strip("\n")):
+            lines = para.splitlines()
+            if any(ln.startswith((" ", "\t")) for ln in lines):
+                out.append("\n".join(indent + ln for ln in lines))
+            else:
+                out.append(super()._fill_text(" ".join(ln.strip() for ln in lines), width, indent))
+        return "\n\n".join(out)
+
+    def _get_help_string(self, action):
+        text = strip_markup(action.help or "")
+        d = action.default
+        if ("(default" in text or not action.option_strings or action.nargs == 0 or d is None
+                or d is argparse.SUPPRESS or isinstance(d, bool) or (isinstance(d, (str, list, tuple)) and not d)
+                or not isinstance(d, (str, int, float, list, tuple))):
+            return text
+        return f"{text} (default: {plain_default(d).replace('%', '%%')})"
+
+
+def _walk_parsers(parser: argparse.ArgumentParser):
+    """``parser`` and every subcommand parser below it."""
+    yield parser
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for sub in dict.fromkeys(action.choices.values()):
+                yield from _walk_parsers(sub)
+
+
+#: help of each :class:`SimulationOptions` field as an ``aerorom simulate`` flag
+SIMULATE_OPTION_HELP = {
+    "variant": "corrected = C (f_c from full-order samples), linear = D (y_conv only), B (simplified-model "
+               "samples), A (the simplified model evaluated at every step)",
+    "blend": "Mach blending: 1 or linear, 2 or nearest (seed sec. 5.4)",
+    "out_of_box": "policy when an input leaves the sampled box",
+    "fc_variance": "also write the kriging variance of f_c per output (columns fcvar_<output>, eq. 2.21)",
+    "convolution": "exact (the FIR sum) or state-space (an ERA realization of the step responses)",
+    "realization_tol": "with --convolution state-space: relative step-response error of the realization",
+    "realization_max_order": "with --convolution state-space: at most this many states per mode and sign",
+    "fc_scheme": "where f_c is looked up; aerorom info lists the schemes a ROM offers "
+                 "(default: the ROM's own)",
+}
+
+
+def _simulation_option_choices() -> dict:
+    from .online.blend import BLEND_METHODS
+    from .online.evaluator import CONVOLUTIONS, OUT_OF_BOX_POLICIES, VARIANTS
+    from .online.unsteady_correction import SCHEMES
+
+    return {"variant": list(VARIANTS), "blend": list(BLEND_METHODS), "out_of_box": list(OUT_OF_BOX_POLICIES),
+            "convolution": list(CONVOLUTIONS), "fc_scheme": list(SCHEMES)}
+
+
+def _add_simulation_options(s: argparse.ArgumentParser) -> None:
+    """One flag per :class:`SimulationOptions` field, its default and choices the declared ones."""
+    import dataclasses
+
+    from .online.evaluator import SimulationOptions
+
+    choices = _simulation_option_choices()
+    g = s.add_argument_group("session options (SimulationOptions; the same as a served session's open options)")
+    for f in dataclasses.fields(SimulationOptions):
+        flag = "--" + f.name.replace("_", "-")
+        kw: dict = {"dest": f.name, "default": f.default, "help": SIMULATE_OPTION_HELP.get(f.name, f.name)}
+        if isinstance(f.default, bool):
+            kw["action"] = "store_true"
+        else:
+            if f.name in choices:
+                kw["choices"] = choices[f.name]
+            elif isinstance(f.default, (int, float)):
+                kw["type"] = type(f.default)
+                kw["metavar"] = "N" if isinstance(f.default, int) else "X"
+        g.add_argument(flag, **kw)
 
 
 def _cmd_build(args) -> int:
@@ -52,8 +156,9 @@ def _cmd_build(args) -> int:
 
 
 def _rom_summary(rom) -> dict:
-    from .serve.registry import variants_of
+    from .serve.registry import RomEntry, variants_of
 
+    entry = RomEntry(rom.name, rom, "").describe()  # the catalog's own fields, as a served ROM lists them
     return {
         "name": rom.name,
         "content_hash": rom.content_hash,
@@ -72,6 +177,9 @@ def _rom_summary(rom) -> dict:
             for k, c in rom.corrections.items()
         },
         "variants": variants_of(rom) + (["A"] if _simplified_settings(rom) else []),  # A: offline only
+        "fc_scheme": entry["fc_scheme"],
+        "fc_schemes": entry["fc_schemes"],
+        "fc_output_schemes": entry["fc_output_schemes"],
     }
 
 
@@ -95,6 +203,8 @@ def _cmd_info(args) -> int:
     for k, c in s["corrections"].items():
         print(f"  f_c set '{k}'  regions {c['regions']}, points per (Ms, region) {c['points']}")
     print(f"  variants      {', '.join(s['variants'])}")
+    print(f"  f_c scheme    {s['fc_scheme']} (a session may ask for {', '.join(s['fc_schemes'])})")
+    print("  per output    " + ", ".join(f"{o} {sch}" for o, sch in s["fc_output_schemes"].items()))
     return 0
 
 
@@ -123,7 +233,9 @@ def _cmd_simulate(args) -> int:
     from .timeseries import read_inputs, write_outputs
 
     rom = load_rom(args.rom)
-    opts = SimulationOptions(variant=args.variant, blend=args.blend, out_of_box=args.out_of_box)
+    import dataclasses
+
+    opts = SimulationOptions(**{f.name: getattr(args, f.name) for f in dataclasses.fields(SimulationOptions)})
     fc_source = None
     if args.variant == "A":
         simplified = _simplified_settings(rom)
@@ -141,8 +253,10 @@ def _cmd_simulate(args) -> int:
     t0 = time.perf_counter()
     res = sim.run(hist.conditions, hist.q)
     elapsed = time.perf_counter() - t0
-    write_outputs(args.output, hist.t, rom.outputs, res.outputs,
-                  {"fc": res.fc, "yconv": res.y_conv, "out_of_box": res.out_of_box})
+    diagnostics = {"fc": res.fc, "yconv": res.y_conv, "out_of_box": res.out_of_box}
+    if res.fc_variance is not None:
+        diagnostics["fcvar"] = res.fc_variance
+    write_outputs(args.output, hist.t, rom.outputs, res.outputs, diagnostics)
     n_oob = int(np.count_nonzero(res.out_of_box))
     if not args.quiet:
         msg = f"{len(hist.t)} steps in {elapsed * 1e3:.1f} ms ({elapsed / len(hist.t) * 1e6:.1f} us/step) -> {args.output}"
@@ -171,7 +285,7 @@ def _cmd_truth(args) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="aerorom", description=__doc__)
+    p = argparse.ArgumentParser(prog="aerorom", description=__doc__, formatter_class=HelpFormatter)
     p.add_argument("--version", action="version", version=f"aerorom {_version()}")
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
@@ -179,10 +293,11 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("config", help="build configuration (TOML); see docs/configuration.md")
     b.add_argument("-o", "--output", required=True, help="ROM file to write (.arom)")
     b.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a config value, e.g. fom.alpha=0.5")
-    b.add_argument("--workers", type=int, default=0, help="parallel full-order runs (overrides build.workers)")
+    b.add_argument("--workers", type=int, default=0,
+                   help="parallel full-order runs and kriging fits (default: the config's build.workers)")
     b.add_argument("--executor", metavar="ADDRESS", default="",
                    help="run the full-order runs on the Dask cluster at ADDRESS (tcp://HOST:PORT) instead of a local "
-                   "process pool (overrides build.executor)")
+                   "process pool (default: the config's build.executor)")
     b.add_argument("--campaign-out", metavar="DIR", help="also write the full-order campaign as CSV files")
     b.add_argument("--campaign-in", metavar="DIR", help="build from a campaign folder (your own CFD) instead of running the model")
     b.add_argument("--max-memory", type=_size, default=None, metavar="SIZE",
@@ -194,7 +309,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="skip the preflight estimate and build whatever the config asks (docs/configuration.md)")
     b.add_argument("--estimate", action="store_true",
                    help="print the preflight estimate (memory, runs and run cache per option) and exit without building")
-    b.add_argument("-q", "--quiet", action="store_true", help="no progress bar or summary")
+    b.add_argument("-q", "--quiet", action="store_true",
+                   help="no progress or summary (progress of each phase goes to stderr: a bar on a terminal, a line "
+                   "every 5 s elsewhere; AEROROM_PROGRESS=0 turns it off)")
     b.set_defaults(func=_cmd_build)
 
     i = sub.add_parser("info", help="show a ROM's names, box, step Machs, dt")
@@ -208,13 +325,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("rom", help="ROM file (.arom)")
     s.add_argument("--inputs", required=True, help="input CSV: t, conditions, modes")
     s.add_argument("-o", "--output", required=True, help="output CSV: t, outputs, diagnostics")
-    s.add_argument("--variant", default="corrected", choices=["corrected", "linear", "A", "B", "C", "D"],
-                   help="corrected = C (f_c from full-order samples), linear = D (y_conv only), B (simplified-model "
-                   "samples), A (the simplified model evaluated at every step)")
-    s.add_argument("--blend", default="1", choices=["1", "2"], help="Mach blending: 1 linear, 2 nearest (seed sec. 5.4)")
-    s.add_argument("--out-of-box", default="clamp", choices=["clamp", "extrapolate", "error"],
-                   help="policy when an input leaves the sampled box")
     s.add_argument("-q", "--quiet", action="store_true", help="no summary line")
+    _add_simulation_options(s)
     s.set_defaults(func=_cmd_simulate)
 
     t = sub.add_parser("truth", help="run the config's full-order model on an input CSV")
@@ -236,6 +348,8 @@ def build_parser() -> argparse.ArgumentParser:
     add_replay_parser(sub)
     add_recover_parser(sub)
     add_assess_parser(sub)
+    for q in _walk_parsers(p):  # one help style for every subcommand, wherever its parser is declared
+        q.formatter_class = HelpFormatter
     return p
 
 

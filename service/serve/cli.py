@@ -29,6 +29,15 @@ def flag_of(name: str) -> str:
     return "--" + name.replace("_", "-")
 
 
+def _help_of(o) -> str:
+    """A declared option's help with its declared default shown plainly (the parser's own default is None)."""
+    from ..cli import plain_default
+
+    if "(default" in o.desc or o.default is None or o.default == "" or o.default == []:
+        return o.desc
+    return f"{o.desc} (default: {plain_default(o.default)})"
+
+
 def add_serve_parser(subparsers) -> argparse.ArgumentParser:
     """Add the ``serve`` subcommand to an ``argparse`` subparsers object."""
     s = subparsers.add_parser(
@@ -39,7 +48,7 @@ def add_serve_parser(subparsers) -> argparse.ArgumentParser:
     s.add_argument("--config", metavar="FILE",
                    help="serve options (.toml, keys named as the options) or a Zenoh configuration (.json5/.json)")
     for o in declare_serve_options(Options("serve")).declarations():
-        kw: dict = {"dest": o.name, "default": None, "help": f"{o.desc} (default: {o.default!r})"}
+        kw: dict = {"dest": o.name, "default": None, "help": _help_of(o)}  # None: not given (the file may set it)
         if o.types == (list,):  # one or more values; the flag may also be repeated
             kw.update(nargs="+", action="extend", metavar=_LIST_METAVARS.get(o.name, "ENDPOINT"))
         elif o.types is not None:
