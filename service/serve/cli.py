@@ -40,8 +40,10 @@ def _help_of(o) -> str:
 
 def add_serve_parser(subparsers) -> argparse.ArgumentParser:
     """Add the ``serve`` subcommand to an ``argparse`` subparsers object."""
+    from ..cli import HelpFormatter
+
     s = subparsers.add_parser(
-        "serve", help="serve ROMs over Zenoh until SIGINT/SIGTERM",
+        "serve", help="serve ROMs over Zenoh until SIGINT/SIGTERM", formatter_class=HelpFormatter,
         description="Serve ROMs one time step at a time over Zenoh (docs/protocol.md). "
                     "Defaults: peer mode, listen tcp/127.0.0.1:7447, no scouting, prefix 'aerorom'.",
     )
