@@ -35,12 +35,14 @@ class ServiceProcess:
     """``python -m aerorom_service.serve`` as a child process, ready when it prints its ready line."""
 
     def __init__(self, roms, port: int | None = None, *, extra: list[str] | None = None, prefix: str = "aerorom",
-                 connect: list[str] | None = None, mode: str = "peer", instance_id: str | None = None):
+                 connect: list[str] | None = None, mode: str = "peer", instance_id: str | None = None,
+                 command: list[str] | None = None, cwd: Path = ROOT, env: dict | None = None):
+        """``command``: what runs ``aerorom serve`` (default: this interpreter's module, from the checkout)."""
         self.port = port or free_port()
         self.endpoint = endpoint(self.port)
         self.prefix = prefix
-        cmd = [PY, "-m", "aerorom_service.serve", "--listen", self.endpoint, "--prefix", prefix, "--mode", mode,
-               "--log-level", "info"]
+        cmd = [*(command or [PY, "-m", "aerorom_service.serve"]), "--listen", self.endpoint, "--prefix", prefix,
+               "--mode", mode, "--log-level", "info"]
         if roms:
             cmd += ["--roms", *map(str, roms)]
         if connect:
@@ -50,8 +52,8 @@ class ServiceProcess:
         cmd += extra or []
         self.cmd = cmd
         self.stderr_path = None
-        self.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT,
-                                     env={**os.environ, "PYTHONUNBUFFERED": "1"})
+        self.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=cwd,
+                                     env={**(os.environ if env is None else env), "PYTHONUNBUFFERED": "1"})
         self.out = _Reader(self.proc.stdout)
         self.err = _Reader(self.proc.stderr)
         line = self.out.wait_for("ready", START_TIMEOUT)

@@ -27,7 +27,6 @@ import email
 import json
 import os
 import shutil
-import signal
 import subprocess
 import sys
 import sysconfig
@@ -37,9 +36,8 @@ from pathlib import Path
 
 import pytest
 
-from aerorom_service.serve.process import LineReader, free_port
 
-from .service_helpers import ROOT, START_TIMEOUT, endpoint
+from .service_helpers import ROOT, ServiceProcess
 
 pytestmark = pytest.mark.slow
 
@@ -213,33 +211,6 @@ def inside(path: str | None, venv: Path) -> bool:
     return path is not None and Path(path).resolve().is_relative_to(venv.resolve())
 
 
-class InstalledService:
-    """``aerorom serve`` of an installed venv as a child process (cwd outside the checkout), ready when it says so."""
-
-    def __init__(self, aerorom: Path, cwd: Path, args: list[str]):
-        self.endpoint = endpoint(free_port())
-        self.proc = subprocess.Popen([str(aerorom), "serve", "--listen", self.endpoint, "--log-level", "info", *args],
-                                     stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=cwd,
-                                     env=clean_env())
-        self.out, self.err = LineReader(self.proc.stdout), LineReader(self.proc.stderr)
-        try:
-            self.out.wait_for("ready", START_TIMEOUT)
-        except (TimeoutError, RuntimeError):
-            self.stop()
-            raise AssertionError(f"the installed service did not start: {''.join(self.err.lines)}") from None
-
-    def stop(self, timeout: float = 30.0) -> int:
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGTERM)
-            try:
-                self.proc.wait(timeout=timeout)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait(timeout=10)
-        self.out.join(timeout=10)
-        return self.proc.returncode
-
-
 def test_installed_wheels_serve_record_and_replay_away_from_the_checkout(wheels, served_rom_file, tmp_path):
     venv = tmp_path / "venv"
     py = make_venv(venv, [wheels["service"], wheels["client"]], [MAIN_SITE])
@@ -260,12 +231,13 @@ def test_installed_wheels_serve_record_and_replay_away_from_the_checkout(wheels,
     aerorom = venv / "bin" / "aerorom"
     rom = work / "hypersonic_small.arom"
     shutil.copyfile(served_rom_file, rom)
-    proc = InstalledService(aerorom, work, ["--roms", str(rom), "--record", str(work / "logs")])
+    proc = ServiceProcess([rom], extra=["--record", str(work / "logs")], command=[str(aerorom), "serve"], cwd=work,
+                          env=clean_env())  # the installed entry point, away from the checkout
     try:
         got = drive(py, work, proc.endpoint)
     finally:
         code = proc.stop()  # SIGTERM
-    assert code == 0, "".join(proc.err.lines)
+    assert code == 0, proc.log()
     assert inside(got["client"], venv)
     assert [s["seq"] for s in got["steps"]] == list(range(1, STEPS + 1))
     assert f"recorded {STEPS} step(s)" in "".join(proc.out.lines), proc.out.lines
