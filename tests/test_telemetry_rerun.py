@@ -22,7 +22,8 @@ import numpy as np
 import pytest
 
 from aerorom_service.online.evaluator import Simulation, SimulationOptions
-from aerorom_service.telemetry.rerun_stream import RerunStreamer, entity, fc_surfaces, parse_target
+from aerorom_service.telemetry.rerun_stream import (PALETTE, RerunStreamer, entity, fc_surfaces, output_groups,
+                                                    output_scales, parse_target, series_colors)
 from aerorom_service.telemetry.synthetic import drive
 
 os.environ["RERUN_ANALYTICS"] = "0"
@@ -93,12 +94,18 @@ def test_the_rrd_holds_every_sessions_inputs_fc_and_outputs_on_step_and_sim_time
         for group in ("outputs", "fc"):
             steps, vals = series(rows, entity(r.sid, group))
             assert sorted(zip(steps, vals)) == sorted((s, getattr(res, group).tolist()) for s, res, _ in applied)
-        steps, vals = series(rows, entity(r.sid, "inputs"))
-        want = []
-        for s, _, req in applied:
-            m = msgpack.unpackb(req)
-            want.append((s, [*m["conditions"], *m["q"]]))
-        assert sorted(zip(steps, vals)) == sorted(want)
+        for group, field in (("conditions", "conditions"), ("modes", "q")):
+            steps, vals = series(rows, entity(r.sid, "inputs", group))
+            want = [(s, list(msgpack.unpackb(req)[field])) for s, _, req in applied]
+            assert sorted(zip(steps, vals)) == sorted(want)
+        # f_c as ppm from 1, and the outputs again in their view groups
+        steps, vals = series(rows, entity(r.sid, "fc_ppm"))
+        want = sorted((s, ((res.fc - 1.0) * 1e6).tolist()) for s, res, _ in applied)
+        assert sorted(zip(steps, vals)) == want
+        for key, names in output_groups(rom.outputs, output_scales(rom)):
+            idx = [rom.outputs.index(n) for n in names]
+            steps, vals = series(rows, entity(r.sid, "outputs", key))
+            assert sorted(zip(steps, vals)) == sorted((s, res.outputs[idx].tolist()) for s, res, _ in applied)
     for ch in RrdReader(path).stream():
         if ch.entity_path.startswith("/sessions/") and ch.entity_path.endswith("/outputs") and ch.num_rows > 1:
             assert {"step", "sim_time"} <= set(ch.timeline_names)
@@ -111,7 +118,7 @@ def test_events_are_a_text_log_per_session(streamed):
     path, runs, _ = streamed
     rows = read_rrd(path)
     one = " | ".join(v[0] for _, v in rows["/" + entity("one", "events")])
-    assert "open: ROM" in one and "reset" in one and "close" in one and "out_of_box" in one
+    assert "open: corrected, blend=1" in one and "reset" in one and "close" in one and "out_of_box" in one
     two = " | ".join(v[0] for _, v in rows["/" + entity("two", "events")])
     assert "refused seq" in two and "out_of_box" in two
 
@@ -126,6 +133,8 @@ def test_surfaces_are_shown_once_per_session_and_are_the_evaluators_fc(streamed,
             (row,) = rows["/" + entity(sid, "surfaces", out)]  # static: logged once
             tensor = row[1][0]
             assert tensor["shape"] == [len(rom.modes), 9, 9] and tensor["names"][0].startswith("mode")
+            lo, hi = rom.box_lo[len(rom.conditions):], rom.box_hi[len(rom.conditions):]
+            assert all(f"{q} {a:g}..{b:g}" in tensor["names"][1] for q, a, b in zip(rom.modes, lo, hi))
             assert np.array(tensor["buffer"]).tobytes() == surf["fc"][k].tobytes()
     # the surface values are the evaluator's f_c at those inputs, bit for bit (f_c has no memory)
     opts = SESSIONS[0]["options"]
@@ -283,3 +292,174 @@ def test_grpc_targets_serve_and_connect_on_loopback_only(hypersonic_small, tmp_p
             os.killpg(viewer.pid, signal.SIGKILL)
             viewer.wait(10)
         server.close()
+
+
+# -- what the viewer shows ----------------------------------------------------------------------------
+def _blueprint_of(path) -> dict[str, dict]:
+    """The last blueprint in the .rrd: blueprint entity (``/view/ID``, ``/view/ID/PlotLegend``,
+    ``/container/ID``, ...) -> {column: its last value}."""
+    from rerun.chunk import RrdReader
+
+    reader = RrdReader(path)
+    best: dict[str, dict] = {}
+    for store in reader.blueprints():  # one per send_blueprint; the last sent holds every tab
+        props = _blueprint_props(reader, store)
+        if len(props) > len(best):
+            best = props
+    return best
+
+
+def _blueprint_props(reader, store) -> dict[str, dict]:
+    props: dict[str, dict] = {}
+    for ch in reader.stream(store=store):
+        rb = ch.to_record_batch()
+        for col in rb.schema.names:
+            if ":" not in col:  # a time or row-id column
+                continue
+            vals = [v for v in rb.column(col).to_pylist() if v is not None]
+            if vals:
+                props.setdefault(ch.entity_path, {})[col.split(":", 1)[1]] = vals[-1]
+    return props
+
+
+def _one(v):
+    return v[0] if isinstance(v, list) and len(v) == 1 else v
+
+
+def test_the_blueprint_is_read_at_a_glance(streamed, hypersonic_small):
+    """Tabs titled by ROM and options; conditions apart from modes; outputs grouped by scale; f_c in ppm;
+    legends top right; the whole run in view; a surface view per output."""
+    rom = hypersonic_small[0]
+    path, _, _ = streamed
+    props = _blueprint_of(path)
+    views = {k: v for k, v in props.items() if k.startswith("/view/") and k.count("/") == 2}
+    origins = {_one(v["space_origin"]): (k, _one(v.get("display_name")), _one(v["class_identifier"]))
+               for k, v in views.items()}
+    groups = output_groups(rom.outputs, output_scales(rom))
+    assert len(groups) >= 2 and not any({"cl", "gaf1"} <= set(g) for _, g in groups)
+    for sid in ("one", "two"):
+        want = [entity(sid, "inputs", "conditions"), entity(sid, "inputs", "modes"), entity(sid, "fc_ppm"),
+                *[entity(sid, "outputs", key) for key, _ in groups],
+                *[entity(sid, "surfaces", o) for o in rom.outputs], entity(sid, "events")]
+        missing = [w for w in want if "/" + w not in origins]
+        assert not missing, (missing, sorted(origins))
+        assert "/" + entity(sid, "inputs") not in origins and "/" + entity(sid, "outputs") not in origins
+        assert origins["/" + entity(sid, "inputs", "conditions")][1] == "conditions: mach"
+        assert origins["/" + entity(sid, "inputs", "modes")][1] == "modes: q1, q2, q3"
+    # tab titles: the ROM's name and the options, not bare session ids
+    titles = [str(_one(v.get("display_name"))) for k, v in props.items() if k.startswith("/container/")]
+    tabs = [t for t in titles if rom.name in t]
+    assert any("corrected blend 1" in t for t in tabs) and any("corrected blend 2" in t for t in tabs), titles
+    assert not any(t.startswith("session ") for t in titles)
+    # every time series view: the whole run on both timelines, its legend in the top-right corner
+    series_views = [k for k, (_, _, cls) in ((k, origins[_one(v["space_origin"])]) for k, v in views.items())
+                    if cls == "TimeSeries"]
+    assert len(series_views) == 2 * (3 + len(groups))
+    for k in series_views:
+        assert _one(props[k + "/PlotLegend"]["corner"]) == 2  # Corner2D.RightTop
+        ranges = props[k + "/VisibleTimeRanges"]["ranges"]
+        assert sorted(r["timeline"] for r in ranges) == ["sim_time", "step"]
+        assert all(r["range"]["start"] is None and r["range"]["end"] is None for r in ranges)  # infinite: all of it
+
+
+def test_output_groups_by_name_family_and_scale():
+    outs = ["cl", "cd", "cm", "gaf1", "gaf2", "gaf3"]
+    assert output_groups(outs) == [("cl_cd_cm", ["cl", "cd", "cm"]), ("gaf", ["gaf1", "gaf2", "gaf3"])]
+    # a coefficient 40x smaller than the others gets its own axis
+    got = output_groups(outs, [0.2, 0.005, 0.07, 0.09, 0.06, 0.06])
+    assert got == [("cl_cm", ["cl", "cm"]), ("cd", ["cd"]), ("gaf", ["gaf1", "gaf2", "gaf3"])]
+    assert output_groups(["y"]) == [("y", ["y"])]
+    keys = [k for k, _ in output_groups(["a b", "a/b", "f_1", "f_2"], [1, 1e-3, 1, 1])]
+    assert len(set(keys)) == len(keys) and all("/" not in k and " " not in k for k in keys)
+
+
+def test_output_groups_of_the_test_rom_keep_each_view_within_the_scale_ratio(hypersonic_small):
+    rom = hypersonic_small[0]
+    scales = dict(zip(rom.outputs, output_scales(rom)))
+    groups = output_groups(rom.outputs, scales)
+    assert sorted(n for _, g in groups for n in g) == sorted(rom.outputs)
+    assert any(g == ["gaf1", "gaf2", "gaf3"] for _, g in groups)
+    assert not any(set(g) & {"cl", "cd", "cm"} and set(g) & {"gaf1", "gaf2", "gaf3"} for _, g in groups)
+    for _, g in groups:
+        assert max(scales[n] for n in g) / min(scales[n] for n in g) <= 10
+
+
+def test_series_colours_are_stable_and_distinct_within_a_view():
+    names = ["mach", "q1", "q2", "q3", "cl", "cd", "cm", "gaf1", "gaf2", "gaf3"]
+    a, b = series_colors(names), series_colors(list(reversed(names)))
+    assert a == b  # the same in every session, whatever the order
+    assert len(set(a.values())) == len(names) and set(a.values()) <= set(PALETTE)
+
+
+def test_the_recorded_series_carry_their_colours_in_both_sessions(streamed, hypersonic_small):
+    """The SeriesLines of each session name and colour every series alike; no two alike in one entity."""
+    from rerun.chunk import RrdReader
+
+    rom = hypersonic_small[0]
+    path, _, _ = streamed
+    colours: dict[str, dict] = {"one": {}, "two": {}}
+    for ch in RrdReader(path).stream():
+        rb = ch.to_record_batch()
+        if "SeriesLines:colors" not in rb.schema.names or not ch.entity_path.startswith("/sessions/"):
+            continue
+        sid = ch.entity_path.split("/")[2]
+        names = rb.column("SeriesLines:names").to_pylist()[-1]
+        cols = rb.column("SeriesLines:colors").to_pylist()[-1]
+        assert len(set(cols)) == len(cols), ch.entity_path  # distinct within a view
+        for n, c in zip(names, cols):
+            assert colours[sid].setdefault(n, c) == c
+    assert colours["one"] and colours["one"] == colours["two"]
+    assert set(rom.outputs) <= set(colours["one"]) and "mach" in colours["one"]
+
+
+def test_surfaces_carry_a_value_range_centred_on_one(streamed, hypersonic_small):
+    from rerun.chunk import RrdReader
+
+    rom = hypersonic_small[0]
+    path, _, _ = streamed
+    seen = set()
+    for ch in RrdReader(path).stream():
+        if "/surfaces/" not in ch.entity_path:
+            continue
+        rb = ch.to_record_batch()
+        col = next(c for c in rb.schema.names if "value_range" in c)
+        lo, hi = rb.column(col).to_pylist()[-1][0] if isinstance(rb.column(col).to_pylist()[-1][0], list) \
+            else rb.column(col).to_pylist()[-1]
+        data = np.array(rb.column("Tensor:data").to_pylist()[-1][0]["buffer"])
+        assert lo < 1 < hi and abs((1 - lo) - (hi - 1)) < 1e-12
+        assert lo <= data.min() and data.max() <= hi and (data.min() - lo < 1e-12 or hi - data.max() < 1e-12)
+        seen.add(ch.entity_path.rsplit("/", 1)[1])
+    assert seen == set(rom.outputs)
+
+
+def test_an_800_step_session_arrives_in_few_large_chunks(hypersonic_small, tmp_path):
+    """Steps arriving at 100/s (the sender thread sees a few at a time) are sent in chunks of ~1 s or more:
+    before this, 800 steps made 229-237 chunks per series; measured now: 9-10 (bound 40)."""
+    from rerun.chunk import RrdReader
+
+    rom = hypersonic_small[0]
+    path = tmp_path / "paced.rrd"
+    rs = RerunStreamer([str(path)], policy="block", surfaces=False)
+
+    class Paced:
+        def session_opened(self, *a):
+            rs.session_opened(*a)
+
+        def event(self, *a):
+            rs.event(*a)
+
+        def step(self, *a):
+            rs.step(*a)
+            time.sleep(0.01)
+
+    drive(Paced(), rom, [{"sid": "paced", "options": {}, "n": 800}])
+    rs.close()
+    chunks: dict[str, int] = {}
+    rows: dict[str, int] = {}
+    for ch in RrdReader(path).stream():
+        if ch.num_rows > 1 or "Scalars:scalars" in ch.to_record_batch().schema.names:
+            chunks[ch.entity_path] = chunks.get(ch.entity_path, 0) + 1
+            rows[ch.entity_path] = rows.get(ch.entity_path, 0) + ch.num_rows
+    for group in ("outputs", "fc", "fc_ppm", "inputs/modes"):
+        p = "/" + entity("paced", group)
+        assert rows[p] == 800 and chunks[p] <= 40, (p, chunks[p])
