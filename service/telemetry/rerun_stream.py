@@ -47,7 +47,7 @@ dimension names).
 the oldest is ``chunk_secs`` old (default 1 s: the live view's latency), and
 at a reset, a close and :meth:`RerunStreamer.flush`. (The SDK's micro-batcher,
 ``RERUN_FLUSH_*``, does not merge ``send_columns`` calls: each call is a
-chunk.) 800 steps at 100 steps/s made 229-237 chunks per series before, 9
+chunk.) 800 steps at 100 steps/s made 229-237 chunks per series before, 9-10
 now.
 
 **Off the step path; may thin out.** ``step`` puts a tuple on a bounded
