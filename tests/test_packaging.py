@@ -243,6 +243,13 @@ def test_installed_wheels_serve_record_and_replay_away_from_the_checkout(wheels,
     assert f"recorded {STEPS} step(s)" in "".join(proc.out.lines), proc.out.lines
     logs = sorted((work / "logs").glob("*.mcap"))
     assert len(logs) == 1, logs
+    from mcap.reader import make_reader
+
+    with open(logs[0], "rb") as f:  # the README's plain --record: json in the named layout, what Foxglove reads
+        channels = make_reader(f).get_summary().channels.values()
+    session_channels = [c for c in channels if c.topic.startswith("/rom/")]
+    assert session_channels and all(c.message_encoding == "json" for c in channels)
+    assert any(c.topic.endswith("/s1/outputs") for c in session_channels)
     p = run([aerorom, "replay", logs[0], "--verify"], timeout=120, cwd=work, env=clean_env())
     assert p.returncode == 0
 
