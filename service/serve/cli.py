@@ -31,7 +31,7 @@ def flag_of(name: str) -> str:
 
 def _help_of(o) -> str:
     """A declared option's help with its declared default shown plainly (the parser's own default is None)."""
-    from ..cli import plain_default
+    from ..helpformat import plain_default
 
     if "(default" in o.desc or o.default is None or o.default == "" or o.default == []:
         return o.desc
@@ -40,7 +40,7 @@ def _help_of(o) -> str:
 
 def add_serve_parser(subparsers) -> argparse.ArgumentParser:
     """Add the ``serve`` subcommand to an ``argparse`` subparsers object."""
-    from ..cli import HelpFormatter
+    from ..helpformat import HelpFormatter
 
     s = subparsers.add_parser(
         "serve", help="serve ROMs over Zenoh until SIGINT/SIGTERM", formatter_class=HelpFormatter,
