@@ -22,8 +22,8 @@ import numpy as np
 import pytest
 
 from aerorom_service.online.evaluator import Simulation, SimulationOptions
-from aerorom_service.telemetry.rerun_stream import (PALETTE, RerunStreamer, entity, fc_surfaces, output_groups,
-                                                    output_scales, parse_target, series_colors)
+from aerorom_service.telemetry.rerun_stream import (PALETTE, RerunStreamer, entity, fc_surfaces, labelled_range,
+                                                    output_groups, output_scales, parse_target, series_colors)
 from aerorom_service.telemetry.synthetic import drive
 
 os.environ["RERUN_ANALYTICS"] = "0"
@@ -328,7 +328,7 @@ def _one(v):
 
 def test_the_blueprint_is_read_at_a_glance(streamed, hypersonic_small):
     """Tabs titled by ROM and options; conditions apart from modes; outputs grouped by scale; f_c in ppm;
-    legends top right; the whole run in view; a surface view per output."""
+    no legends over the data (the titles name the series); the whole run in view; a surface view per output."""
     rom = hypersonic_small[0]
     path, _, _ = streamed
     props = _blueprint_of(path)
@@ -346,6 +346,20 @@ def test_the_blueprint_is_read_at_a_glance(streamed, hypersonic_small):
         assert "/" + entity(sid, "inputs") not in origins and "/" + entity(sid, "outputs") not in origins
         assert origins["/" + entity(sid, "inputs", "conditions")][1] == "conditions: mach"
         assert origins["/" + entity(sid, "inputs", "modes")][1] == "modes: q1, q2, q3"
+        assert origins["/" + entity(sid, "fc_ppm")][1] == "f_c - 1 (ppm): " + ", ".join(rom.outputs)
+        # the modes view's y range covers the sampled box, with at least 3 labelled (power-of-ten) ticks
+        view = origins["/" + entity(sid, "inputs", "modes")][0]
+        lo, hi = _one(props[view + "/ScalarAxis"]["range"])
+        nc = len(rom.conditions)
+        assert lo <= float(np.min(rom.box_lo[nc:])) and hi >= float(np.max(rom.box_hi[nc:])), (lo, hi)
+        assert _labelled_ticks(lo, hi) >= 3, (lo, hi)
+        # an output view with an explicit range (the gaf family of this ROM) gets labelled ticks too
+        ranged = [key for key, _ in groups if "/" + entity(sid, "outputs", key) in origins
+                  and origins["/" + entity(sid, "outputs", key)][0] + "/ScalarAxis" in props]
+        assert ranged == [key for key, _ in groups if key.startswith("gaf")], ranged
+        for key in ranged:
+            lo, hi = _one(props[origins["/" + entity(sid, "outputs", key)][0] + "/ScalarAxis"]["range"])
+            assert _labelled_ticks(lo, hi) >= 3, (key, lo, hi)
     # tab titles: the ROM's name and the options, not bare session ids
     titles = [str(_one(v.get("display_name"))) for k, v in props.items() if k.startswith("/container/")]
     tabs = [t for t in titles if rom.name in t]
@@ -356,10 +370,28 @@ def test_the_blueprint_is_read_at_a_glance(streamed, hypersonic_small):
                     if cls == "TimeSeries"]
     assert len(series_views) == 2 * (3 + len(groups))
     for k in series_views:
-        assert _one(props[k + "/PlotLegend"]["corner"]) == 2  # Corner2D.RightTop
+        assert _one(props[k + "/PlotLegend"]["visible"]) is False  # the titles name the series: no legend over data
         ranges = props[k + "/VisibleTimeRanges"]["ranges"]
         assert sorted(r["timeline"] for r in ranges) == ["sim_time", "step"]
         assert all(r["range"]["start"] is None and r["range"]["end"] is None for r in ranges)  # infinite: all of it
+
+
+def _labelled_ticks(lo: float, hi: float) -> int:
+    """Multiples of the largest power of ten below the span inside ``[lo, hi]``: the viewer's labelled ticks."""
+    import math
+
+    g = 10.0 ** math.floor(math.log10(hi - lo))
+    return math.floor(hi / g) - math.ceil(lo / g) + 1
+
+
+def test_labelled_range_widens_spans_that_would_read_0_alone():
+    assert labelled_range(-60, 60) == pytest.approx((-108, 108))  # -66..66 would label "0" only
+    assert labelled_range(-0.083, 0.064) == pytest.approx((-0.108, 0.108))
+    assert labelled_range(5, 9) == pytest.approx((4.8, 9.2))  # 5, 6, 7, 8, 9 labelled: just padded
+    assert labelled_range(5, 9, always=False) is None and labelled_range(-22, 20, always=False) is None
+    for lo, hi in ((-60, 60), (-0.083, 0.064), (0, 1), (-3e-5, 7e-5), (250, 380), (-1, 1), (0.2, 0.3)):
+        a, b = labelled_range(lo, hi)
+        assert a < lo and b > hi and _labelled_ticks(a, b) >= 2, (lo, hi, a, b)
 
 
 def test_output_groups_by_name_family_and_scale():

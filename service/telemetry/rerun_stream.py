@@ -38,7 +38,9 @@ and a blueprint with one tab per session (the 16 most recently opened),
 titled by ROM, options and start time: a view each for the conditions, the
 modes, ``f_c - 1`` in ppm and each output group (the whole run in view;
 each series in the colour :func:`series_colors` gives its name, the same
-in every session; legends top right), the event log, and one tensor view
+in every session; no legends over the data: each title names its series;
+a y range where the viewer's power-of-ten ticks would label "0" alone, see
+:func:`view_y_ranges`), the event log, and one tensor view
 per output's surface (a value range set; the amplitude ranges in the
 dimension names).
 
@@ -79,7 +81,7 @@ from .interface import plain_info
 from .worker import Backlog
 
 __all__ = ["RerunStreamer", "RerunTarget", "parse_target", "fc_surfaces", "DEFAULT_PORT", "entity", "output_groups",
-           "series_colors", "output_scales", "PALETTE", "SCALE_RATIO"]
+           "series_colors", "output_scales", "PALETTE", "SCALE_RATIO", "labelled_range", "view_y_ranges"]
 
 log = logging.getLogger("aerorom.telemetry")
 
@@ -236,6 +238,66 @@ def output_scales(rom) -> np.ndarray | None:
         return None
 
 
+def labelled_range(lo: float, hi: float, *, always: bool = True) -> tuple[float, float] | None:
+    """A y range over ``[lo, hi]`` on which the viewer labels at least 3 ticks, or None (``always=False``) when
+    ``[lo, hi]`` padded by 5 % already gets them.
+
+    The viewer (egui_plot) puts its grid and labels at multiples of powers of ten only, and labels a level
+    only when its lines are at least ~20 px apart: a range of 1 to ~2.5 times a power of ten ``g`` (e.g.
+    -66..66 with ``g`` = 100) holds one multiple of ``g`` (0) and its ``g/10`` lines are too dense to label,
+    so the axis reads "0" alone. Such a range is widened outward to multiples of ``g`` (-60..60 to
+    -100..100), plus 4 % so the end ticks are inside; others are the padded ``[lo, hi]``.
+    """
+    lo, hi = float(min(lo, hi)), float(max(lo, hi))
+    if not (math.isfinite(lo) and math.isfinite(hi)):
+        return None
+    span = hi - lo or max(abs(hi), 1e-12)
+    a, b = lo - 0.05 * span, hi + 0.05 * span
+    g = 10.0 ** math.floor(math.log10(b - a))
+    if math.floor(b / g) - math.ceil(a / g) + 1 >= 3:
+        return (a, b) if always else None
+    a, b = math.floor(lo / g) * g, math.ceil(hi / g) * g
+    pad = 0.04 * (b - a)
+    return (a - pad, b + pad)
+
+
+def view_y_ranges(rom, in_groups, out_groups) -> dict[tuple[str, str], tuple[float, float]]:
+    """The explicit y ranges of the time-series views, ``{("inputs" | "outputs", key): (lo, hi)}``.
+
+    Modes: the ROM's sampled box of the group's modes (:func:`labelled_range`): the view does not rescale
+    as the run goes, and excursions outside the box show as such. Outputs: only where the magnitudes the ROM
+    gives the group (``Q0`` plus the step responses at the box's amplitudes, :func:`output_scales`) would
+    leave the axis with fewer than 3 labelled ticks; other views follow their data.
+    """
+    out: dict[tuple[str, str], tuple[float, float]] = {}
+    if rom is None:
+        return out
+    try:
+        lo, hi = np.asarray(rom.box_lo, float), np.asarray(rom.box_hi, float)
+        nc = len(rom.conditions)
+        for key, cols, _ in in_groups:
+            if cols and min(cols) >= nc:  # a modes group
+                r = labelled_range(float(lo[cols].min()), float(hi[cols].max()))
+                if r is not None:
+                    out[("inputs", key)] = r
+        scales = output_scales(rom)
+        if scales is not None:
+            q0 = np.asarray(rom.q0_values, float)
+            dev = scales - np.abs(q0).max(axis=0)
+            pos = {n: i for i, n in enumerate(rom.outputs)}
+            for key, names in out_groups:
+                idx = [pos[n] for n in names if n in pos]
+                if not idx:
+                    continue
+                r = labelled_range(float((q0[:, idx].min(axis=0) - dev[idx]).min()),
+                                   float((q0[:, idx].max(axis=0) + dev[idx]).max()), always=False)
+                if r is not None:
+                    out[("outputs", key)] = r
+    except Exception as e:
+        log.warning("rerun: no explicit y ranges (%s)", e)
+    return out
+
+
 def _stem(name: str) -> str:
     return re.sub(r"[\W_]*\d+$", "", name)
 
@@ -326,7 +388,7 @@ def _short_hash(h: Any) -> str:
 
 class _Session:
     __slots__ = ("sid", "inputs", "outputs", "last_seq", "last_t", "last_mask", "skipped_shown", "surfaces", "info",
-                 "in_groups", "out_groups", "colors", "title", "buf", "buf_rows", "buf_since")
+                 "in_groups", "out_groups", "colors", "title", "buf", "buf_rows", "buf_since", "y_ranges")
 
     def __init__(self, sid: str, info: dict):
         self.sid = sid
@@ -341,6 +403,7 @@ class _Session:
         self.in_groups: list = []
         self.out_groups: list = []
         self.colors: dict = {}
+        self.y_ranges: dict = {}  # ("inputs" | "outputs", group key) -> (lo, hi) of the view's y axis
         self.title = f"session {sid}"
         self.buf: list = []  # (seqs, ts, X or None, fc, Q) per handled batch, not yet sent
         self.buf_rows = 0
@@ -461,6 +524,7 @@ class RerunStreamer:
         s.in_groups = _input_groups(plain, rom)
         s.out_groups = output_groups(s.outputs, scales)
         s.colors = series_colors(s.inputs + s.outputs)
+        s.y_ranges = view_y_ranges(rom, s.in_groups, s.out_groups)
         when = time.strftime("%H:%M:%S", time.localtime(opened_at if opened_at is not None else time.time()))
         s.title = f"{plain.get('rom_name') or plain.get('rom_id') or 'ROM'} | {_options_text(opts, short=True)} | {when}"
 
@@ -508,16 +572,22 @@ class RerunStreamer:
         sid = s.sid
         whole_run = [rrb.VisibleTimeRange(tl, start=rrb.TimeRangeBoundary.infinite(), end=rrb.TimeRangeBoundary.infinite())
                      for tl in ("step", "sim_time")]
-        legend = rrb.PlotLegend(corner=rrb.Corner2D.RightTop, visible=True)
 
-        def plot(path: str, name: str):
-            return rrb.TimeSeriesView(origin="/" + path, name=name, plot_legend=legend, time_ranges=whole_run)
+        # every title names its series (in the order the lines are coloured): no legend over the latest data
+        legend = rrb.PlotLegend(corner=rrb.Corner2D.RightTop, visible=False)
 
-        inputs = [plot(entity(sid, "inputs", key), f"{key.replace('_', ' ')}: {', '.join(names)}")
+        def plot(path: str, name: str, y_range=None):
+            axis = rrb.ScalarAxis(range=y_range, zoom_lock=False) if y_range is not None else None
+            return rrb.TimeSeriesView(origin="/" + path, name=name, plot_legend=legend, time_ranges=whole_run,
+                                      axis_y=axis)
+
+        inputs = [plot(entity(sid, "inputs", key), f"{key.replace('_', ' ')}: {', '.join(names)}",
+                       s.y_ranges.get(("inputs", key)))
                   for key, _, names in s.in_groups]
         if s.outputs:
-            inputs.append(plot(entity(sid, "fc_ppm"), "f_c - 1 (ppm)"))
-        outputs = [plot(entity(sid, "outputs", key), "outputs: " + ", ".join(names)) for key, names in s.out_groups]
+            inputs.append(plot(entity(sid, "fc_ppm"), "f_c - 1 (ppm): " + ", ".join(s.outputs)))
+        outputs = [plot(entity(sid, "outputs", key), "outputs: " + ", ".join(names),
+                        s.y_ranges.get(("outputs", key))) for key, names in s.out_groups]
         from rerun.blueprint.encodings import TextLogColumn
 
         columns = rrb.TextLogColumns(text_log_columns=[TextLogColumn("LogLevel"), TextLogColumn("Body"),
