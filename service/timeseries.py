@@ -12,8 +12,8 @@ Output: ``t``, then one column per output holding the full value
 Every number is written as Python's ``repr`` (the shortest text that reads
 back to the same bits).
 
-Reading takes numpy's C parser (``np.loadtxt``) on a well-formed file; a file
-it refuses, or one with a non-finite value, is read again row by row by the
+Reading takes a C parser on a well-formed file (pyarrow's multithreaded CSV
+reader from 8 MiB on, numpy's ``np.loadtxt`` below); a file they refuse, or one with a non-finite value, is read again row by row by the
 ``csv`` module, which gives the same values and names the row and column of
 the first bad field (``python -m aerorom_service.timeseries --bench N`` times
 both readers).
@@ -116,6 +116,10 @@ def _parse_fast(path: Path, text: str, expected: list[str]) -> np.ndarray | None
     if '"' in first or not first.replace(",", "").strip():
         return None
     cols = _columns(path, [h.strip() for h in first.split(",")], expected)
+    if len(text) >= _ARROW_MIN_CHARS:
+        data = _parse_arrow(text, len(expected))
+        if data is not None:
+            return data if cols == list(range(len(expected))) else data[:, cols]
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # "input contained no data": the row reader says it better
@@ -128,6 +132,39 @@ def _parse_fast(path: Path, text: str, expected: list[str]) -> np.ndarray | None
     if data.shape[0] == 0 or data.shape[1] != len(expected) or not np.isfinite(data).all():
         return None
     return data if cols == list(range(len(expected))) else data[:, cols]
+
+
+#: files from this size on are parsed by pyarrow's multithreaded CSV reader (below it, its import costs more than
+#: ``np.loadtxt`` needs for the whole file)
+_ARROW_MIN_CHARS = 8 << 20
+
+
+def _parse_arrow(text: str, k: int) -> np.ndarray | None:
+    """``(N, k)`` float64 by pyarrow's CSV reader (correctly rounded, like ``float``), or ``None`` when it refuses.
+
+    pyarrow comes with rerun-sdk; only a plain file reaches here and anything it does not read as exactly ``k``
+    finite float64 columns goes back to ``np.loadtxt`` and the row reader.
+    """
+    try:
+        import pyarrow as pa
+        from pyarrow import csv as pacsv
+    except ImportError:
+        return None
+    names = [f"c{i}" for i in range(k)]
+    try:
+        table = pacsv.read_csv(
+            pa.py_buffer(text.encode("utf-8")),
+            read_options=pacsv.ReadOptions(skip_rows=1, column_names=names),
+            parse_options=pacsv.ParseOptions(delimiter=",", quote_char=False, newlines_in_values=False),
+            convert_options=pacsv.ConvertOptions(column_types={n: pa.float64() for n in names},
+                                                 strings_can_be_null=False, null_values=[]),
+        )
+    except (pa.ArrowInvalid, pa.ArrowTypeError, ValueError):
+        return None
+    if table.num_columns != k or table.num_rows == 0 or any(c.null_count for c in table.columns):
+        return None
+    data = np.column_stack([c.to_numpy() for c in table.columns])
+    return data if np.isfinite(data).all() else None
 
 
 def _parse_rows(path: Path, text: str, expected: list[str]) -> np.ndarray:

@@ -15,6 +15,16 @@ NAMES = ["t", "mach", "q1", "q2"]
 DT = 0.5
 
 
+@pytest.fixture(autouse=True, params=["loadtxt", "arrow"])
+def c_parser(request, monkeypatch):
+    """Every test here runs with each C parser: ``np.loadtxt`` (small files) and pyarrow's (files from 8 MiB on)."""
+    from aerorom_service import timeseries
+
+    if request.param == "arrow":
+        monkeypatch.setattr(timeseries, "_ARROW_MIN_CHARS", 0)
+    return request.param
+
+
 def rows_text(header, rows, end="\n"):
     return end.join([",".join(header), *(",".join(r) for r in rows)]) + end
 
@@ -154,3 +164,15 @@ def test_writer_bytes_unchanged_and_round_trip(tmp_path):
     assert back.tobytes() == table.tobytes()
     write_outputs(tmp_path / "empty.csv", t[:0], ["a"], np.zeros((0, 1)))
     assert (tmp_path / "empty.csv").read_bytes() == b"t,a\r\n"
+
+
+def test_the_arrow_parser_reads_plain_files_to_the_same_bits_and_refuses_the_rest(tmp_path):
+    from aerorom_service.timeseries import _parse_arrow
+
+    data = history(400, seed=3)
+    text = rows_text(NAMES, [[repr(v) for v in row] for row in data.tolist()])
+    got = _parse_arrow(text, len(NAMES))
+    assert got is not None and got.tobytes() == data.tobytes()  # correctly rounded, like float()
+    for bad in ("nan", "inf", "", "1e", "0x10", '"1"'):
+        assert _parse_arrow(rows_text(NAMES, [["0.5", "8", bad, "1"]]), len(NAMES)) is None, bad
+    assert _parse_arrow(rows_text(NAMES, [["0.5", "8", "1"]]), len(NAMES)) is None  # a short row
