@@ -292,7 +292,6 @@ def build_rom(
 
     nc = len(campaign.conditions)
     corrections: dict[str, CorrectionSet] = {}
-    delta_arr = None
     settled_p, settled_m = plus[:, :, -1], minus[:, :, -1]  # (S, m, p)
     fits = {}
     for source, (x, y) in sorted(campaign.samples.items()):
@@ -306,10 +305,9 @@ def build_rom(
         qp, qm = np.maximum(q, 0.0), np.maximum(-q, 0.0)
         y_lin = np.einsum("ni,sip->snp", qp, sp) + np.einsum("ni,sip->snp", qm, sm)  # (S, n, p)
         fits[source] = (x, y_nonlin, y_lin)
-    if delta_arr is None:
-        all_lin = np.concatenate([f[2].reshape(-1, len(campaign.outputs)) for f in fits.values()]) if fits else np.zeros((0, len(campaign.outputs)))
-        all_nl = np.concatenate([f[1] for f in fits.values()]) if fits else np.zeros((0, len(campaign.outputs)))
-        delta_arr = choose_delta(delta, campaign.outputs, all_lin, all_nl)
+    all_lin = np.concatenate([f[2].reshape(-1, len(campaign.outputs)) for f in fits.values()]) if fits else np.zeros((0, len(campaign.outputs)))
+    all_nl = np.concatenate([f[1] for f in fits.values()]) if fits else np.zeros((0, len(campaign.outputs)))
+    delta_arr = choose_delta(delta, campaign.outputs, all_lin, all_nl)
     if has_mach:
         lo_m, hi_m = campaign.box_lo[0], campaign.box_hi[0]
         inner = sorted(float(e) for e in kr["region_edges"] if lo_m < float(e) < hi_m)

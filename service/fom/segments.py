@@ -111,12 +111,8 @@ def _wing_option_names() -> tuple[str, ...]:
 def _single_thread_blas():
     """One BLAS thread for the small (~200 x 200) kriging factorizations: threaded OpenBLAS on a busy
     machine is orders of magnitude slower for them (threadpoolctl comes with smt's scikit-learn)."""
-    try:
-        from threadpoolctl import threadpool_limits
-    except ImportError:  # pragma: no cover - optional
-        import contextlib
+    from threadpoolctl import threadpool_limits
 
-        return contextlib.nullcontext()
     return threadpool_limits(limits=1, user_api="blas")
 
 

@@ -124,14 +124,6 @@ def _real_basis(poles: np.ndarray, N: int) -> np.ndarray:
     return np.hstack(cols) if cols else np.zeros((N - 1, 0))
 
 
-def _state_scale(poles: np.ndarray) -> np.ndarray:
-    """``|lambda|`` per real state (both states of a pair share it)."""
-    out = []
-    for lam in poles:
-        out += [abs(lam)] if lam.imag == 0.0 else [abs(lam)] * 2
-    return np.array(out)
-
-
 def _tail_bound(poles: np.ndarray, coef: np.ndarray, N: int) -> float:
     """Upper bound of ``|e_hat[n]|`` for every ``n >= N`` (scaled; ``coef`` states x channels; the data are 0 there)."""
     if coef.shape[0] == 0:
@@ -316,12 +308,8 @@ def realize(step_plus: np.ndarray, step_minus: np.ndarray, tol: float = 1e-6, *,
 
 def _single_thread_blas():
     """One BLAS thread: the SVDs are small, and threaded OpenBLAS on a busy machine is far slower for them."""
-    try:
-        from threadpoolctl import threadpool_limits
-    except ImportError:  # pragma: no cover - optional
-        import contextlib
+    from threadpoolctl import threadpool_limits
 
-        return contextlib.nullcontext()
     return threadpool_limits(limits=1, user_api="blas")
 
 

@@ -381,10 +381,6 @@ class Service:
     def __exit__(self, *exc) -> None:
         self.stop()
 
-    @property
-    def session_count(self) -> int:
-        return len(self._sessions)
-
     # -- threads ----------------------------------------------------------------
     def _guard(self, name: str, loop) -> None:
         while not self._stopping.is_set():

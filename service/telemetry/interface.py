@@ -31,14 +31,12 @@ from typing import Any, Iterable, Mapping, Protocol, runtime_checkable
 
 import numpy as np
 
-__all__ = ["Recorder", "StepResultLike", "session_info", "Recorders", "make_recorders", "EVENT_KINDS", "STEP_FIELDS"]
+__all__ = ["Recorder", "StepResultLike", "session_info", "Recorders", "make_recorders", "EVENT_KINDS"]
 
 log = logging.getLogger("aerorom.telemetry")
 
 #: the kinds of ``Recorder.event`` (``open`` is ``session_opened``; ``out_of_box`` is derived from steps)
 EVENT_KINDS = ("open", "close", "reset", "error", "out_of_box")
-#: the per-output arrays of a step result, as recorded on the corrections channel
-STEP_FIELDS = ("fc", "y_conv", "y_lin", "y_corr", "q0")
 
 
 class StepResultLike(Protocol):
