@@ -25,6 +25,7 @@ import numpy as np
 from ..rom.model import ReducedOrderModel
 from .blend import BLEND_METHODS, MachBlend
 from .convolution import SignedConvolution
+from .kriging import ThreadWorkspaces
 from .statespace import StateSpaceConvolution, rom_realization
 from .unsteady_correction import SCHEMES, UnsteadyState, fc_many as _uc_fc_many, resolve_scheme
 
@@ -192,11 +193,8 @@ class Simulation:
         self._x_eval = np.zeros(self._nc + self._m)
         self._x_row = np.zeros(self._nc + self._m)  # step()'s input row: scratch, nothing keeps it
         self._fc_s = np.zeros(self._p)
-        self._work = {}
-        if self._corr is not None:
-            for per_region in self._corr.surfaces:
-                for surf in per_region:
-                    self._work[id(surf)] = surf.workspace()
+        self._work = ThreadWorkspaces(() if self._corr is None else
+                                      (surf for per_region in self._corr.surfaces for surf in per_region))
         self._ylin_s = np.zeros((S, self._p))
         self._tmp = np.zeros(self._p)
         self._var_s = np.zeros(self._p)

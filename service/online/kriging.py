@@ -20,13 +20,14 @@ and inside a batch differ by that much too. ``rounding_scale`` returns it.
 
 from __future__ import annotations
 
+import threading
 from dataclasses import dataclass
-from typing import Any, Mapping
+from typing import Any, Iterable, Mapping
 
 import numpy as np
 from scipy import linalg
 
-__all__ = ["KrigingSurfaces", "KrigingWorkspace", "POLYS", "CORRS", "FORMAT_VERSION"]
+__all__ = ["KrigingSurfaces", "KrigingWorkspace", "ThreadWorkspaces", "POLYS", "CORRS", "FORMAT_VERSION"]
 
 POLYS = ("constant", "linear")
 CORRS = ("squar_exp", "abs_exp", "pow_exp")
@@ -65,6 +66,33 @@ class KrigingWorkspace:
         self.arg = np.zeros((p, n))
         self.ftmp = np.zeros((p, k))
         self.acc = np.zeros(p)
+
+
+_THREAD = threading.local()
+
+
+class ThreadWorkspaces:
+    """``{id(surface): KrigingWorkspace}`` for ``surfaces``, each the calling thread's own.
+
+    A workspace is scratch (``predict_into`` writes every buffer it reads; ``f[0]``
+    stays 1), so one per surface and thread serves every evaluator of that thread
+    with the same bits: sessions of one ROM then share them instead of holding
+    ~300 kB each on the default ROM (docs/reliability.md, "Hostile peers"). Keyed by
+    the surface's shape too, since an id may later belong to another surface.
+    """
+
+    __slots__ = ("_shapes",)
+
+    def __init__(self, surfaces: Iterable["KrigingSurfaces"]):
+        self._shapes = {id(s): s._shape for s in surfaces}
+
+    def __getitem__(self, key: int) -> KrigingWorkspace:
+        shape = self._shapes[key]
+        pool = _THREAD.__dict__.setdefault("workspaces", {})
+        w = pool.get((key, shape))
+        if w is None:
+            w = pool[(key, shape)] = KrigingWorkspace(*shape)
+        return w
 
 
 def _as_float_array(name: str, value: Any, ndim: int) -> np.ndarray:

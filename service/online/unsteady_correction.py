@@ -45,7 +45,7 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
-from .kriging import KrigingSurfaces
+from .kriging import KrigingSurfaces, ThreadWorkspaces
 
 __all__ = [
     "SCHEMES",
@@ -429,12 +429,8 @@ class UnsteadyState:
             self._z0 = np.zeros(d_z)
             p = self.residual.surfaces[0][0].n_outputs
             self._res_a, self._res_b = np.zeros(p), np.zeros(p)
-            self._work = {}
-            for grid in (self.residual.surfaces, self.residual.anchors or ()):
-                for row in grid:
-                    for surf in row:
-                        if surf is not None:
-                            self._work[id(surf)] = surf.workspace()
+            self._work = ThreadWorkspaces(surf for grid in (self.residual.surfaces, self.residual.anchors or ())
+                                          for row in grid for surf in row if surf is not None)
             if self.residual.anchors is not None:
                 self._keep = np.delete(np.arange(d_z), self.residual.mach_index)
                 self._za, self._za0 = np.zeros(d_z - 1), np.zeros(d_z - 1)

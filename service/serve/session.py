@@ -35,7 +35,6 @@ import numpy as np
 from aerorom_client import protocol as P
 
 from ..online.evaluator import FIELDS, InputError, OutOfBoxError, Simulation, SimulationOptions, step_many
-from ..online.kriging import KrigingWorkspace
 from ..online.statespace import RealizationError
 from .registry import RomEntry
 
@@ -49,45 +48,6 @@ _perf = time.perf_counter
 _ROW = {f: k for k, f in enumerate(FIELDS)}
 
 
-_threads = threading.local()
-
-
-class _ThreadWorkspaces:
-    """Stands in for a :class:`Simulation`'s ``{id(surface): KrigingWorkspace}``: the calling thread's own workspace.
-
-    A kriging workspace is scratch (``predict_into`` writes every buffer it
-    reads, ``f[0]`` stays 1), so one per surface *and thread* is enough
-    (kriging.py: "one per caller thread"), and the bits are the same. Each
-    session holding its own costs ~300 kB on the default ROM (its
-    'augmented' residual surfaces), ~300 MB for 1,000 sessions; shared, a
-    few kB each (docs/reliability.md, "Hostile peers").
-    """
-
-    __slots__ = ("_shapes",)
-
-    def __init__(self, work: dict):
-        # (n, d, p, k) of each surface's workspace, from its buffers: dx (d, n), ftmp (p, k)
-        self._shapes = {key: (w.dx.shape[1], w.dx.shape[0], w.ftmp.shape[0], w.ftmp.shape[1])
-                        for key, w in work.items()}
-
-    def __getitem__(self, key: int) -> KrigingWorkspace:
-        shape = self._shapes[key]
-        pool = _threads.__dict__.setdefault("workspaces", {})
-        w = pool.get((key, shape))  # the shape too: an id may be reused by another surface later
-        if w is None:
-            w = pool[(key, shape)] = KrigingWorkspace(*shape)
-        return w
-
-
-def _share_workspaces(sim: Simulation) -> None:
-    """Swap ``sim``'s per-session kriging workspaces for per-thread ones (left alone if their layout changed)."""
-    for owner in (sim, getattr(sim, "_uc", None)):
-        work = getattr(owner, "_work", None)
-        if (type(work) is dict and work and all(type(w) is KrigingWorkspace for w in work.values())
-                and all(hasattr(w, "dx") and hasattr(w, "ftmp") for w in work.values())):
-            owner._work = _ThreadWorkspaces(work)
-
-
 def make_simulation(entry: RomEntry, options: dict) -> Simulation:
     """The session's :class:`Simulation`; :class:`aerorom_client.protocol.ProtocolError` ``bad_option`` if refused
     (a bad option, a variant this ROM lacks, or a state-space realization that cannot meet ``realization_tol``)."""
@@ -99,7 +59,7 @@ def make_simulation(entry: RomEntry, options: dict) -> Simulation:
             realization_max_order=options.get("realization_max_order", 64),
             fc_scheme=options.get("fc_scheme"),
         )
-        sim = Simulation(entry.rom, opts)
+        return Simulation(entry.rom, opts)
     except RealizationError as e:
         raise P.ProtocolError(
             P.ErrorCode.BAD_OPTION.value,
@@ -108,8 +68,6 @@ def make_simulation(entry: RomEntry, options: dict) -> Simulation:
         ) from None
     except ValueError as e:
         raise P.ProtocolError(P.ErrorCode.BAD_OPTION.value, f"{e}; this ROM's variants: {entry.describe()['variants']}") from None
-    _share_workspaces(sim)
-    return sim
 
 
 class ServedSession:
