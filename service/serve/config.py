@@ -17,6 +17,7 @@ from typing import Any
 from aerorom_client.protocol import DEFAULT_ENDPOINT, DEFAULT_PREFIX, MAX_MESSAGE_BYTES, check_id, check_prefix
 
 from ..options import OptionError, Options
+from ..telemetry import channels as C
 
 __all__ = ["ServeConfig", "declare_serve_options", "ConfigFileError", "zenoh_rx_limit", "RX_LIMIT_FACTOR"]
 
@@ -115,7 +116,7 @@ def declare_serve_options(opts: Options) -> Options:
     d("record", None, types=str,
       desc="write an MCAP log of every session, step and event to this folder (docs/telemetry.md); "
            "off unless given (`--record` alone: recordings/)")
-    d("record_encoding", "json", types=str, values=("json", "msgpack"),
+    d("record_encoding", C.DEFAULT_ENCODING, types=str, values=C.ENCODINGS,
       desc="encoding of the MCAP log: json (values under their names; Foxglove and PlotJuggler read it) or "
            "msgpack (smaller and cheaper to write; docs/decisions.md, \"Recording encoding\")")
     d("record_max_bytes", 0, types=int, check=_non_negative, check_desc="must be >= 0",

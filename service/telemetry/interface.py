@@ -31,6 +31,8 @@ from typing import Any, Iterable, Mapping, Protocol, runtime_checkable
 
 import numpy as np
 
+from . import channels as C
+
 __all__ = ["Recorder", "StepResultLike", "session_info", "Recorders", "make_recorders", "EVENT_KINDS"]
 
 log = logging.getLogger("aerorom.telemetry")
@@ -148,7 +150,7 @@ class Recorders:
         return len(self.recorders)
 
 
-def make_recorders(*, record: str | None = None, rerun: Iterable[str] = (), encoding: str = "json",
+def make_recorders(*, record: str | None = None, rerun: Iterable[str] = (), encoding: str = C.DEFAULT_ENCODING,
                    max_bytes: int = 0, max_seconds: float = 0.0,
                    service: Mapping[str, Any] | None = None) -> Recorders | None:
     """The recorders ``aerorom serve`` asks for: MCAP logs under ``record``, a Rerun stream to ``rerun`` targets.

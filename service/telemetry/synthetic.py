@@ -17,6 +17,7 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
+from . import channels as C
 from .interface import Recorder, session_info
 
 __all__ = ["drive", "DrivenSession", "schedule"]
@@ -147,7 +148,7 @@ DEMO_SESSIONS = (
 )
 
 
-def record_demo(rom, out_dir, *, n: int = 400, encoding: str = "json") -> tuple:
+def record_demo(rom, out_dir, *, n: int = 400, encoding: str = C.DEFAULT_ENCODING) -> tuple:
     """An MCAP log and a Rerun ``.rrd`` of a three-session synthetic run, in ``out_dir``; returns their paths."""
     from pathlib import Path
 
@@ -175,7 +176,7 @@ def main(argv=None) -> int:
     p.add_argument("rom", nargs="?", help="ROM file (.arom); default: the service's default ROM")
     p.add_argument("--out", default="recordings", help="folder to write demo.mcap and demo.rrd to (default recordings)")
     p.add_argument("-n", "--steps", type=int, default=400, help="steps per session (default 400)")
-    p.add_argument("--encoding", default="json", choices=["json", "msgpack"], help="MCAP message encoding")
+    p.add_argument("--encoding", default=C.DEFAULT_ENCODING, choices=C.ENCODINGS, help="MCAP message encoding")
     args = p.parse_args(argv)
     os.environ.setdefault("RERUN_ANALYTICS", "0")
     from ..rom.file import load_rom
