@@ -305,7 +305,8 @@ class ReducedLikelihood:
         live = np.ptp(x_norm, axis=0) > 0.0 if n else np.zeros(d, dtype=bool)
         self.F = np.ones((n, 1)) if poly == "constant" else np.hstack([np.ones((n, 1)), x_norm[:, live]])
         self.nugget = float(nugget)
-        self.n, self.d, self.p = n, d, self.F.shape[1]
+        self.n, self.d = n, d
+        self._dist_extended = None  # self.dist as longdouble, made on the first gradient_extended
         self._eye = np.eye(n)
 
     def __call__(self, u: np.ndarray) -> tuple[float, np.ndarray]:
@@ -324,11 +325,10 @@ class ReducedLikelihood:
         Yt = linalg.solve_triangular(C, self.y, lower=True, check_finite=False)
         beta = linalg.solve_triangular(G, Q.T @ Yt, check_finite=False)
         rho = Yt - Ft @ beta
-        dof = self.n
-        sigma2 = float(rho @ rho) / dof
+        sigma2 = float(rho @ rho) / self.n
         if not (sigma2 > 0.0 and np.isfinite(sigma2)):
             return np.inf, np.zeros(self.d)
-        L = -dof * np.log10(sigma2) - 2.0 * float(np.sum(np.log10(np.diag(C))))
+        L = -self.n * np.log10(sigma2) - 2.0 * float(np.sum(np.log10(np.diag(C))))
         alpha = linalg.solve_triangular(C.T, rho, lower=False, check_finite=False)
         Rinv = linalg.cho_solve((C, True), self._eye, check_finite=False)
         M = self.dist * R  # (d, n, n), zero on the diagonal
@@ -347,7 +347,9 @@ class ReducedLikelihood:
         ld = np.longdouble
         n = self.n
         theta = ld(10.0) ** np.asarray(u, dtype=ld)
-        dist = self.dist.astype(ld)
+        if self._dist_extended is None:
+            self._dist_extended = self.dist.astype(ld)
+        dist = self._dist_extended
         R = np.exp(-np.einsum("k,kij->ij", theta, dist))
         R[np.diag_indices(n)] = ld(1.0) + ld(self.nugget)
         L = np.zeros_like(R)
