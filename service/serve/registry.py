@@ -14,6 +14,7 @@ file is valid does loading fail.
 from __future__ import annotations
 
 import logging
+import os
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterable
@@ -170,9 +171,19 @@ class Registry:
     def catalog(self) -> list[dict]:
         return [dict(d) for d in self._descriptions]
 
-    def refused_catalog(self) -> list[dict]:
-        """The refused files as ``[{"path": ..., "reason": ...}]`` (msgpack/JSON-friendly), in load order."""
-        return [{"path": r.path, "reason": r.reason} for r in self.refused]
+    def refused_catalog(self, *, for_peers: bool = False) -> list[dict]:
+        """The refused files as ``[{"path": ..., "reason": ...}]`` (msgpack/JSON-friendly), in load order.
+
+        ``for_peers``: what the catalog reply tells other machines, ``[{"file": name, "reason": ...}]`` with the
+        file's name in place of its path (peers learn no server paths).
+        """
+        if not for_peers:
+            return [{"path": r.path, "reason": r.reason} for r in self.refused]
+        out = []
+        for r in self.refused:
+            name = os.path.basename(str(r.path)) or str(r.path)
+            out.append({"file": name, "reason": str(r.reason).replace(str(r.path), name)[:600]})
+        return out
 
     def find(self, key: str) -> RomEntry | None:
         """The entry whose id, content hash, or (unambiguous) name is ``key``."""

@@ -672,7 +672,7 @@ class Service:
             "sessions": len(self._sessions),
             "max_sessions": self.config.max_sessions,
             "roms": self.registry.catalog(),
-            **({"refused": _refused_files(self.registry)} if self.registry.refused else {}),
+            **({"refused": self.registry.refused_catalog(for_peers=True)} if self.registry.refused else {}),
         }
 
     def _op_open(self, msg: dict) -> dict:
@@ -789,12 +789,3 @@ class Service:
         if reason != "shutdown":  # a shutdown keeps it, for a resume after the restart
             self._drop_snapshot(sess.sid)
         log.info("closed session %s (%s) after %d step(s)", sess.sid, reason, sess.steps_applied)
-
-
-def _refused_files(registry) -> list[dict]:
-    """The ROM files this instance refused, by file name (peers learn no server paths) and why."""
-    out = []
-    for r in registry.refused:
-        name = os.path.basename(str(r.path)) or str(r.path)
-        out.append({"file": name, "reason": str(r.reason).replace(str(r.path), name)[:600]})
-    return out
