@@ -31,6 +31,7 @@ from dataclasses import dataclass
 from typing import Any, Mapping
 
 import numpy as np
+from threadpoolctl import threadpool_limits
 
 from ..options import Options
 from .interface import FullOrderModel, ModelInfo
@@ -106,14 +107,6 @@ def _wing_option_names() -> tuple[str, ...]:
     opts = Options("wing")
     AgardWing._declare_options(AgardWing.__new__(AgardWing), opts)
     return tuple(opt.name for opt in opts.declarations())
-
-
-def _single_thread_blas():
-    """One BLAS thread for the small (~200 x 200) kriging factorizations: threaded OpenBLAS on a busy
-    machine is orders of magnitude slower for them (threadpoolctl comes with smt's scikit-learn)."""
-    from threadpoolctl import threadpool_limits
-
-    return threadpool_limits(limits=1, user_api="blas")
 
 
 @dataclass(frozen=True)
@@ -281,7 +274,7 @@ class MethodOfSegments(FullOrderModel):
         key = self._memo_key()
         with _FIT_LOCK:
             if key not in _FIT_MEMO:
-                with _single_thread_blas():
+                with threadpool_limits(limits=1, user_api="blas"):  # small factorizations: threads only contend
                     _FIT_MEMO[key] = self._fit()
             self._surfaces = _FIT_MEMO[key]
         return self._surfaces

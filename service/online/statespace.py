@@ -42,6 +42,7 @@ import weakref
 from dataclasses import dataclass
 
 import numpy as np
+from threadpoolctl import threadpool_limits
 
 from .convolution import SignedConvolution
 
@@ -174,7 +175,7 @@ def realize_transient(H: np.ndarray, tol: float, max_order: int = 64) -> SystemF
         # order 0: the transient is the feedthrough alone (exact when L <= 2)
         return finish(empty, np.zeros((0, C)), err0, 0, np.zeros(0))
 
-    with _single_thread_blas():
+    with threadpool_limits(limits=1, user_api="blas"):  # small factorizations: threads only contend
         return _era(es, target, tol, max_order, finish, err0, empty)
 
 
@@ -304,13 +305,6 @@ def realize(step_plus: np.ndarray, step_minus: np.ndarray, tol: float = 1e-6, *,
             raise RealizationError(f"mode {r.mode} ({r.sign} step): the realization of order {r.order} steps to "
                                    f"relative error {r.error:.3g}, above {r.tol:g}")
     return real
-
-
-def _single_thread_blas():
-    """One BLAS thread: the SVDs are small, and threaded OpenBLAS on a busy machine is far slower for them."""
-    from threadpoolctl import threadpool_limits
-
-    return threadpool_limits(limits=1, user_api="blas")
 
 
 def _realize_modes(sp, sm, tol, max_order, strict, fits, reports) -> None:
