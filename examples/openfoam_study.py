@@ -177,19 +177,6 @@ def store_validation(folder: Path, rom, val: dict) -> None:
 REFERENCE_CASES, REFERENCE_STEPS = (0, 1), 400  # the fixed runs whose ROM outputs every machine must reproduce
 
 
-def stored_validation_cases(folder: Path = CAMPAIGN):
-    """The stored OpenFOAM validation runs: ``(cases, truth)``."""
-    from aerorom_service.validation import SinusoidCase
-
-    data = np.load(folder / "validation.npz", allow_pickle=False)
-    truth = data["truth"]
-    n = truth.shape[1]
-    cases = [SinusoidCase(tuple(c), tuple(a), tuple(w), n, tuple(o) if any(o) else (), tuple(p) if any(p) else ())
-             for c, a, w, o, p in zip(*(data[k].tolist() for k in ("conditions", "amplitudes", "omegas", "offsets",
-                                                                   "phases")))]
-    return cases, truth
-
-
 def write_stored_reference(folder: Path, outputs, cases, l1: dict, linf: dict) -> None:
     """validation.json (the errors of each variant) and the reference outputs of the ROM the stored campaign builds.
 
@@ -220,10 +207,10 @@ def write_stored_reference(folder: Path, outputs, cases, l1: dict, linf: dict) -
 
 def restore_stored(folder: Path = CAMPAIGN) -> dict:
     """Recompute validation.json and the reference outputs from the stored campaign and runs (no OpenFOAM)."""
-    from aerorom_service.validation import errors, simulate_cases
+    from aerorom_service.validation import errors, read_validation_runs, simulate_cases
 
     rom = rom_from_stored_campaign(folder)
-    cases, truth = stored_validation_cases(folder)
+    cases, truth = read_validation_runs(folder / "validation.npz")
     l1, linf = {}, {}
     for v in ("C", "B", "D"):
         l1[v], linf[v] = errors(simulate_cases(rom, cases, variant=v), list(truth))

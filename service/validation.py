@@ -203,3 +203,14 @@ def errors(hist: Sequence[np.ndarray], truth: Sequence[np.ndarray]) -> tuple[np.
     """L1 and Linf (eqs. 2.19-2.20) of each history against its truth: two ``(n_cases, p)`` arrays."""
     return (np.array([l1_error(h, t) for h, t in zip(hist, truth)]),
             np.array([linf_error(h, t) for h, t in zip(hist, truth)]))
+
+
+def read_validation_runs(path: str | Path) -> tuple[list[SinusoidCase], np.ndarray]:
+    """Sinusoidal cases and their truth ``(n_cases, n_steps, p)`` from a stored ``validation.npz`` (no pickle)."""
+    data = np.load(path, allow_pickle=False)
+    truth = data["truth"]
+    n = truth.shape[1]
+    cases = [SinusoidCase(tuple(c), tuple(a), tuple(w), n, tuple(o) if any(o) else (), tuple(p) if any(p) else ())
+             for c, a, w, o, p in zip(*(data[k].tolist() for k in ("conditions", "amplitudes", "omegas", "offsets",
+                                                                   "phases")))]
+    return cases, truth

@@ -64,13 +64,9 @@ def test_the_rom_reproduces_the_stored_reference_outputs_within_the_cross_machin
 
 
 def _validation_cases():
-    from aerorom_service.validation import SinusoidCase
+    from aerorom_service.validation import read_validation_runs
 
-    data = np.load(CAMPAIGN / "validation.npz", allow_pickle=False)
-    n = data["truth"].shape[1]
-    return [SinusoidCase(tuple(c), tuple(a), tuple(w), n, tuple(o) if any(o) else (), tuple(p) if any(p) else ())
-            for c, a, w, o, p in zip(*(data[k].tolist() for k in ("conditions", "amplitudes", "omegas", "offsets",
-                                                                  "phases")))]
+    return read_validation_runs(CAMPAIGN / "validation.npz")[0]
 
 
 def test_the_cfd_rom_matches_the_stored_openfoam_validation_runs(cfd_rom):
