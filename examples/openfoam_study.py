@@ -202,7 +202,6 @@ def write_stored_reference(folder: Path, outputs, cases, l1: dict, linf: dict) -
         "mean_linf": {v: linf[v].mean(0).tolist() for v in linf},
         "reference": {"variant": "C", "cases": list(REFERENCE_CASES), "n_steps": REFERENCE_STEPS,
                       "rom_hash_on_writer": rom_hash, "writer": machine_provenance()}}, indent=1) + "\n")
-    (folder / "rom_hash.txt").unlink(missing_ok=True)
 
 
 def restore_stored(folder: Path = CAMPAIGN) -> dict:
