@@ -23,17 +23,17 @@ demo: $(STAMP)
 	$(BIN)/python examples/demo.py --out docs/figures --steps 4000 --recordings recordings
 
 test: $(STAMP)
-	$(BIN)/python -m pytest -q -x --durations=10
+	$(BIN)/python -m pytest -q -x -n 2 --durations=10
 
 bench: $(STAMP)
-	$(BIN)/python -m aerorom_service.bench --out docs/benchmarks.md
+	$(BIN)/python -m tools.bench --out docs/benchmarks.md
 
 fuzz: $(STAMP)
-	$(BIN)/python -m aerorom_service.serve.fuzz --messages 100000 --seed 1
+	$(BIN)/python -m tools.fuzz --messages 100000 --seed 1
 
 # 100 sessions x 100,000 steps against one recording service (docs/reliability.md#soak); ~20-30 min on 2 cores
 soak: $(STAMP)
-	$(BIN)/python -m aerorom_service.serve.soak --sessions 100 --steps 100000 --json recordings/soak.json --figure docs/figures/soak_rss.png
+	$(BIN)/python -m tools.soak --sessions 100 --steps 100000 --json recordings/soak.json --figure docs/figures/soak_rss.png
 
 # Debian's OpenFOAM (only the CFD full-order model needs it; about 20 s, ~510 MB); a no-op when present
 openfoam:

@@ -17,10 +17,10 @@ import numpy as np
 
 def main(rom_path: str, config: str, n_cases: int = 24, n_steps: int = 2500, plot: str | None = None,
          workers: int = 2, seed: int = 7) -> dict:
-    from aerorom_service.build.config import load_config
-    from aerorom_service.metrics import error_table
+    from aerorom_service.offline.config import load_config
+    from aerorom_service.assess.metrics import error_table
     from aerorom_service.rom.file import load_rom
-    from aerorom_service.validation import compare, errors, simulate_cases, sinusoid_cases
+    from aerorom_service.assess.validation import compare, errors, simulate_cases, sinusoid_cases
     from aerorom_service.campaign.runner import default_cache_dir
 
     rom = load_rom(rom_path)

@@ -72,8 +72,8 @@ def copy_fig(work: Path, name: str, fig: str, dest: str) -> str:
 
 def adaptive_counts(repeats: int, n_lhs: int = 20) -> dict:
     """The seed's repetition of the sampling-point determination (100 times there): counts per LHS seed."""
-    from aerorom_service.build.builder import run_campaign
-    from aerorom_service.build.config import load_config
+    from aerorom_service.offline.builder import run_campaign
+    from aerorom_service.offline.config import load_config
 
     counts, added, secs, drivers = [], [], [], {}
     for seed in range(1, repeats + 1):
@@ -279,7 +279,7 @@ def compose(counts, multi, multi_ad, multi_simp, sweeps, ms_amp, ms_freq, figs, 
           f"| range | - | {min(c['counts'])}-{max(c['counts'])} |",
           f"| seconds per repetition (oracle, search, refits) | - | {np.mean(c['seconds']):.0f} |", ""]
     L += ["Counts per seed: " + ", ".join(map(str, c["counts"])) + ".", ""]
-    L += ["How the maximum of s^2 is found (`service/build/adaptive.py`): s^2/sigma^2 (eq. 2.21) on a scrambled "
+    L += ["How the maximum of s^2 is found (`service/offline/adaptive.py`): s^2/sigma^2 (eq. 2.21) on a scrambled "
           "Sobol cloud of 4096 points plus the 16 box corners, then SLSQP with the analytic gradient from the 4 best "
           "mutually distant cloud points; `tests/test_adaptive.py` checks that this reaches the maximum of a "
           "501 x 501 brute-force grid. The rule is applied to the largest ratio over all f_c surfaces (every output, "

@@ -158,8 +158,8 @@ def restrict_outputs(c):
 
 def campaign_for(name: str, plan: Plan, work: Path, log: Log):
     """(config, campaign restricted to OUTPUTS), the campaign cached in ``work/campaigns``."""
-    from aerorom_service.build.builder import run_campaign
-    from aerorom_service.build.config import load_config
+    from aerorom_service.offline.builder import run_campaign
+    from aerorom_service.offline.config import load_config
     from aerorom_service.campaign.campaign import read_campaign, write_campaign
 
     cfg = load_config(CONFIG, config_overrides(ROMS[name], plan))
@@ -187,7 +187,7 @@ def subset(x: np.ndarray, y: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray
 def rom_for(label: str, campaign, cfg, work: Path, log: Log, *, n_points: int | None = None,
             sources=("fom", "simplified"), region_edges=None):
     """The ROM of ``campaign`` from its first ``n_points`` samples of ``sources``; cached in ``work/roms``."""
-    from aerorom_service.build.builder import build_rom
+    from aerorom_service.offline.builder import build_rom
     from aerorom_service.rom.file import load_rom, save_rom
 
     samples = {s: subset(*campaign.samples[s], n_points or len(campaign.samples[s][0])) for s in sources}
@@ -288,7 +288,7 @@ def truth(settings, cases, workers: int) -> list[np.ndarray]:
     """The model's histories of ``OUTPUTS`` for every case (cached, parallel runner)."""
     from aerorom_service.campaign.runner import default_cache_dir
     from aerorom_service.fom import create_model
-    from aerorom_service.validation import truth_runs
+    from aerorom_service.assess.validation import truth_runs
 
     model = create_model(dict(settings))
     cols = [model.info.outputs.index(o) for o in OUTPUTS]
@@ -315,7 +315,7 @@ def rom_runs(rom, cases, variant: str, *, blend: str = "1", mos=None) -> list[np
 
 
 def l1_linf(hist, tr) -> tuple[np.ndarray, np.ndarray]:
-    from aerorom_service.validation import errors
+    from aerorom_service.assess.validation import errors
 
     return errors(hist, tr)
 
@@ -332,7 +332,7 @@ def reduced_frequency(mach: float, omega: float, a_inf: float, b: float) -> floa
 # -- the studies ------------------------------------------------------------------------------------
 def study_ch4(plan: Plan, work: Path, log: Log, figs: Path) -> dict:
     from aerorom_service.fom import create_model
-    from aerorom_service.validation import sinusoid_cases
+    from aerorom_service.assess.validation import sinusoid_cases
 
     out: dict = {"sides": {}}
     examples = {}
@@ -380,7 +380,7 @@ def study_ch4(plan: Plan, work: Path, log: Log, figs: Path) -> dict:
 
 def study_setA(plan: Plan, work: Path, log: Log, cache: dict) -> dict:
     from aerorom_service.fom import create_model
-    from aerorom_service.validation import sinusoid_cases
+    from aerorom_service.assess.validation import sinusoid_cases
 
     out = {}
     for side, name, seed in (("sub", "a_sub", 21), ("super", "a_super", 22)):
@@ -420,7 +420,7 @@ def frequency_tests(plan: Plan, cache: dict) -> dict:
     """Sec. 4.2.2 / table 4.2: mode 1 alone, d1 = 20, omega = 60.3 .. 5 x 60.3 rad/s, at Mach 0.9 and 1.1 with
     Ms = Msim (the chapter 5 ROMs' step responses at 0.9 and 1.1)."""
     from aerorom_service.fom import create_model
-    from aerorom_service.validation import make_case
+    from aerorom_service.assess.validation import make_case
 
     out = {}
     for side, name, M in (("sub", "a_sub", 0.9), ("super", "a_super", 1.1)):
@@ -444,8 +444,8 @@ def frequency_tests(plan: Plan, cache: dict) -> dict:
 
 
 def study_setB(plan: Plan, work: Path, log: Log, cache: dict) -> dict:
-    from aerorom_service.build.sampling import latin_hypercube
-    from aerorom_service.validation import make_case
+    from aerorom_service.offline.sampling import latin_hypercube
+    from aerorom_service.assess.validation import make_case
 
     t0 = time.perf_counter()
     lo = np.array([-50.0, -35.0, -30.0, *[OMEGA_CH5[0]] * 3])
@@ -478,8 +478,8 @@ def full_range_rom(plan: Plan, work: Path, log: Log):
     """Sec. 5.4's ROM over Mach 0.3-3.0: step responses at table 5.2's Machs plus 1.7, surfaces split at
     0.9, 1 and 1.1, each region kriged from the samples of the ROM that covers it (the chapter 5
     sub/supersonic ROMs and the chapter 4 transonic pair, ROM C)."""
-    from aerorom_service.build.builder import run_campaign
-    from aerorom_service.build.config import load_config
+    from aerorom_service.offline.builder import run_campaign
+    from aerorom_service.offline.config import load_config
     from aerorom_service.campaign.campaign import read_campaign, write_campaign
 
     parts = [campaign_for(n, plan, work, log) for n in ("a_sub", "ch4_sub", "ch4_super", "a_super")]
@@ -496,8 +496,8 @@ def full_range_rom(plan: Plan, work: Path, log: Log):
 
 
 def study_range(plan: Plan, work: Path, log: Log, cache: dict) -> dict:
-    from aerorom_service.build.sampling import latin_hypercube
-    from aerorom_service.validation import make_case
+    from aerorom_service.offline.sampling import latin_hypercube
+    from aerorom_service.assess.validation import make_case
 
     t0 = time.perf_counter()
     cfg, camp, rom = full_range_rom(plan, work, log)
@@ -554,7 +554,7 @@ def study_climb(plan: Plan, work: Path, log: Log, cache: dict, figs: Path) -> di
     path.parent.mkdir(parents=True, exist_ok=True)
     save_rom(rom, path)
     t, mach, q, d, w = climb_inputs(plan, rom.dt)
-    from aerorom_service.build.config import load_config
+    from aerorom_service.offline.config import load_config
 
     fom = create_model(load_config(CONFIG).fom)
     cols = [fom.info.outputs.index(o) for o in OUTPUTS]
@@ -587,8 +587,8 @@ def study_climb(plan: Plan, work: Path, log: Log, cache: dict, figs: Path) -> di
             code = service.wait(timeout=10)
     out = {"endpoint": endpoint, "exit_code": code, "steps": int(len(t)), "d": d.tolist(), "omega": w.tolist(),
            "ms": rom.step_machs.tolist(), "methods": {}}
-    from aerorom_service.build.builder import q0_at
-    from aerorom_service.metrics import l1_error, linf_error
+    from aerorom_service.offline.builder import q0_at
+    from aerorom_service.assess.metrics import l1_error, linf_error
 
     q0 = q0_at(rom.q0_machs, rom.q0_values, mach)
     for method, s in served.items():

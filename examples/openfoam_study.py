@@ -110,8 +110,8 @@ def deformation_check(settings: dict, mach: float, n_steps: int) -> dict:
 
 
 def campaign_and_rom(config: Path, overrides: list[str], campaign_dir: Path | None):
-    from aerorom_service.build.builder import build_from_config
-    from aerorom_service.build.config import load_config
+    from aerorom_service.offline.builder import build_from_config
+    from aerorom_service.offline.config import load_config
     from aerorom_service.campaign.campaign import write_campaign
 
     cfg = load_config(config, overrides)
@@ -125,7 +125,7 @@ def campaign_and_rom(config: Path, overrides: list[str], campaign_dir: Path | No
 
 def validate(rom, cfg, n_cases: int, n_steps: int, omega: tuple[float, float], workers: int, seed: int) -> dict:
     from aerorom_service.campaign.runner import default_cache_dir
-    from aerorom_service.validation import compare, sinusoid_cases, truth_runs
+    from aerorom_service.assess.validation import compare, sinusoid_cases, truth_runs
 
     cases = sinusoid_cases(rom, n_cases, omega=omega, n_steps=n_steps, seed=seed)
     t0 = time.perf_counter()
@@ -136,7 +136,7 @@ def validate(rom, cfg, n_cases: int, n_steps: int, omega: tuple[float, float], w
     scheme = rom.unsteady.scheme if getattr(rom, "unsteady", None) is not None else "steady"
     if scheme != "steady":  # the seed's own steady f_c on the same surfaces, for the comparison with its tables
         from aerorom_service.online.evaluator import Simulation, SimulationOptions
-        from aerorom_service.validation import errors
+        from aerorom_service.assess.validation import errors
 
         hist = [Simulation(rom, SimulationOptions(variant="C", fc_scheme="steady")).run(
             np.tile(np.array(c.conditions), (c.n_steps, 1)), c.inputs(rom.dt)).outputs for c in cases]
@@ -186,9 +186,9 @@ def write_stored_reference(folder: Path, outputs, cases, l1: dict, linf: dict) -
     import tempfile
     from dataclasses import replace
 
-    from aerorom_service.build.builder import machine_provenance
+    from aerorom_service.offline.builder import machine_provenance
     from aerorom_service.rom.file import save_rom
-    from aerorom_service.validation import simulate_cases
+    from aerorom_service.assess.validation import simulate_cases
 
     rom = rom_from_stored_campaign(folder)
     ref_cases = [replace(cases[i], n_steps=REFERENCE_STEPS) for i in REFERENCE_CASES]
@@ -206,7 +206,7 @@ def write_stored_reference(folder: Path, outputs, cases, l1: dict, linf: dict) -
 
 def restore_stored(folder: Path = CAMPAIGN) -> dict:
     """Recompute validation.json and the reference outputs from the stored campaign and runs (no OpenFOAM)."""
-    from aerorom_service.validation import errors, read_validation_runs, simulate_cases
+    from aerorom_service.assess.validation import errors, read_validation_runs, simulate_cases
 
     rom = rom_from_stored_campaign(folder)
     cases, truth = read_validation_runs(folder / "validation.npz")
@@ -219,8 +219,8 @@ def restore_stored(folder: Path = CAMPAIGN) -> dict:
 
 def rom_from_stored_campaign(folder: Path = CAMPAIGN):
     """``aerorom build examples/openfoam_halfdiamond.toml --campaign-in examples/campaigns/openfoam_halfdiamond``."""
-    from aerorom_service.build.builder import build_from_campaign
-    from aerorom_service.build.config import load_config
+    from aerorom_service.offline.builder import build_from_campaign
+    from aerorom_service.offline.config import load_config
     from aerorom_service.campaign.campaign import read_campaign
 
     return build_from_campaign(load_config(CONFIG), read_campaign(folder), "examples/campaigns/openfoam_halfdiamond")

@@ -52,8 +52,8 @@ WING_FULL_OMEGAS = (100.0, 250.0, 400.0)
 
 # -- running ---------------------------------------------------------------------------------------
 def build(config: str, overrides: list[str]):
-    from aerorom_service.build.builder import build_from_config
-    from aerorom_service.build.config import load_config
+    from aerorom_service.offline.builder import build_from_config
+    from aerorom_service.offline.config import load_config
 
     t0 = time.perf_counter()
     rom, campaign = build_from_config(load_config(ROOT / config, overrides), progress=False)
@@ -62,9 +62,9 @@ def build(config: str, overrides: list[str]):
 
 def evaluate(rom, settings, cases, keep=(), truth=None):
     """L1/Linf ``(n_cases, p)`` per scheme, and the histories of the cases in ``keep``."""
-    from aerorom_service.metrics import l1_error, linf_error
+    from aerorom_service.assess.metrics import l1_error, linf_error
     from aerorom_service.online.evaluator import Simulation
-    from aerorom_service.validation import truth_runs
+    from aerorom_service.assess.validation import truth_runs
 
     truth = truth_runs(settings, rom.conditions, cases, progress=False) if truth is None else truth
     out = {"l1": {s: [] for s in SCHEMES}, "linf": {s: [] for s in SCHEMES}}
@@ -125,7 +125,7 @@ def family(name, config, overrides, rom, campaign, seconds, cases, ks, work, kee
 
 def wing_full_families(work: Path, quick: bool) -> dict:
     """The shipped Mach 0.3-3 wing ROM (examples/agard_wing.toml): sweeps between and beyond its step Machs, LHS."""
-    from aerorom_service.validation import make_case, sinusoid_cases
+    from aerorom_service.assess.validation import make_case, sinusoid_cases
 
     over = ["unsteady.n_runs=12", "unsteady.n_points=150"] if quick else []
     rom, camp, sec = build(WING_FULL, over)
@@ -147,7 +147,7 @@ def openfoam_family(work: Path) -> dict:
     sys.path.insert(0, str(ROOT / "examples"))
     from openfoam_study import CAMPAIGN, rom_from_stored_campaign
 
-    from aerorom_service.validation import SinusoidCase
+    from aerorom_service.assess.validation import SinusoidCase
 
     t0 = time.perf_counter()
     rom = rom_from_stored_campaign()
@@ -175,7 +175,7 @@ def wing_k(mach: float, omega: float) -> float:
 
 
 def run_all(work: Path, quick: bool) -> dict:
-    from aerorom_service.validation import make_case, sinusoid_cases
+    from aerorom_service.assess.validation import make_case, sinusoid_cases
 
     res: dict = {"quick": quick, "families": {}}
     fam = res["families"]
@@ -677,7 +677,7 @@ inputs), and a streamed run, a batch (`run`), a `step_many` batch and a served r
 * Online: `service/online/unsteady_correction.py` (lag functions, per-run state, lookups); the evaluator calls it
   from `Simulation` and `step_many` (`SimulationOptions.fc_scheme`: `None` = the ROM's own scheme, or `"steady"`,
   `"lagged"`, `"augmented"`). Run snapshots (`Simulation.state`, served-session snapshots) carry its state.
-* Offline: `service/build/unsteady.py`, build section `[unsteady]` (`docs/configuration.md`). A build without
+* Offline: `service/offline/unsteady.py`, build section `[unsteady]` (`docs/configuration.md`). A build without
   training frequencies (`omega`) gets `"lagged"`: it costs no full-order run, and in the measurements below it is
   better than the seed's form or the same in most families (not everywhere: sec. 4). With `omega`,
   `scheme = "augmented"` adds the training and check runs and chooses per output. The shipped configurations use

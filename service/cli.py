@@ -71,8 +71,8 @@ def _add_simulation_options(s: argparse.ArgumentParser) -> None:
 
 
 def _cmd_build(args) -> int:
-    from .build.builder import build_from_config
-    from .build.config import load_config
+    from .offline.builder import build_from_config
+    from .offline.config import load_config
     from .campaign.campaign import write_campaign
     from .rom.file import save_rom
 
@@ -83,7 +83,7 @@ def _cmd_build(args) -> int:
         cfg["build"]["executor"] = args.executor
     if args.estimate or not args.no_preflight:
         # before any full-order run: refuse what the machine (or --max-memory / --max-runs) cannot take
-        from .build.preflight import check, estimate
+        from .offline.preflight import check, estimate
 
         est = estimate(cfg, campaign_in=bool(args.campaign_in))
         if args.estimate:
@@ -92,7 +92,7 @@ def _cmd_build(args) -> int:
         check(est, max_memory=args.max_memory, max_runs=args.max_runs)
     t0 = time.perf_counter()
     if args.campaign_in:
-        from .build.builder import build_from_campaign
+        from .offline.builder import build_from_campaign
         from .campaign.campaign import read_campaign
 
         campaign = read_campaign(args.campaign_in)
@@ -195,7 +195,7 @@ def _cmd_simulate(args) -> int:
         if simplified is None:
             raise RomError(f"{args.rom}: variant A evaluates the simplified model at every step, "
                            "but this ROM records none (its config had no [simplified] section)")
-        from .build.direct import DirectCorrection
+        from .offline.direct import DirectCorrection
 
         fc_source = DirectCorrection(rom, simplified)
     try:
@@ -220,7 +220,7 @@ def _cmd_simulate(args) -> int:
 
 
 def _cmd_truth(args) -> int:
-    from .build.config import load_config
+    from .offline.config import load_config
     from .fom import create_model
     from .timeseries import read_inputs, write_outputs
 
@@ -307,7 +307,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _size(text: str) -> int:
-    from .build.preflight import parse_size
+    from .offline.preflight import parse_size
 
     try:
         return parse_size(text)
@@ -334,7 +334,7 @@ def _version() -> str:
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    from .build.config import ConfigError
+    from .offline.config import ConfigError
     from .campaign.campaign import CampaignError
     from .online.evaluator import InputError
     from .options import OptionError

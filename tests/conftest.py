@@ -25,8 +25,8 @@ def run_cache(tmp_path_factory) -> Path:
 
 
 def build(config: Path, overrides: list[str], cache: Path):
-    from aerorom_service.build.builder import build_from_config
-    from aerorom_service.build.config import load_config
+    from aerorom_service.offline.builder import build_from_config
+    from aerorom_service.offline.config import load_config
 
     cfg = load_config(config, [*overrides, f"build.cache_dir='{cache}'"])
     return build_from_config(cfg, progress=False)
@@ -72,8 +72,8 @@ WING_STEP_MACHS = [0.3, 0.9, 1.05, 1.1, 1.7, 3.0]  # seed table 5.2 plus 1.7 (fi
 def wing_rom(run_cache):
     """A small ROM C of examples/agard_wing.toml over Mach 0.3-3 (split at 1), step Machs WING_STEP_MACHS;
     full-order samples only (no simplified model): (rom, campaign)."""
-    from aerorom_service.build.builder import build_from_config
-    from aerorom_service.build.config import load_config
+    from aerorom_service.offline.builder import build_from_config
+    from aerorom_service.offline.config import load_config
 
     over = ["sampling.n_lhs=16", "sampling.n_zero=6", f"step_response.machs={WING_STEP_MACHS}", "kriging.n_start=1",
             "build.workers=1", f"build.cache_dir='{run_cache}'", "unsteady.scheme='lagged'"]  # no training runs here

@@ -69,7 +69,7 @@ class NsProcess:
     """A process in a namespace, in its own process group, stdout/stderr collected by line readers."""
 
     def __init__(self, ns: str, cmd: list[str], *, stdin: bool = False, env: dict | None = None):
-        from aerorom_service.serve.process import LineReader
+        from tools.service_process import LineReader
 
         self.ns, self.cmd = ns, cmd
         self.p = subprocess.Popen(["ip", "netns", "exec", ns, *cmd], cwd=ROOT, text=True, start_new_session=True,

@@ -19,8 +19,8 @@ import zenoh
 
 from aerorom_client import protocol as P
 from aerorom_client.config import zenoh_config
-from aerorom_service.serve.process import LineReader as _Reader
-from aerorom_service.serve.process import free_port
+from tools.service_process import LineReader as _Reader
+from tools.service_process import free_port
 
 ROOT = Path(__file__).resolve().parents[1]
 PY = sys.executable

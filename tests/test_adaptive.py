@@ -5,11 +5,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from aerorom_service.build.adaptive import MSEField, adaptive_sample, max_mse_search
-from aerorom_service.build.builder import run_campaign
-from aerorom_service.build.config import ConfigError, load_config
-from aerorom_service.build.kriging import fit_surfaces
-from aerorom_service.build.sampling import latin_hypercube
+from aerorom_service.offline.adaptive import MSEField, adaptive_sample, max_mse_search
+from aerorom_service.offline.builder import run_campaign
+from aerorom_service.offline.config import ConfigError, load_config
+from aerorom_service.offline.kriging import fit_surfaces
+from aerorom_service.offline.sampling import latin_hypercube
 from tests.conftest import RICCATI
 
 
@@ -122,7 +122,7 @@ def test_mle_theta_reaches_smt_s_likelihood_optimum():
     """Our SLSQP maximizes the same reduced likelihood smt does, at least as well."""
     from smt.surrogate_models import KRG
 
-    from aerorom_service.build.adaptive import mle_theta
+    from aerorom_service.offline.adaptive import mle_theta
 
     rng = np.random.default_rng(5)
     x = rng.uniform(0.0, 1.0, (25, 2))

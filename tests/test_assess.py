@@ -106,7 +106,7 @@ def test_chapter3_study_script_compiles():
     path = EXAMPLES / "chapter3_studies.py"
     compile(path.read_text(), str(path), "exec")
     for name in ("hypersonic_mode1.toml", "hypersonic_mode3.toml"):
-        from aerorom_service.build.config import load_config
+        from aerorom_service.offline.config import load_config
 
         cfg = load_config(EXAMPLES / name)
         assert cfg["sampling"]["adaptive"] and cfg.simplified is not None

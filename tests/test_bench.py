@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from aerorom_service.bench import served
+from tools.bench import served
 
 pytestmark = pytest.mark.slow
 PNG = b"\x89PNG\r\n\x1a\n"

@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from aerorom_service.build.builder import build_from_config, run_campaign, settled_length
-from aerorom_service.build.config import ConfigError, load_config
-from aerorom_service.build.sampling import sample_points
+from aerorom_service.offline.builder import build_from_config, run_campaign, settled_length
+from aerorom_service.offline.config import ConfigError, load_config
+from aerorom_service.offline.sampling import sample_points
 from aerorom_service.campaign import runner
 from aerorom_service.online.evaluator import Simulation
 from tests.conftest import HYPERSONIC, RICCATI

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from aerorom_service.build.builder import build_rom
+from aerorom_service.offline.builder import build_rom
 from aerorom_service.campaign.campaign import CampaignError, read_campaign, write_campaign
 
 
@@ -46,7 +46,7 @@ def test_campaign_folders_without_baselines_load_and_build_as_before(hypersonic_
     import json
     from dataclasses import replace
 
-    from aerorom_service.build.builder import q0_at
+    from aerorom_service.offline.builder import q0_at
 
     rom, campaign = hypersonic_small
     assert "simplified" in campaign.baselines

@@ -9,7 +9,7 @@ import sys
 import numpy as np
 import pytest
 
-from aerorom_service.build.direct import DirectCorrection
+from aerorom_service.offline.direct import DirectCorrection
 from aerorom_service.fom.segments import MethodOfSegments
 from aerorom_service.online.evaluator import Simulation, SimulationOptions
 from tests.conftest import EXAMPLES

@@ -94,7 +94,7 @@ def test_config_nested_too_deeply(tmp_path, capsys):
     parseable = "{a=" * 40 + "1" + "}" * 40  # within tomllib's reach, past the configuration's own bound
     one_error(capsys, ["build", RICCATI, "-o", tmp_path / "r.arom", "--set", f"fom.x={parseable}"],
               r"fom\.x(\.a)+ is nested more than 32 levels deep")
-    from aerorom_service.build.config import ConfigError, load_config
+    from aerorom_service.offline.config import ConfigError, load_config
 
     raw = {"rom": {}}
     node = raw["rom"]

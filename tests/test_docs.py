@@ -9,10 +9,10 @@ from tests.conftest import ROOT
 
 
 def test_configuration_reference_is_current():
-    from aerorom_service.build.config import reference_markdown
+    from aerorom_service.offline.config import reference_markdown
 
     assert (ROOT / "docs" / "configuration.md").read_text() == reference_markdown(), (
-        "docs/configuration.md is stale: python -m aerorom_service.build.config > docs/configuration.md"
+        "docs/configuration.md is stale: python -m aerorom_service.offline.config > docs/configuration.md"
     )
 
 

@@ -93,7 +93,7 @@ def test_results_converge_in_delta_once_it_exceeds_the_range(run_cache, delta_pa
 @given(delta=st.floats(1.0, 1e7))
 def test_linear_system_is_delta_independent(riccati_linear, delta):
     """With f_c = 1 the corrected ROM is the linear ROM for every delta (eq. C.5: beta = 0)."""
-    from aerorom_service.build.builder import build_rom
+    from aerorom_service.offline.builder import build_rom
 
     _, campaign = riccati_linear
     rom = build_rom(campaign, delta=delta, kriging={"n_start": 1})

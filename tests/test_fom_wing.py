@@ -10,7 +10,7 @@ import time
 import numpy as np
 import pytest
 
-from aerorom_service.build.builder import settled_length
+from aerorom_service.offline.builder import settled_length
 from aerorom_service.campaign.runner import RunSpec, execute
 from aerorom_service.fom import MODELS, create_model
 from aerorom_service.fom.wing import AgardWing, zero_lift_drag

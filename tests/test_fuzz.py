@@ -2,7 +2,7 @@
 
 Property-based (hypothesis) with bounded example counts and no deadline
 assertions; the Zenoh run is bounded by its message count. The long run is
-``python -m aerorom_service.serve.fuzz --messages 100000`` (docs/reliability.md).
+``python -m tools.fuzz --messages 100000`` (docs/reliability.md).
 """
 
 from __future__ import annotations
@@ -238,7 +238,7 @@ def test_a_crafted_zip_with_any_manifest_is_refused_with_a_rom_error(manifest, n
 @pytest.mark.slow
 def test_the_service_answers_3000_hostile_messages_with_documented_codes_and_the_reference_is_exact(
         served_rom_file, tmp_path):
-    from aerorom_service.serve.fuzz import run
+    from tools.fuzz import run
 
     report = run(served_rom_file, 3000, seed=3, log_path=tmp_path / "service.log")
     d = report.as_dict()
@@ -255,7 +255,7 @@ def test_the_service_answers_3000_hostile_messages_with_documented_codes_and_the
 def test_the_service_drops_hostile_keys_floods_and_oversized_puts_and_stays_exact(served_rom_file, tmp_path):
     """Half the messages hostile-peer cases (issue 18): wildcard and ``$*`` keys in every key position, ctl
     floods, puts past Zenoh's receive limit, session floods with and without a liveliness token."""
-    from aerorom_service.serve.fuzz import run
+    from tools.fuzz import run
 
     report = run(served_rom_file, 300, seed=5, hostile_fraction=0.5, log_path=tmp_path / "service.log")
     d = report.as_dict()

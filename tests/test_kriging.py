@@ -11,7 +11,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from scipy import linalg
 
-from aerorom_service.build.kriging import (
+from aerorom_service.offline.kriging import (
     KrigingFitError,
     KrigingFitWarning,
     fit_surfaces,

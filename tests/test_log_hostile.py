@@ -21,7 +21,7 @@ from aerorom_service.telemetry.mcap_recorder import McapRecorder
 from aerorom_service.telemetry.reader import LogError, iter_records, read_log
 from aerorom_service.telemetry.recover import recover
 from aerorom_service.telemetry.replay import verify
-from aerorom_service.telemetry.synthetic import drive
+from tools.synthetic import drive
 
 from .conftest import ROOT
 

@@ -17,8 +17,8 @@ pytestmark = pytest.mark.skipif(not (CAMPAIGN / "campaign.json").exists(), reaso
 
 @pytest.fixture(scope="module")
 def cfd_rom():
-    from aerorom_service.build.builder import build_from_campaign
-    from aerorom_service.build.config import load_config
+    from aerorom_service.offline.builder import build_from_campaign
+    from aerorom_service.offline.config import load_config
     from aerorom_service.campaign.campaign import read_campaign
 
     cfg = load_config(CONFIG)
@@ -51,8 +51,8 @@ def test_the_rom_reproduces_the_stored_reference_outputs_within_the_cross_machin
     """The stored outputs were written on another machine: the same ROM within the stated tolerance, not its hash."""
     from dataclasses import replace
 
-    from aerorom_service.build.kriging import CROSS_MACHINE_OUTPUT_TOLERANCE
-    from aerorom_service.validation import simulate_cases
+    from aerorom_service.offline.kriging import CROSS_MACHINE_OUTPUT_TOLERANCE
+    from aerorom_service.assess.validation import simulate_cases
 
     build, _ = cfd_rom
     ref = np.load(CAMPAIGN / "reference_outputs.npz", allow_pickle=False)
@@ -64,7 +64,7 @@ def test_the_rom_reproduces_the_stored_reference_outputs_within_the_cross_machin
 
 
 def _validation_cases():
-    from aerorom_service.validation import read_validation_runs
+    from aerorom_service.assess.validation import read_validation_runs
 
     return read_validation_runs(CAMPAIGN / "validation.npz")[0]
 
@@ -75,7 +75,7 @@ def test_the_cfd_rom_matches_the_stored_openfoam_validation_runs(cfd_rom):
     The L1 errors (a few % of range) move by at most the cross-machine output tolerance, so 1e-5 relative
     holds on any machine.
     """
-    from aerorom_service.validation import errors, simulate_cases
+    from aerorom_service.assess.validation import errors, simulate_cases
 
     build, _ = cfd_rom
     rom = build()

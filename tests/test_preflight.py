@@ -8,8 +8,8 @@ import sys
 
 import pytest
 
-from aerorom_service.build.config import load_config
-from aerorom_service.build.preflight import (PreflightError, available_memory, check, estimate, format_size,
+from aerorom_service.offline.config import load_config
+from aerorom_service.offline.preflight import (PreflightError, available_memory, check, estimate, format_size,
                                              kriging_bytes, parse_size)
 from aerorom_service.cli import main
 from tests.conftest import EXAMPLES, RICCATI, ROOT
@@ -84,7 +84,7 @@ def test_bounds_and_override(tmp_path, capsys, monkeypatch):
         started.append(cfg)
         raise Started
 
-    import aerorom_service.build.builder as builder
+    import aerorom_service.offline.builder as builder
 
     monkeypatch.setattr(builder, "build_from_config", fake_build)
     for flags in (["--max-memory", "1M", "--no-preflight"], ["--max-runs", "10", "--no-preflight"],

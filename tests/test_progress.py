@@ -78,7 +78,7 @@ def test_label_is_never_cut_and_nothing_when_off_or_empty():
 
 
 def test_pool_fits_keep_job_order_and_bits():
-    from aerorom_service.build.builder import _fit_all
+    from aerorom_service.offline.builder import _fit_all
 
     rng = np.random.default_rng(3)
     jobs = []

@@ -23,11 +23,11 @@ import pytest
 
 from aerorom_client import connect
 from aerorom_client.errors import NotRecordingError
-from aerorom_service.serve.process import LineReader, free_port
+from tools.service_process import LineReader, free_port
 from aerorom_service.telemetry.mcap_recorder import McapRecorder
 from aerorom_service.telemetry.reader import read_log
 from aerorom_service.telemetry.recover import recover
-from aerorom_service.telemetry.synthetic import drive
+from tools.synthetic import drive
 
 from .service_helpers import PY, ROOT
 

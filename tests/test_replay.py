@@ -19,7 +19,7 @@ from aerorom_service.telemetry.mcap_recorder import McapRecorder
 from aerorom_service.telemetry.reader import read_log
 from aerorom_service.telemetry.replay import _Pacer, replay_rerun, replay_zenoh, verify
 from aerorom_service.telemetry.rerun_stream import entity
-from aerorom_service.telemetry.synthetic import drive
+from tools.synthetic import drive
 
 from .conftest import ROOT
 

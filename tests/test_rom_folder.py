@@ -101,7 +101,7 @@ def _serve(args: list[str], timeout: float = 60.0) -> subprocess.CompletedProces
 
 
 def test_serve_with_a_folder_of_only_bad_roms_exits_2_with_one_line(bad_folder):
-    from aerorom_service.serve.process import free_port
+    from tools.service_process import free_port
 
     r = _serve(["--listen", f"tcp/127.0.0.1:{free_port()}", "--roms", str(bad_folder), "--log-level", "info"])
     lines = r.stderr.strip().splitlines()

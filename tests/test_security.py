@@ -25,7 +25,7 @@ from aerorom_client import protocol as P
 from aerorom_client.config import zenoh_config
 from aerorom_client.errors import NoServiceError, ProtocolViolation, SessionLost, StepTimeout, UnknownSessionError
 from aerorom_service.online.evaluator import Simulation, SimulationOptions
-from aerorom_service.serve.process import LineReader, free_port
+from tools.service_process import LineReader, free_port
 from aerorom_service.serve.security import make_test_pki, router_acl, router_config
 
 from .service_helpers import PY, ROOT

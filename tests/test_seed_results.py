@@ -7,9 +7,9 @@ import pytest
 
 from aerorom_service.fom import create_model
 from aerorom_service.fom.riccati import t95_steps
-from aerorom_service.metrics import l1_error
+from aerorom_service.assess.metrics import l1_error
 from aerorom_service.online.evaluator import Simulation
-from aerorom_service.validation import compare, sinusoid_cases
+from aerorom_service.assess.validation import compare, sinusoid_cases
 
 
 @pytest.fixture(scope="module")

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from scipy.stats import qmc
 
-from aerorom_service.build.config import load_config
+from aerorom_service.offline.config import load_config
 from aerorom_service.campaign.runner import RunSpec, run_all
 from aerorom_service.fom import MODELS, create_model
 from aerorom_service.fom.segments import DEFAULT_TABLE_MACHS, MethodOfSegments

@@ -6,7 +6,7 @@ docs/reliability.md. Nothing here asserts a timing or a memory trend (a few seco
 
 from __future__ import annotations
 
-from aerorom_service.serve.soak import _mcap_counts, run
+from tools.soak import _mcap_counts, run
 
 
 def test_a_short_soak_answers_every_step_rotates_its_log_and_logs_every_step(served_rom_file, tmp_path):

@@ -7,7 +7,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from aerorom_service.bench.inprocess import synthetic_rom
+from tools.bench.inprocess import synthetic_rom
 from aerorom_service.online.convolution import SignedConvolution
 from aerorom_service.online.evaluator import Simulation, SimulationOptions, step_many
 from aerorom_service.online.statespace import RealizationError, realize, realize_transient, rom_realization
@@ -209,7 +209,7 @@ def test_options_are_checked():
 
 
 def test_the_benchmark_compares_both_ways_and_reports_the_error():
-    from aerorom_service.bench import inprocess
+    from tools.bench import inprocess
 
     rows = inprocess.realization_study(lengths=(30, 90), n_steps=40)
     assert [r["L"] for r in rows] == [30, 90]

@@ -16,7 +16,7 @@ from aerorom_service.telemetry import channels as C
 from aerorom_service.telemetry.mcap_recorder import McapRecorder
 from aerorom_service.telemetry.reader import read_log
 from aerorom_service.telemetry.replay import foxglove_layout, verify
-from aerorom_service.telemetry.synthetic import drive
+from tools.synthetic import drive
 
 from .conftest import ROOT
 from .test_log_hostile import rewrite

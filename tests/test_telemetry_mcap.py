@@ -22,7 +22,7 @@ from aerorom_service.telemetry.mcap_recorder import McapRecorder
 from aerorom_service.telemetry.reader import read_log
 from aerorom_service.telemetry.recover import recover
 from aerorom_service.telemetry.replay import verify
-from aerorom_service.telemetry.synthetic import drive
+from tools.synthetic import drive
 
 from .conftest import ROOT
 
@@ -296,7 +296,7 @@ CHILD = r"""
 import sys
 from aerorom_service.rom.file import load_rom
 from aerorom_service.telemetry.mcap_recorder import McapRecorder
-from aerorom_service.telemetry.synthetic import drive
+from tools.synthetic import drive
 
 rom = load_rom(sys.argv[1])
 rec = McapRecorder(path=sys.argv[2], flush_interval=0.05)

@@ -24,7 +24,7 @@ import pytest
 from aerorom_service.online.evaluator import Simulation, SimulationOptions
 from aerorom_service.telemetry.rerun_stream import (PALETTE, RerunStreamer, entity, fc_surfaces, labelled_range,
                                                     output_groups, output_scales, parse_target, series_colors)
-from aerorom_service.telemetry.synthetic import drive
+from tools.synthetic import drive
 
 os.environ["RERUN_ANALYTICS"] = "0"
 

@@ -9,10 +9,10 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from aerorom_service.build.config import ConfigError, load_config
-from aerorom_service.build.kriging import refit_with_theta
+from aerorom_service.offline.config import ConfigError, load_config
+from aerorom_service.offline.kriging import refit_with_theta
 from aerorom_service.fom import create_model
-from aerorom_service.metrics import l1_error
+from aerorom_service.assess.metrics import l1_error
 from aerorom_service.online.evaluator import Simulation, SimulationOptions, step_many
 from aerorom_service.online.unsteady_correction import (ResidualSet, UnsteadyCorrection, lag_functions,
                                                         resolve_scheme)

@@ -15,12 +15,12 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from aerorom_service.build.builder import build_from_config, build_rom
-from aerorom_service.build.config import load_config
-from aerorom_service.build.direct import DirectCorrection
+from aerorom_service.offline.builder import build_from_config, build_rom
+from aerorom_service.offline.config import load_config
+from aerorom_service.offline.direct import DirectCorrection
 from aerorom_service.fom import register_model
 from aerorom_service.fom.riccati import RiccatiCircuit
-from aerorom_service.metrics import l1_error
+from aerorom_service.assess.metrics import l1_error
 from aerorom_service.online.evaluator import Simulation
 from tests.conftest import RICCATI
 

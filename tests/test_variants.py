@@ -7,10 +7,10 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from aerorom_service.build.builder import build_rom, q0_at
-from aerorom_service.build.direct import DirectCorrection
+from aerorom_service.offline.builder import build_rom, q0_at
+from aerorom_service.offline.direct import DirectCorrection
 from aerorom_service.online.evaluator import Simulation
-from aerorom_service.validation import SinusoidCase, compare
+from aerorom_service.assess.validation import SinusoidCase, compare
 from tests.conftest import RICCATI
 
 FAST = {"n_start": 1, "hyper_opt": "Cobyla", "nugget": 1e-10}
@@ -51,8 +51,8 @@ def riccati_with_simplified(n_lhs: int, run_cache):
     raw["kriging"].update(n_start=1)
     raw["rom"]["delta"] = 100.0
     raw["build"]["cache_dir"] = str(run_cache)
-    from aerorom_service.build.builder import build_from_config
-    from aerorom_service.build.config import load_config
+    from aerorom_service.offline.builder import build_from_config
+    from aerorom_service.offline.config import load_config
 
     rom, campaign = build_from_config(load_config(raw), progress=False)
     return rom, campaign, raw["simplified"]

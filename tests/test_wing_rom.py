@@ -9,7 +9,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from aerorom_service.fom import create_model
-from aerorom_service.metrics import l1_error
+from aerorom_service.assess.metrics import l1_error
 from aerorom_service.online.evaluator import Simulation, SimulationOptions
 from tests.conftest import WING_STEP_MACHS as MS
 

@@ -29,10 +29,12 @@ import tempfile
 import time
 from pathlib import Path
 
+sys.path.insert(0, str(Path(__file__).resolve().parents[2]))  # tools/ (development tools) from the checkout
+
 
 def steps_of(rom, n: int):
-    from aerorom_service.telemetry.synthetic import _apply, schedule
     from aerorom_client import protocol as P
+    from tools.synthetic import _apply, schedule
 
     from aerorom_service.online.evaluator import Simulation, SimulationOptions
 

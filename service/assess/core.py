@@ -24,13 +24,13 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
-from ..build.config import BuildConfig, load_config
+from ..offline.config import BuildConfig, load_config
 from ..campaign.campaign import Campaign
 from ..campaign.runner import default_cache_dir
 from ..fom import create_model
 from ..progress import Progress
 from ..rom.model import ReducedOrderModel
-from ..validation import Comparison, SinusoidCase, compare, errors, make_case, simulate_cases, sinusoid_cases
+from .validation import Comparison, SinusoidCase, compare, errors, make_case, simulate_cases, sinusoid_cases
 
 __all__ = ["Target", "Assessment", "AssessError", "load_target", "assess", "check_arguments", "VARIANT_TEXT",
            "SEED_CH3_NAME",
@@ -78,7 +78,7 @@ class Target:
     def ensure_campaign(self, progress: bool | None = None) -> Campaign | None:
         """The campaign (re-run from the cache through the build config when the target was a ROM file)."""
         if self.campaign is None and self.cfg is not None:
-            from ..build.builder import run_campaign
+            from ..offline.builder import run_campaign
 
             self.campaign = run_campaign(self.cfg, progress=progress, sources=("fom", "simplified"))
         return self.campaign
@@ -88,7 +88,7 @@ def load_target(path: str | Path, overrides: Sequence[str] = (), *, progress: bo
     """A build config (``.toml``: the ROM is built, its full-order runs cached) or a ROM file (``.arom``)."""
     p = Path(path)
     if p.suffix == ".toml":
-        from ..build.builder import build_from_config
+        from ..offline.builder import build_from_config
 
         cfg = load_config(p, overrides)
         rom, campaign = build_from_config(cfg, progress=progress)
@@ -311,7 +311,7 @@ def assess(
         omega = None
     fc_source = None
     if "A" in chosen:
-        from ..build.direct import DirectCorrection
+        from ..offline.direct import DirectCorrection
 
         fc_source = DirectCorrection(rom, simplified, baseline=a_baseline)
     cmp = compare(rom, truth_settings, cases, variants=chosen, workers=workers, cache_dir=cache_dir,
@@ -330,7 +330,7 @@ def _convergence(a: Assessment, levels: int, progress: bool | None) -> dict[str,
     target = a.target
     if target.cfg is None:
         return None
-    from ..build.builder import build_rom
+    from ..offline.builder import build_rom
 
     campaign = target.ensure_campaign(progress)
     rom, cfg = a.rom, target.cfg

@@ -42,8 +42,8 @@ def ensure_default_rom(progress: bool | None = None, quiet: bool = False) -> Pat
     path = default_rom_path()
     if path.exists():
         return path
-    from ..build.builder import build_from_config
-    from ..build.config import load_config
+    from ..offline.builder import build_from_config
+    from ..offline.config import load_config
     from ..rom.file import save_rom
 
     if not quiet:

@@ -29,7 +29,7 @@ that lags them (eq. C.4). The schemes here change only where, and with what,
     velocity) and ``(q_eff[n] - q_eff[n-1]) / dt`` (``"lagrate"``); ``z0`` the
     same point with the extra inputs 0; ``E_s`` is a kriging surface of
     ``(y_fom - Q0 + delta) / (y_conv[s] + delta) - K_s(c, q_eff[s])`` sampled
-    along full-order sinusoidal runs (``service/build/unsteady.py``).
+    along full-order sinusoidal runs (``service/offline/unsteady.py``).
 
 Steady limit: a held input makes every ``du`` in the last ``L - 1`` steps
 exactly zero, so ``r``, ``v`` and the rate of ``q_eff`` are ``0.0``, ``q_eff = q`` and

@@ -17,8 +17,8 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
-from . import channels as C
-from .interface import Recorder, session_info
+from aerorom_service.telemetry import channels as C
+from aerorom_service.telemetry.interface import Recorder, session_info
 
 __all__ = ["drive", "DrivenSession", "schedule"]
 
@@ -66,7 +66,7 @@ def _apply(sim, sid: str, payload: bytes, expected: int):
     """The service's handle_step, minus the reply cache: ``(reply bytes, StepResult or None, seq, t)``."""
     from aerorom_client import protocol as P
 
-    from ..online.evaluator import InputError, OutOfBoxError
+    from aerorom_service.online.evaluator import InputError, OutOfBoxError
 
     msg = P.decode(payload)
     seq, t, c, q = P.parse_step_request(msg)
@@ -95,7 +95,7 @@ def drive(recorder: Recorder, rom, sessions: Sequence[Mapping[str, Any]], *, n: 
     """
     from aerorom_client import protocol as P
 
-    from ..online.evaluator import Simulation, SimulationOptions
+    from aerorom_service.online.evaluator import Simulation, SimulationOptions
 
     runs = []
     for k, spec in enumerate(sessions):
@@ -152,9 +152,9 @@ def record_demo(rom, out_dir, *, n: int = 400, encoding: str = C.DEFAULT_ENCODIN
     """An MCAP log and a Rerun ``.rrd`` of a three-session synthetic run, in ``out_dir``; returns their paths."""
     from pathlib import Path
 
-    from .interface import Recorders
-    from .mcap_recorder import McapRecorder
-    from .rerun_stream import RerunStreamer
+    from aerorom_service.telemetry.interface import Recorders
+    from aerorom_service.telemetry.mcap_recorder import McapRecorder
+    from aerorom_service.telemetry.rerun_stream import RerunStreamer
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -168,23 +168,23 @@ def record_demo(rom, out_dir, *, n: int = 400, encoding: str = C.DEFAULT_ENCODIN
 
 
 def main(argv=None) -> int:
-    """``python -m aerorom_service.telemetry.synthetic [ROM] --out DIR``: record the demo run and say how to open it."""
+    """``python -m tools.synthetic [ROM] --out DIR``: record the demo run and say how to open it."""
     import argparse
     import os
 
-    p = argparse.ArgumentParser(prog="python -m aerorom_service.telemetry.synthetic", description=record_demo.__doc__)
+    p = argparse.ArgumentParser(prog="python -m tools.synthetic", description=record_demo.__doc__)
     p.add_argument("rom", nargs="?", help="ROM file (.arom); default: the service's default ROM")
     p.add_argument("--out", default="recordings", help="folder to write demo.mcap and demo.rrd to (default recordings)")
     p.add_argument("-n", "--steps", type=int, default=400, help="steps per session (default 400)")
     p.add_argument("--encoding", default=C.DEFAULT_ENCODING, choices=C.ENCODINGS, help="MCAP message encoding")
     args = p.parse_args(argv)
     os.environ.setdefault("RERUN_ANALYTICS", "0")
-    from ..rom.file import load_rom
+    from aerorom_service.rom.file import load_rom
 
     if args.rom:
         rom = load_rom(args.rom)
     else:
-        from ..defaults import ensure_default_rom
+        from aerorom_service.defaults import ensure_default_rom
 
         rom = load_rom(ensure_default_rom())
     mcap_path, rrd_path = record_demo(rom, args.out, n=args.steps, encoding=args.encoding)

@@ -67,7 +67,7 @@ def _declare_sections() -> dict[str, Options]:
     sampling.declare("adaptive", False, types=bool,
                      desc="Adaptive sampling (sec. 2.6.1): start from the n_lhs + n_zero points, add the point of "
                      "largest kriging MSE on the oracle's f_c until max s^2 < tol sigma^2 (eq. 2.22) on every "
-                     "surface, then run the full-order model there (service/build/adaptive.py).")
+                     "surface, then run the full-order model there (service/offline/adaptive.py).")
     sampling.declare("oracle", "simplified", values=("simplified", "fom"),
                      desc="Model the adaptive loop samples: the [simplified] model (the seed's choice) or the "
                      "full-order model itself (when it is cheap).")
@@ -285,9 +285,9 @@ _REFERENCE_HEADER = """# Build configuration
 
 `aerorom build CONFIG.toml -o ROM.arom [--set section.key=value ...]` reads one
 TOML file. Every option is declared once in code (default, type, allowed
-values, description: `service/build/config.py`, and each full-order model's
+values, description: `service/offline/config.py`, and each full-order model's
 own options in `service/fom/`); this page is generated from those
-declarations (`python -m aerorom_service.build.config`) and a test checks it
+declarations (`python -m aerorom_service.offline.config`) and a test checks it
 lists every option. `--set` takes any key, the value parsed as TOML
 (`--set fom.alpha=0.5`, `--set "step_response.machs=[6.0, 8.0]"`,
 `--set "rom.name='x'"`); unknown sections or keys are errors, and so are
@@ -297,7 +297,7 @@ arrays nested more than 32 levels deep.
 **Preflight.** Before any full-order run, `aerorom build` estimates from the
 configuration the memory the build holds at its peak and the number of
 full-order runs, part by part, each part naming the options that drive it
-(`service/build/preflight.py`): the step-response histories
+(`service/offline/preflight.py`): the step-response histories
 (`step_response.n_steps` x Machs x modes x signs, and one run inside the
 model per worker, the model's memory per step measured on a short probe run),
 the correction-factor samples and their kriging fits (`sampling.n_lhs`, or

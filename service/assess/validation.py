@@ -24,12 +24,12 @@ from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 
-from .build.sampling import latin_hypercube
-from .campaign.runner import RunSpec, run_all, sinusoid_inputs
+from ..offline.sampling import latin_hypercube
+from ..campaign.runner import RunSpec, run_all, sinusoid_inputs
 from .metrics import l1_error, linf_error
-from .online.evaluator import Simulation, SimulationOptions
-from .progress import Progress
-from .rom.model import ReducedOrderModel
+from ..online.evaluator import Simulation, SimulationOptions
+from ..progress import Progress
+from ..rom.model import ReducedOrderModel
 
 __all__ = ["SinusoidCase", "sinusoid_cases", "make_case", "one_sided", "Comparison", "compare", "truth_runs",
            "simulate_cases", "errors"]
@@ -170,7 +170,7 @@ def compare(
     if "A" in variants and fc_source is None:
         if simplified is None:
             raise ValueError("variant 'A' needs the simplified model: pass simplified=settings or fc_source=...")
-        from .build.direct import DirectCorrection
+        from ..offline.direct import DirectCorrection
 
         fc_source = DirectCorrection(rom, dict(simplified))
     out = Comparison(cases=list(cases), outputs=rom.outputs, truth=truth, rom={})

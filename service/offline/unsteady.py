@@ -186,7 +186,7 @@ def training_cases(rom: ReducedOrderModel, n_runs: int, anchor_runs: int, omega:
                    seed: int):
     """``n_runs`` Latin-hypercube sinusoid cases over the box and ``omega``, then ``anchor_runs`` at each step Mach
     in the box; and, per case, the index of the step Mach it anchors (``None`` for the others)."""
-    from ..validation import sinusoid_cases
+    from ..assess.validation import sinusoid_cases
 
     cases = sinusoid_cases(rom, n_runs, omega=omega, n_steps=n_steps, seed=seed)
     anchor_of: list[int | None] = [None] * len(cases)
@@ -217,7 +217,7 @@ def _runs(cfg, settings, rom, cases, progress, label):
 
 def _select_per_output(rom, uc, cfg, opts, progress):
     """Per output, the scheme with the lowest mean L1 (eq. 2.19) on held-out full-order runs; ties: the simpler."""
-    from ..metrics import l1_error
+    from ..assess.metrics import l1_error
     from ..online.evaluator import Simulation
 
     omega = tuple(map(float, opts["omega"]))

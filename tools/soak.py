@@ -1,6 +1,6 @@
 """Soak: many sessions for many steps against one recording service; RSS slope, log rotation, every step answered.
 
-    python -m aerorom_service.serve.soak --sessions 100 --steps 100000 --json soak.json --figure soak.png
+    python -m tools.soak --sessions 100 --steps 100000 --json soak.json --figure soak.png
 
 One ``aerorom serve`` child process on a free ``tcp/127.0.0.1`` port (prefix
 ``soak``, the given or default ROM) records to a temporary folder with
@@ -37,7 +37,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .process import LineReader, free_port
+from .service_process import LineReader, free_port
 
 __all__ = ["run", "main"]
 
@@ -69,8 +69,8 @@ def worker(endpoint: str, rom_path: str, n: int, steps: int, seed: int) -> int:
     """Open ``n`` sessions, step them ``steps`` times with ``step_many``, check every reply; print a JSON line."""
     from aerorom_client import connect
 
-    from ..online.evaluator import Simulation, SimulationOptions
-    from ..rom.file import load_rom
+    from aerorom_service.online.evaluator import Simulation, SimulationOptions
+    from aerorom_service.rom.file import load_rom
 
     rom = load_rom(rom_path)
     names = list(rom.conditions)
@@ -116,7 +116,7 @@ def _mcap_counts(files: list[Path]) -> tuple[dict[str, int], list[str]]:
     """Steps (``outputs`` messages) per session over finished MCAP files, from their summaries; problems."""
     from mcap.reader import make_reader
 
-    from ..telemetry import channels as C
+    from aerorom_service.telemetry import channels as C
 
     counts: dict[str, int] = {}
     problems = []
@@ -164,7 +164,7 @@ def run(sessions: int = 100, steps: int = 100_000, workers: int = 2, rom: str | 
         record_max_bytes: int = 64 << 20, record_dir: str | None = None, seed: int = 1,
         progress=print) -> dict:
     """Run the soak (see the module docstring); returns the report (``ok`` False if any check failed)."""
-    from ..serve.registry import ensure_default_rom
+    from aerorom_service.serve.registry import ensure_default_rom
 
     rom_path = str(rom or ensure_default_rom())
     own_dir = record_dir is None
@@ -188,7 +188,7 @@ def run(sessions: int = 100, steps: int = 100_000, workers: int = 2, rom: str | 
         pid = svc.pid
         readers = []
         for i, share in enumerate(shares):
-            p = subprocess.Popen([sys.executable, "-m", "aerorom_service.serve.soak", "--worker", ep, rom_path,
+            p = subprocess.Popen([sys.executable, "-m", "tools.soak", "--worker", ep, rom_path,
                                   str(share), str(steps), str(seed + i)], stdin=subprocess.PIPE,
                                  stdout=subprocess.PIPE, text=True, env=env)
             procs.append(p)
@@ -290,7 +290,7 @@ def main(argv: list[str] | None = None) -> int:
     if argv[:1] == ["--worker"]:
         ep, rom_path, n, steps, seed = argv[1:6]
         return worker(ep, rom_path, int(n), int(steps), int(seed))
-    p = argparse.ArgumentParser(prog="python -m aerorom_service.serve.soak", description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(prog="python -m tools.soak", description=__doc__.split("\n\n")[0])
     p.add_argument("--sessions", type=int, default=100)
     p.add_argument("--steps", type=int, default=100_000, help="steps per session")
     p.add_argument("--workers", type=int, default=2, help="client processes")

@@ -1,6 +1,6 @@
 """Fuzz a running service over Zenoh with malformed and hostile messages (docs/reliability.md).
 
-``python -m aerorom_service.serve.fuzz --messages 100000`` starts an
+``python -m tools.fuzz --messages 100000`` starts an
 ``aerorom serve`` child process on a free loopback port (scouting off), opens
 a *fuzz* session and a *reference* session, and then, from one thread, sends
 hostile messages (truncated, wrong types, wrong lengths, NaN/Inf, huge
@@ -52,7 +52,7 @@ import zenoh
 from aerorom_client import protocol as P
 from aerorom_client.config import zenoh_config
 
-from .config import zenoh_rx_limit
+from aerorom_service.serve.config import zenoh_rx_limit
 
 __all__ = ["Fuzzer", "FuzzReport", "run", "main"]
 
@@ -304,7 +304,7 @@ def _reference_thread(endpoint: str, rom_id: str, rom, stop: threading.Event, ou
     """Step a reference session with ordinary inputs until ``stop``; then compare to the in-process Simulation."""
     from aerorom_client import connect
 
-    from ..online.evaluator import Simulation, SimulationOptions
+    from aerorom_service.online.evaluator import Simulation, SimulationOptions
 
     rng = np.random.default_rng(7)
     box = rom.box()
@@ -335,7 +335,7 @@ def run(rom_path: str | Path, messages: int, seed: int = 0, pubsub_fraction: flo
         max_message_bytes: int = P.MAX_MESSAGE_BYTES, log_path: str | Path | None = None,
         progress: bool = False, hostile_fraction: float = 0.02, hostile_out_keys: bool = False) -> FuzzReport:
     """Start a service on loopback, fuzz it with ``messages`` messages, return the report (the service is stopped)."""
-    from ..rom.file import load_rom
+    from aerorom_service.rom.file import load_rom
 
     rom = load_rom(rom_path)
     port = _free_port()
@@ -587,7 +587,7 @@ def _recv(sub, timeout: float) -> bytes | None:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m aerorom_service.serve.fuzz", description=__doc__.split("\n\n")[0])
+    ap = argparse.ArgumentParser(prog="python -m tools.fuzz", description=__doc__.split("\n\n")[0])
     ap.add_argument("--messages", type=int, default=100_000)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--rom", default=None, help="ROM file (default: the embedded default ROM)")
@@ -599,7 +599,7 @@ def main(argv=None) -> int:
                     help="hostile puts on keys that also reach the sessions' out keys (a test of the client too)")
     a = ap.parse_args(argv)
     if a.rom is None:
-        from ..defaults import ensure_default_rom
+        from aerorom_service.defaults import ensure_default_rom
 
         a.rom = str(ensure_default_rom())
     report = run(a.rom, a.messages, seed=a.seed, log_path=a.log, progress=True, hostile_fraction=a.hostile_fraction,

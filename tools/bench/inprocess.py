@@ -14,11 +14,11 @@ from dataclasses import replace
 
 import numpy as np
 
-from ..build.kriging import refit_with_theta
-from ..build.sampling import latin_hypercube
-from ..rom.file import content_hash
-from ..rom.model import CorrectionSet, ReducedOrderModel
-from ..online.evaluator import Simulation, SimulationOptions
+from aerorom_service.offline.kriging import refit_with_theta
+from aerorom_service.offline.sampling import latin_hypercube
+from aerorom_service.rom.file import content_hash
+from aerorom_service.rom.model import CorrectionSet, ReducedOrderModel
+from aerorom_service.online.evaluator import Simulation, SimulationOptions
 
 __all__ = ["synthetic_rom", "step_costs", "percentiles", "scaling_study", "flatness_study", "predictor_study",
            "rom_vs_fom_study", "realization_study", "target_case", "target_pair", "paired_step_costs",
@@ -176,8 +176,8 @@ def realization_study(lengths=(50, 200, 500, 1000, 2500, 5000), tol: float = 1e-
     it took; and the largest output difference of the two on a random run,
     relative to the largest output offset ``|y_conv|``.
     """
-    from ..online.convolution import SignedConvolution
-    from ..online.statespace import rom_realization
+    from aerorom_service.online.convolution import SignedConvolution
+    from aerorom_service.online.statespace import rom_realization
 
     rows = []
     ss = SimulationOptions(convolution="state-space", realization_tol=tol)
@@ -209,7 +209,7 @@ def realization_study(lengths=(50, 200, 500, 1000, 2500, 5000), tol: float = 1e-
 
 def unsettled_realization(L: int = 2500, tol: float = 1e-6) -> dict:
     """The best realization of the cut-off ``"first-order"`` responses: what ERA can do with data that never settled."""
-    from ..online.statespace import realize
+    from aerorom_service.online.statespace import realize
 
     rom = synthetic_rom(m=3, p=3, L=L, n_points=10, S=1)
     real = realize(rom.step_plus.transpose(1, 2, 0, 3), rom.step_minus.transpose(1, 2, 0, 3), tol, strict=False)
@@ -261,12 +261,12 @@ def predictor_study(n_points=(100, 300, 1000), batch: int = 200) -> list[dict]:
 
 def rom_vs_fom_study(cfd: bool = True) -> list[dict]:
     """Whole run against whole run for every full-order model we have (OpenFOAM too when ``cfd`` and installed)."""
-    from ..build.builder import build_from_config
-    from ..build.config import load_config
-    from ..campaign.runner import sinusoid_inputs
-    from ..defaults import DEFAULT_CONFIG, ensure_default_rom
-    from ..fom import create_model
-    from ..rom.file import load_rom
+    from aerorom_service.offline.builder import build_from_config
+    from aerorom_service.offline.config import load_config
+    from aerorom_service.campaign.runner import sinusoid_inputs
+    from aerorom_service.defaults import DEFAULT_CONFIG, ensure_default_rom
+    from aerorom_service.fom import create_model
+    from aerorom_service.rom.file import load_rom
 
     rows = []
     rom = load_rom(ensure_default_rom(quiet=True))
@@ -300,12 +300,12 @@ def _openfoam_pair(n: int = 200, mach: float = 7.0) -> dict | None:
     """
     from pathlib import Path
 
-    from ..build.builder import build_from_campaign
-    from ..build.config import load_config
-    from ..campaign.campaign import read_campaign
-    from ..campaign.runner import sinusoid_inputs
-    from ..fom import create_model
-    from ..fom.openfoam import openfoam_available
+    from aerorom_service.offline.builder import build_from_campaign
+    from aerorom_service.offline.config import load_config
+    from aerorom_service.campaign.campaign import read_campaign
+    from aerorom_service.campaign.runner import sinusoid_inputs
+    from aerorom_service.fom import create_model
+    from aerorom_service.fom.openfoam import openfoam_available
 
     root = Path(__file__).resolve().parents[2]
     folder = root / "examples" / "campaigns" / "openfoam_halfdiamond"

@@ -1,6 +1,6 @@
 """``make bench``: measure everything side by side in one run and write ``docs/benchmarks.md``.
 
-    python -m aerorom_service.bench --out docs/benchmarks.md [--quick] [--only inprocess,served]
+    python -m tools.bench --out docs/benchmarks.md [--quick] [--only inprocess,served]
 """
 
 from __future__ import annotations
@@ -140,7 +140,7 @@ def run_inprocess(quick: bool, fig_dir: Path) -> tuple[list[str], dict]:
     data["scaling"] = scaling
     _plot_scaling(scaling, fig_dir / "evaluator_scaling.png")
     lines += ["## In-process evaluator", "",
-              "`python -m aerorom_service.bench --only inprocess`. Cost of one `Simulation.step` (dict conditions, "
+              "`python -m tools.bench --only inprocess`. Cost of one `Simulation.step` (dict conditions, "
               "list inputs, a fresh result object) on synthetic ROMs; each sweep varies one size, the others at "
               "m = 3 modes, p = 3 outputs, L = 500 memory, n = 100 kriging points, S = 1 step Mach.", "",
               "![evaluator scaling](figures/evaluator_scaling.png)", ""]
@@ -199,7 +199,7 @@ def run_inprocess(quick: bool, fig_dir: Path) -> tuple[list[str], dict]:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m aerorom_service.bench", description=__doc__)
+    ap = argparse.ArgumentParser(prog="python -m tools.bench", description=__doc__)
     ap.add_argument("--out", default="docs/benchmarks.md", help="Markdown report to write")
     ap.add_argument("--quick", action="store_true", help="fewer samples (a smoke run, not for the record)")
     ap.add_argument("--only", default="", help="comma-separated sections: inprocess, served")
@@ -211,7 +211,7 @@ def main(argv=None) -> int:
     t0 = time.perf_counter()
     facts = machine_facts()
     lines = ["# Benchmarks", "",
-             f"Written by `make bench` (`python -m aerorom_service.bench --out {a.out}`). Every figure below was "
+             f"Written by `make bench` (`python -m tools.bench --out {a.out}`). Every figure below was "
              "measured in the same run, next to its baseline; this machine is shared and noisy, so compare "
              "figures within one report, not across reports.", "",
              "Machine: " + ", ".join(f"{k} {v}" for k, v in facts.items()), ""]

@@ -1,4 +1,4 @@
-"""What the recorders cost the step path: ``python -m aerorom_service.telemetry.bench [ROM.arom]``.
+"""What the recorders cost the step path: ``python -m tools.bench.telemetry [ROM.arom]``.
 
 A producer thread is woken once per period by another process writing its
 send time to a pipe (as Zenoh's ``recv()`` wakes the service's step thread),
@@ -46,10 +46,10 @@ def measure(rom, kind: str, n: int, period_us: float, tmp: str) -> dict[str, flo
     """One configuration: ``kind`` in none, mcap, rerun, both."""
     from aerorom_client import protocol as P
 
-    from ..online.evaluator import Simulation
-    from .interface import Recorders, session_info
-    from .mcap_recorder import McapRecorder
-    from .rerun_stream import RerunStreamer
+    from aerorom_service.online.evaluator import Simulation
+    from aerorom_service.telemetry.interface import Recorders, session_info
+    from aerorom_service.telemetry.mcap_recorder import McapRecorder
+    from aerorom_service.telemetry.rerun_stream import RerunStreamer
 
     recs = []
     if kind in ("mcap", "both"):
@@ -95,19 +95,19 @@ def measure(rom, kind: str, n: int, period_us: float, tmp: str) -> dict[str, flo
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m aerorom_service.telemetry.bench", description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(prog="python -m tools.bench.telemetry", description=__doc__.split("\n\n")[0])
     p.add_argument("rom", nargs="?", help="ROM file (.arom); default: the service's default ROM")
     p.add_argument("-n", "--steps", type=int, default=4000, help="steps per configuration (default 4000)")
     p.add_argument("--period-us", type=float, default=1000.0, help="one step every this many microseconds")
     p.add_argument("--kinds", default="none,mcap,rerun,both", help="configurations, comma-separated")
     args = p.parse_args(argv)
     os.environ.setdefault("RERUN_ANALYTICS", "0")
-    from ..rom.file import load_rom
+    from aerorom_service.rom.file import load_rom
 
     if args.rom:
         rom = load_rom(args.rom)
     else:
-        from ..defaults import ensure_default_rom
+        from aerorom_service.defaults import ensure_default_rom
 
         rom = load_rom(ensure_default_rom())
     print(f"{args.steps} steps, one every {args.period_us:g} us; microseconds")

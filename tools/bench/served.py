@@ -12,7 +12,7 @@
 * memory per session (service VmRSS before/after opening N sessions) and the
   service's VmRSS sampled every second during a soak.
 
-    python -m aerorom_service.bench --only served [--quick]
+    python -m tools.bench --only served [--quick]
 
 Every process listens and connects on tcp/127.0.0.1 only (scouting off); every
 loop is bounded in count and in time.
@@ -31,7 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..serve.process import LineReader, free_port
+from ..service_process import LineReader, free_port
 
 PREFIX = "benchsrv"
 START_TIMEOUT = 60.0
@@ -217,7 +217,7 @@ def throughput(service_proc: Proc, endpoint: str, rom_id: str, n: int, steps: in
     shares = [n // k + (1 if i < n % k else 0) for i in range(k)]
     pid = service_proc.p.pid
     rss0 = rss_kib(pid)
-    workers = [Proc([sys.executable, "-m", "aerorom_service.bench.served", "--worker", endpoint, rom_id, str(s),
+    workers = [Proc([sys.executable, "-m", "tools.bench.served", "--worker", endpoint, rom_id, str(s),
                      str(steps), str(seconds)], env=_env(), stdin=True) for s in shares]
     try:
         for w in workers:
@@ -256,7 +256,7 @@ def throughput(service_proc: Proc, endpoint: str, rom_id: str, n: int, steps: in
 def soak(service_proc: Proc, endpoint: str, rom_id: str, n: int, seconds: float) -> dict:
     """``n`` sessions stepped for ``seconds`` by one client process; the service's VmRSS sampled every second."""
     pid = service_proc.p.pid
-    w = Proc([sys.executable, "-m", "aerorom_service.bench.served", "--worker", endpoint, rom_id, str(n),
+    w = Proc([sys.executable, "-m", "tools.bench.served", "--worker", endpoint, rom_id, str(n),
               str(10 ** 9), str(seconds)], env=_env(), stdin=True)
     try:
         w.wait_for("opened", 120.0)
@@ -389,7 +389,7 @@ def measure(quick: bool, sessions: list[int] | None = None, rom: str | None = No
                 data["payload"] = {"request_bytes": len(request), "reply_bytes": reply_size,
                                    "modes": len(s0.modes), "conditions": list(s0.conditions)}
                 pong_ep = f"tcp/127.0.0.1:{free_port()}"
-                pp = Proc([sys.executable, "-m", "aerorom_service.bench.served", "--pong", pong_ep,
+                pp = Proc([sys.executable, "-m", "tools.bench.served", "--pong", pong_ep,
                            "--size", str(reply_size)], env=_env())
                 procs.append(pp)
                 pp.wait_for("pong ready", START_TIMEOUT)
@@ -440,7 +440,7 @@ def report(data: dict, fig_dir: Path | None) -> list[str]:
     off, mc, rr = L["served, recording off"], L["served, MCAP on"], L["served, MCAP + Rerun on"]
     pay = data["payload"]
     lines = ["## Served step round trip, next to the bare Zenoh floor", "",
-             "`python -m aerorom_service.bench --only served`. One run: a bare Zenoh pong process and three "
+             "`python -m tools.bench --only served`. One run: a bare Zenoh pong process and three "
              "`aerorom serve` processes (recording off; `--record TMP`; `--record TMP --rerun TMP/x.rrd`), all on "
              f"tcp/127.0.0.1, serving the ROM `{data.get('rom')}` ({pay['modes']} modes). The client (this process, "
              "Zenoh client mode) sends the same request bytes to the bare pong "
