@@ -10,7 +10,7 @@ Light on purpose: imports only zenoh, msgpack and numpy.
             r.outputs["cd"], r.fc["cd"], r.seq
 """
 
-from . import errors, protocol
+from . import errors, options, protocol
 from .client import RunReply, Service, Session, StepReply, connect
 from .errors import (
     AeroromError,
@@ -42,5 +42,6 @@ __all__ = [
     "SessionLost",
     "PROTOCOL_VERSION",
     "errors",
+    "options",
     "protocol",
 ]

@@ -27,7 +27,7 @@ from typing import Iterable
 import zenoh
 
 from . import protocol as P
-from .client import _WAKE_LEN, RunReply, Service, StepReply, _Inbox, _open_options, _SessionBase
+from .client import _WAKE_LEN, RunReply, Service, StepReply, _Inbox, _open_options, _open_signature, _SessionBase
 from .client import connect as _connect_sync
 from .errors import AeroromError, StepTimeout, error_from_reply
 
@@ -281,19 +281,21 @@ class AsyncService:
     async def catalog(self, timeout: float | None = None) -> list[dict]:
         return await asyncio.to_thread(self.sync.catalog, timeout)
 
-    async def open(self, rom: str, *, variant: str = "corrected", blend: str = "1", out_of_box: str = "clamp",
-                   fc_variance: bool = False, convolution: str = "exact", realization_tol: float | None = None,
-                   realization_max_order: int | None = None, fc_scheme: str | None = None, instance: str | None = None,
-                   timeout: float | None = None, retry_interval: float = 1.0, window: int = 32) -> AsyncSession:
-        """As :meth:`aerorom_client.Service.open` (same options), awaited."""
-        options = _open_options(variant, blend, out_of_box, fc_variance, convolution, realization_tol,
-                                realization_max_order, fc_scheme)
+    async def open(self, rom: str, *, instance: str | None = None, timeout: float | None = None,
+                   retry_interval: float = 1.0, window: int = 32, resume: str | None = None,
+                   **options) -> AsyncSession:
+        """As :meth:`aerorom_client.Service.open` (the same session options and ``resume``), awaited.
+
+        No ``rpc``: an asyncio session's steps are published (the query form is the sync client's)."""
+        options = _open_options(**options)
         t = self.sync.timeout if timeout is None else timeout
-        reply = await asyncio.to_thread(self.sync._open, rom, options, instance, t)
+        reply = await asyncio.to_thread(self.sync._open, rom, options, instance, t, resume)
         s = AsyncSession(self, reply, options, t, retry_interval, window)
         self._sessions.add(s)
         self.sync._sessions.add(s)  # closed with the sync Service too (and at interpreter exit)
         return s
+
+    open = _open_signature(open)
 
     async def close(self) -> None:
         for s in list(self._sessions):

@@ -38,6 +38,7 @@ import msgpack
 import numpy as np
 import zenoh
 
+from . import options as _O
 from . import protocol as P
 from .config import zenoh_config
 from .errors import AeroromError, NoServiceError, SessionLost, StepTimeout, error_from_reply
@@ -298,21 +299,31 @@ def _floats(x, what: str) -> list:
         raise TypeError(f"{what} must be a sequence of numbers, got {x!r}") from None
 
 
-def _open_options(variant: str, blend, out_of_box: str, fc_variance: bool, convolution: str,
-                  realization_tol: float | None, realization_max_order: int | None,
-                  fc_scheme: str | None = None) -> dict:
-    """The ``options`` of an open request; the convolution and scheme options only when not the defaults (so a
-    default open is the same message as before they existed)."""
-    options = {"variant": variant, "blend": str(blend), "out_of_box": out_of_box, "fc_variance": fc_variance}
-    if fc_scheme is not None:
-        options["fc_scheme"] = fc_scheme
-    if convolution != "exact":
-        options["convolution"] = convolution
-    if realization_tol is not None:
-        options["realization_tol"] = realization_tol
-    if realization_max_order is not None:
-        options["realization_max_order"] = realization_max_order
-    return options
+def _open_options(*args, **named) -> dict:
+    """The ``options`` of an open request, from session options given in :data:`~aerorom_client.options.SESSION_OPTIONS`
+    order or by name (a ``None`` is not given: the service's default; an unknown name is a :class:`TypeError`).
+    The values are the service's to check (a bad one is ``bad_option``). Sent: the ``always_sent`` options and the
+    others given that take effect (:func:`~aerorom_client.options.significant`), so a default open is the same
+    message as before the later options existed."""
+    given = {k: v for k, v in _O.bind(args, named).items() if v is not None}
+    for k, v in given.items():
+        if _O.OPTIONS[k].type is str and type(v) is int:
+            given[k] = str(v)  # blend=1 travels as "1"
+    sent = _O.significant(given, coerce=False)
+    return {k: v for k, v in sent.items() if k in given or _O.OPTIONS[k].always_sent}
+
+
+def _open_signature(method, options_after: str = "rom"):
+    """``method``'s signature with every session option as a keyword (for help() and IDEs that read it)."""
+    import inspect
+
+    sig = inspect.signature(method)
+    params = [p for p in sig.parameters.values() if p.kind is not inspect.Parameter.VAR_KEYWORD]
+    at = [p.name for p in params].index(options_after) + 1
+    opts = [inspect.Parameter(o.name, inspect.Parameter.KEYWORD_ONLY, default=o.default, annotation=o.annotation)
+            for o in _O.SESSION_OPTIONS]
+    method.__signature__ = sig.replace(parameters=params[:at] + opts + params[at:])
+    return method
 
 
 class _SessionBase:
@@ -875,13 +886,15 @@ class Service:
         return list(merged.values())
 
     # -- sessions -------------------------------------------------------------
-    def open(self, rom: str, *, variant: str = "corrected", blend: str = "1", out_of_box: str = "clamp",
-             fc_variance: bool = False, convolution: str = "exact", realization_tol: float | None = None,
-             realization_max_order: int | None = None, fc_scheme: str | None = None, instance: str | None = None,
-             timeout: float | None = None, retry_interval: float = 1.0, rpc: bool = False, window: int = 32,
-             resume: str | None = None) -> Session:
+    def open(self, rom: str, *, instance: str | None = None, timeout: float | None = None, retry_interval: float = 1.0,
+             rpc: bool = False, window: int = 32, resume: str | None = None, **options) -> Session:
         """Open a session on ROM ``rom`` (id, name or content hash) on the least-loaded instance serving it.
 
+        ``options``: the session options, by name (:data:`aerorom_client.options.SESSION_OPTIONS`
+        declares each: ``variant``, ``blend``, ``out_of_box``, ``fc_variance``, ``convolution``,
+        ``realization_tol``, ``realization_max_order``, ``fc_scheme``); one not given, or given as
+        ``None``, is the service's default (``protocol.OPEN_OPTIONS``). An unknown name is a
+        :class:`TypeError`; a bad value is refused by the service (``OptionRejected``).
         ``convolution="state-space"`` evaluates the convolution by an ERA
         realization of the step responses within ``realization_tol`` relative
         step-response error, at most ``realization_max_order`` states per mode and
@@ -894,8 +907,7 @@ class Service:
         snapshots (``--snapshot-dir``); it comes back with its state and its
         ``next_seq`` (see :meth:`Session.resume`). The options are then the snapshot's.
         """
-        options = _open_options(variant, blend, out_of_box, fc_variance, convolution, realization_tol,
-                                realization_max_order, fc_scheme)
+        options = _open_options(**options)
         t = self.timeout if timeout is None else timeout
         reply = self._open(rom, options, instance, t, resume)
         s = Session(self, reply, options, t, retry_interval, rpc=rpc, window=window)
@@ -1072,6 +1084,9 @@ class Service:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+_open_signature(Service.open)
 
 
 def connect(endpoint: str | Iterable[str] | None = P.DEFAULT_ENDPOINT, *, prefix: str = P.DEFAULT_PREFIX,

@@ -28,6 +28,8 @@ from typing import Any, Mapping, Sequence
 
 import msgpack
 
+from . import options as _O
+
 __all__ = [
     "PROTOCOL_VERSION",
     "ENCODING",
@@ -127,13 +129,11 @@ ERROR_CODES: dict[str, tuple[str, str]] = {
 CLOSE_REASONS = ("closed", "shutdown", "client_gone", "idle")
 
 #: correction-factor schemes a session can ask for (``fc_scheme``; ``None``: the ROM's own, see the catalog)
-FC_SCHEMES = ("steady", "lagged", "augmented")
+FC_SCHEMES = _O.OPTIONS["fc_scheme"].choices
 
-#: session options accepted by ``open`` and their defaults (``convolution``: ``"exact"`` FIR sum or
-#: ``"state-space"`` ERA realization within ``realization_tol``, at most ``realization_max_order`` states;
-#: ``fc_scheme``: one of ``FC_SCHEMES`` or ``None`` for the ROM's own)
-OPEN_OPTIONS = {"variant": "corrected", "blend": "1", "out_of_box": "clamp", "fc_variance": False,
-                "convolution": "exact", "realization_tol": 1e-6, "realization_max_order": 64, "fc_scheme": None}
+#: session options accepted by ``open`` and their defaults, from their one declaration
+#: (:data:`aerorom_client.options.SESSION_OPTIONS`: types, choices, ranges, docs)
+OPEN_OPTIONS = dict(_O.DEFAULTS)
 
 #: message name -> schema file in ``schemas/`` (``tests/test_protocol.py`` checks both ways)
 MESSAGES = (
@@ -445,26 +445,10 @@ def parse_open_request(msg: dict) -> tuple[str, str, dict]:
     options = msg.get("options", {})
     if type(options) is not dict:
         raise _bad(f"field 'options' must be a map, got {type(options).__name__}")
-    unknown = sorted(str(k) for k in set(options) - set(OPEN_OPTIONS))
-    if unknown:
-        raise ProtocolError(ErrorCode.BAD_OPTION.value, f"unknown option(s) {unknown}; known: {sorted(OPEN_OPTIONS)}")
-    merged = {**OPEN_OPTIONS, **options}
-    for k in ("variant", "blend", "out_of_box", "convolution"):
-        if type(merged[k]) is not str:
-            raise ProtocolError(ErrorCode.BAD_OPTION.value, f"option '{k}' must be a string, got {merged[k]!r}")
-    if type(merged["fc_variance"]) is not bool:
-        raise ProtocolError(ErrorCode.BAD_OPTION.value, f"option 'fc_variance' must be a boolean, got {merged['fc_variance']!r}")
-    tol = merged["realization_tol"]
-    if type(tol) is not float and type(tol) is not int:
-        raise ProtocolError(ErrorCode.BAD_OPTION.value, f"option 'realization_tol' must be a number, got {tol!r}")
-    merged["realization_tol"] = float(tol)
-    if type(merged["realization_max_order"]) is not int:
-        raise ProtocolError(ErrorCode.BAD_OPTION.value,
-                            f"option 'realization_max_order' must be an integer, got {merged['realization_max_order']!r}")
-    if merged["fc_scheme"] is not None and merged["fc_scheme"] not in FC_SCHEMES:
-        raise ProtocolError(ErrorCode.BAD_OPTION.value,
-                            f"option 'fc_scheme' must be one of {list(FC_SCHEMES)} or nil (the ROM's own), "
-                            f"got {merged['fc_scheme']!r}")
+    try:
+        merged = _O.check_wire_options(options)
+    except ValueError as e:
+        raise ProtocolError(ErrorCode.BAD_OPTION.value, str(e)) from None
     return rom, client, merged
 
 

@@ -21,6 +21,8 @@ from dataclasses import dataclass, field
 from typing import Mapping, Sequence
 
 import numpy as np
+from aerorom_client.options import OPTIONS as _SESSION_OPTIONS
+from aerorom_client.options import SessionOptions
 
 from ..rom.model import ReducedOrderModel
 from .blend import BLEND_METHODS, MachBlend
@@ -46,8 +48,8 @@ __all__ = [
 
 #: variant name -> correction set key (``None``: linear ROM, ``f_c = 1``); seed tables 3.4, 4.5
 VARIANTS = {"corrected": "fom", "C": "fom", "B": "simplified", "linear": None, "D": None, "A": "direct"}
-OUT_OF_BOX_POLICIES = ("clamp", "extrapolate", "error")
-CONVOLUTIONS = ("exact", "state-space")
+OUT_OF_BOX_POLICIES = _SESSION_OPTIONS["out_of_box"].choices
+CONVOLUTIONS = _SESSION_OPTIONS["convolution"].choices
 #: the per-output fields of a step, in the row order of ``BatchResult.rows``
 FIELDS = ("outputs", "y_conv", "y_lin", "fc", "y_corr", "q0")
 _ZERO_INDEX = np.zeros(1, dtype=np.int64)
@@ -66,8 +68,9 @@ class OutOfBoxError(InputError):
 
 
 @dataclass(frozen=True)
-class SimulationOptions:
-    """How a run evaluates its ROM.
+class SimulationOptions(SessionOptions):
+    """How a run evaluates its ROM: every session option, as declared once in
+    :data:`aerorom_client.options.SESSION_OPTIONS` (name, choices, default, range, doc), checked on creation.
 
     * ``variant``: ``"corrected"`` (alias ``"C"``: ``f_c`` from full-order samples),
       ``"B"`` (``f_c`` from simplified-model samples, when the ROM has them),
@@ -89,31 +92,6 @@ class SimulationOptions:
       ``"lagged"`` (at lag-consistent effective amplitudes) or ``"augmented"`` (lagged plus
       a residual kriged over the unsteady state); service/online/unsteady_correction.py.
     """
-
-    variant: str = "corrected"
-    blend: str = "linear"
-    out_of_box: str = "clamp"
-    fc_variance: bool = False
-    convolution: str = "exact"
-    realization_tol: float = 1e-6
-    realization_max_order: int = 64
-    fc_scheme: str | None = None
-
-    def __post_init__(self):
-        if self.fc_scheme is not None and self.fc_scheme not in SCHEMES:
-            raise ValueError(f"fc_scheme must be one of {list(SCHEMES)} or None (the ROM's own), got {self.fc_scheme!r}")
-        if self.convolution not in CONVOLUTIONS:
-            raise ValueError(f"convolution must be one of {list(CONVOLUTIONS)}, got {self.convolution!r}")
-        if not (isinstance(self.realization_tol, (int, float)) and 0.0 < self.realization_tol < 1.0):
-            raise ValueError(f"realization_tol must be a number in (0, 1), got {self.realization_tol!r}")
-        if not (isinstance(self.realization_max_order, int) and self.realization_max_order >= 1):
-            raise ValueError(f"realization_max_order must be an integer >= 1, got {self.realization_max_order!r}")
-        if self.variant not in VARIANTS:
-            raise ValueError(f"variant must be one of {list(VARIANTS)}, got {self.variant!r}")
-        if str(self.blend) not in BLEND_METHODS:
-            raise ValueError(f"blend must be one of {list(BLEND_METHODS)}, got {self.blend!r}")
-        if self.out_of_box not in OUT_OF_BOX_POLICIES:
-            raise ValueError(f"out_of_box must be one of {list(OUT_OF_BOX_POLICIES)}, got {self.out_of_box!r}")
 
 
 @dataclass
