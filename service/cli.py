@@ -10,6 +10,8 @@ from pathlib import Path
 
 import numpy as np
 
+from aerorom_client.options import SESSION_OPTIONS as _SESSION_OPTIONS
+
 from .helpformat import HelpFormatter, plain_default
 
 __all__ = ["main", "build_parser", "HelpFormatter", "plain_default", "SIMULATE_OPTION_HELP"]
@@ -24,49 +26,24 @@ def _walk_parsers(parser: argparse.ArgumentParser):
                 yield from _walk_parsers(sub)
 
 
-#: help of each :class:`SimulationOptions` field as an ``aerorom simulate`` flag
-SIMULATE_OPTION_HELP = {
-    "variant": "corrected = C (f_c from full-order samples), linear = D (y_conv only), B (simplified-model "
-               "samples), A (the simplified model evaluated at every step)",
-    "blend": "Mach blending: 1 or linear, 2 or nearest (seed sec. 5.4)",
-    "out_of_box": "policy when an input leaves the sampled box",
-    "fc_variance": "also write the kriging variance of f_c per output (columns fcvar_<output>, eq. 2.21)",
-    "convolution": "exact (the FIR sum) or state-space (an ERA realization of the step responses)",
-    "realization_tol": "with --convolution state-space: relative step-response error of the realization",
-    "realization_max_order": "with --convolution state-space: at most this many states per mode and sign",
-    "fc_scheme": "where f_c is looked up; aerorom info lists the schemes a ROM offers "
-                 "(default: the ROM's own)",
-}
-
-
-def _simulation_option_choices() -> dict:
-    from .online.blend import BLEND_METHODS
-    from .online.evaluator import CONVOLUTIONS, OUT_OF_BOX_POLICIES, VARIANTS
-    from .online.unsteady_correction import SCHEMES
-
-    return {"variant": list(VARIANTS), "blend": list(BLEND_METHODS), "out_of_box": list(OUT_OF_BOX_POLICIES),
-            "convolution": list(CONVOLUTIONS), "fc_scheme": list(SCHEMES)}
+#: help of each session option as an ``aerorom simulate`` flag: its declared doc (aerorom_client.options)
+SIMULATE_OPTION_HELP = {o.name: o.doc for o in _SESSION_OPTIONS}
 
 
 def _add_simulation_options(s: argparse.ArgumentParser) -> None:
-    """One flag per :class:`SimulationOptions` field, its default and choices the declared ones."""
-    import dataclasses
-
-    from .online.evaluator import SimulationOptions
-
-    choices = _simulation_option_choices()
+    """One flag per session option (aerorom_client.options.SESSION_OPTIONS, the fields of SimulationOptions):
+    its default, choices or type and help the declared ones."""
     g = s.add_argument_group("session options (SimulationOptions; the same as a served session's open options)")
-    for f in dataclasses.fields(SimulationOptions):
-        flag = "--" + f.name.replace("_", "-")
-        kw: dict = {"dest": f.name, "default": f.default, "help": SIMULATE_OPTION_HELP.get(f.name, f.name)}
-        if isinstance(f.default, bool):
+    for o in _SESSION_OPTIONS:
+        flag = "--" + o.name.replace("_", "-")
+        kw: dict = {"dest": o.name, "default": o.default, "help": o.doc}
+        if o.type is bool:
             kw["action"] = "store_true"
+        elif o.choices:
+            kw["choices"] = list(o.choices)
         else:
-            if f.name in choices:
-                kw["choices"] = choices[f.name]
-            elif isinstance(f.default, (int, float)):
-                kw["type"] = type(f.default)
-                kw["metavar"] = "N" if isinstance(f.default, int) else "X"
+            kw["type"] = o.type
+            kw["metavar"] = {int: "N", float: "X"}.get(o.type, "VALUE")
         g.add_argument(flag, **kw)
 
 

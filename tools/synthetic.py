@@ -100,8 +100,7 @@ def drive(recorder: Recorder, rom, sessions: Sequence[Mapping[str, Any]], *, n: 
     runs = []
     for k, spec in enumerate(sessions):
         opts = {**P.OPEN_OPTIONS, **dict(spec.get("options", {}))}
-        sim = Simulation(rom, SimulationOptions(variant=opts["variant"], blend=str(opts["blend"]),
-                                                out_of_box=opts["out_of_box"], fc_variance=bool(opts["fc_variance"])))
+        sim = Simulation(rom, SimulationOptions(**opts))  # every option it records (it once dropped all but four)
         steps = int(spec.get("n", n))
         c, q = schedule(rom, steps, seed + k)
         d = DrivenSession(str(spec["sid"]), opts)

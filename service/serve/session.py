@@ -52,13 +52,7 @@ def make_simulation(entry: RomEntry, options: dict) -> Simulation:
     """The session's :class:`Simulation`; :class:`aerorom_client.protocol.ProtocolError` ``bad_option`` if refused
     (a bad option, a variant this ROM lacks, or a state-space realization that cannot meet ``realization_tol``)."""
     try:
-        opts = SimulationOptions(
-            variant=options["variant"], blend=options["blend"], out_of_box=options["out_of_box"],
-            fc_variance=options["fc_variance"], convolution=options.get("convolution", "exact"),
-            realization_tol=options.get("realization_tol", 1e-6),
-            realization_max_order=options.get("realization_max_order", 64),
-            fc_scheme=options.get("fc_scheme"),
-        )
+        opts = SimulationOptions(**{name: options.get(name, default) for name, default in P.OPEN_OPTIONS.items()})
         return Simulation(entry.rom, opts)
     except RealizationError as e:
         raise P.ProtocolError(

@@ -30,6 +30,7 @@ import logging
 from typing import Any, Iterable, Mapping, Protocol, runtime_checkable
 
 import numpy as np
+from aerorom_client.options import significant
 
 from . import channels as C
 
@@ -79,18 +80,9 @@ def session_info(rom, rom_id: str, options: Mapping[str, Any], *, client: str | 
     Rerun stream plots its surfaces); every other entry is plain data.
     """
     machs = [float(m) for m in rom.step_machs] if rom.conditions else []
-    opts = {
-        "variant": str(options.get("variant", "corrected")),
-        "blend": str(options.get("blend", "1")),
-        "out_of_box": str(options.get("out_of_box", "clamp")),
-        "fc_variance": bool(options.get("fc_variance", False)),
-    }
-    if options.get("fc_scheme") is not None:  # None (the ROM's own scheme) logs what it logged before
-        opts["fc_scheme"] = str(options["fc_scheme"])
-    if options.get("convolution", "exact") != "exact":  # exact sessions log what they logged before
-        opts.update(convolution=str(options["convolution"]),
-                    realization_tol=float(options.get("realization_tol", 1e-6)),
-                    realization_max_order=int(options.get("realization_max_order", 64)))
+    # every option that makes the session differ from the defaults (aerorom_client.options.significant: sessions
+    # that use none of the later options log what they logged before); replay rebuilds the rest from the defaults
+    opts = significant(options)
     return {
         "rom": rom,
         "rom_id": str(rom_id),

@@ -32,9 +32,10 @@ import logging
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Sequence
+from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
+from aerorom_client.options import DEFAULTS
 
 from .reader import Exchange, Log, LogError, LoggedSession, read_log
 
@@ -194,13 +195,25 @@ def _simulation(log: Log, s: LoggedSession, roms: dict):
         raise LogError("the log has no 'open' event for this session (its ROM and options are unknown)")
     if h not in roms:
         roms[h] = log.rom(h)
-    o = s.info.get("options", {})
-    opts = SimulationOptions(variant=o.get("variant", "corrected"), blend=str(o.get("blend", "1")),
-                             out_of_box=o.get("out_of_box", "clamp"), fc_variance=bool(o.get("fc_variance", False)),
-                             convolution=o.get("convolution", "exact"), realization_tol=o.get("realization_tol", 1e-6),
-                             realization_max_order=o.get("realization_max_order", 64),
-                             fc_scheme=o.get("fc_scheme"))
+    try:
+        opts = SimulationOptions(**{**DEFAULTS, **recorded_options(s.info)})
+    except ValueError as e:
+        raise LogError(f"the log's options of this session cannot be re-run: {e}") from None
     return Simulation(roms[h], opts)
+
+
+def recorded_options(info: Mapping[str, Any]) -> dict:
+    """The session options an ``open`` event recorded (missing ones: their defaults, as the service ran them);
+    :class:`LogError` if the log is malformed or records an option this version does not know (it would re-run
+    another session)."""
+    o = info.get("options", {})
+    if not isinstance(o, Mapping):
+        raise LogError(f"the log's session options are not a map: {type(o).__name__}")
+    unknown = sorted(str(k) for k in o if k not in DEFAULTS)
+    if unknown:
+        raise LogError(f"the log records session option(s) {unknown} this version does not know; known: "
+                       f"{sorted(DEFAULTS)}")
+    return {k: o[k] for k in DEFAULTS if k in o}
 
 
 def _compare(rep: SessionReport, x: Exchange, r, *, reply: bool = True, corrections: bool = True) -> bool:
@@ -604,16 +617,11 @@ def replay_zenoh(log_or_paths, endpoint: str | Sequence[str], *, speed: float | 
                     if info.get("continued"):
                         rep.problem = "the log begins in the middle of this session; give its earlier file(s) too"
                         continue
-                    o = info.get("options", {})
                     try:
                         live[sid] = service.open(info.get("content_hash") or info.get("rom_id"),
-                                                 variant=o.get("variant", "corrected"), blend=str(o.get("blend", "1")),
-                                                 out_of_box=o.get("out_of_box", "clamp"),
-                                                 fc_variance=bool(o.get("fc_variance", False)),
-                                                 convolution=o.get("convolution", "exact"),
-                                                 realization_tol=o.get("realization_tol"),
-                                                 realization_max_order=o.get("realization_max_order"),
-                                                 fc_scheme=o.get("fc_scheme"))
+                                                 **recorded_options(info))
+                    except LogError as e:
+                        rep.problem = str(e)
                     except AeroromError as e:
                         rep.problem = f"the service refused to open it: {e}"
                     continue
