@@ -286,7 +286,7 @@ def test_opening_and_closing_sessions_in_rounds_does_not_grow_the_services_rss(s
 
 
 def test_sessions_share_their_kriging_workspaces_per_thread_and_give_the_same_bits(riccati):
-    from aerorom_service.online.kriging import KrigingWorkspace
+    from aerorom_service.rom.surfaces import KrigingWorkspace
     from aerorom_service.serve.registry import RomEntry
     from aerorom_service.serve.session import ServedSession
 

@@ -18,7 +18,7 @@ from aerorom_service.offline.kriging import (
     refit_with_theta,
     surfaces_from_smt,
 )
-from aerorom_service.online.kriging import KrigingSurfaces
+from aerorom_service.rom.surfaces import KrigingSurfaces
 
 smt_krg = pytest.importorskip("smt.surrogate_models").KRG
 

@@ -14,8 +14,8 @@ from aerorom_service.offline.kriging import refit_with_theta
 from aerorom_service.fom import create_model
 from aerorom_service.assess.metrics import l1_error
 from aerorom_service.online.evaluator import Simulation, SimulationOptions, step_many
-from aerorom_service.online.unsteady_correction import (ResidualSet, UnsteadyCorrection, lag_functions,
-                                                        resolve_scheme)
+from aerorom_service.online.unsteady_correction import lag_functions, resolve_scheme
+from aerorom_service.rom.unsteady import ResidualSet, UnsteadyCorrection
 from aerorom_service.rom.file import content_hash, rom_bytes, rom_from_bytes
 from tests.conftest import RICCATI, build
 

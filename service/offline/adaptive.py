@@ -52,7 +52,7 @@ from scipy import linalg, optimize
 from scipy.stats import qmc
 from threadpoolctl import threadpool_limits
 
-from ..online.kriging import KrigingSurfaces
+from ..rom.surfaces import KrigingSurfaces
 from ..progress import Progress
 from .kriging import SMT_THETA_BOUNDS, ReducedLikelihood, optimal_log10_theta, refit_with_theta
 

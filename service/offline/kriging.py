@@ -1,6 +1,6 @@
 """Offline kriging fits: train one smt ``KRG`` per output and extract its state as arrays.
 
-The result is an ``aerorom_service.online.kriging.KrigingSurfaces``, which
+The result is an ``aerorom_service.rom.surfaces.KrigingSurfaces``, which
 predicts without smt and is stored without pickle. ``refit_with_theta`` keeps
 known hyperparameters (smt ``hyper_opt="NoOp"``) for fast refits when points
 are added.
@@ -16,7 +16,7 @@ from typing import Any, Sequence
 import numpy as np
 from threadpoolctl import threadpool_limits
 
-from ..online.kriging import CORRS, POLYS, KrigingSurfaces
+from ..rom.surfaces import CORRS, POLYS, KrigingSurfaces
 
 __all__ = [
     "fit_surfaces",

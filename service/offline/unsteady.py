@@ -27,7 +27,8 @@ from typing import Any
 import numpy as np
 
 from ..online.convolution import SignedConvolution
-from ..online.unsteady_correction import EXTRA_INPUTS, SCHEMES, ResidualSet, UnsteadyCorrection, UnsteadyState, lag_functions
+from ..online.unsteady_correction import UnsteadyState, lag_functions
+from ..rom.unsteady import EXTRA_INPUTS, SCHEMES, ResidualSet, UnsteadyCorrection
 from ..options import Options
 from ..progress import Progress
 from ..rom.model import ReducedOrderModel

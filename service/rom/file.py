@@ -30,8 +30,8 @@ from typing import Any
 
 import numpy as np
 
-from ..online.kriging import KrigingSurfaces
-from ..online.unsteady_correction import MANIFEST_KEY as UNSTEADY_KEY, UnsteadyCorrection
+from .surfaces import KrigingSurfaces
+from .unsteady import MANIFEST_KEY as UNSTEADY_KEY, UnsteadyCorrection
 from .model import DT_MAX, DT_MIN, CorrectionSet, ReducedOrderModel, RomError
 
 __all__ = ["save_rom", "load_rom", "rom_bytes", "rom_from_bytes", "FORMAT", "FORMAT_VERSION", "content_hash",

@@ -20,8 +20,8 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from ..online.kriging import KrigingSurfaces
-from ..online.unsteady_correction import UnsteadyCorrection
+from .surfaces import KrigingSurfaces
+from .unsteady import UnsteadyCorrection
 
 __all__ = ["ReducedOrderModel", "CorrectionSet", "RomError", "DT_MIN", "DT_MAX", "MAX_MAGNITUDE", "MIN_SCALE",
            "MAX_NAME_LENGTH"]
