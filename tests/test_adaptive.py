@@ -8,7 +8,7 @@ import pytest
 from aerorom_service.offline.adaptive import MSEField, adaptive_sample, max_mse_search
 from aerorom_service.offline.builder import run_campaign
 from aerorom_service.offline.config import ConfigError, load_config
-from aerorom_service.offline.kriging import fit_surfaces
+from aerorom_service.fit.kriging import fit_surfaces
 from aerorom_service.offline.sampling import latin_hypercube
 from tests.conftest import RICCATI
 

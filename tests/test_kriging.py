@@ -11,7 +11,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from scipy import linalg
 
-from aerorom_service.offline.kriging import (
+from aerorom_service.fit.kriging import (
     KrigingFitError,
     KrigingFitWarning,
     fit_surfaces,

@@ -13,7 +13,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from aerorom_service.offline.kriging import (
+from aerorom_service.fit.kriging import (
     CROSS_MACHINE_OUTPUT_TOLERANCE,
     ReducedLikelihood,
     fit_surfaces,

@@ -51,7 +51,7 @@ def test_the_rom_reproduces_the_stored_reference_outputs_within_the_cross_machin
     """The stored outputs were written on another machine: the same ROM within the stated tolerance, not its hash."""
     from dataclasses import replace
 
-    from aerorom_service.offline.kriging import CROSS_MACHINE_OUTPUT_TOLERANCE
+    from aerorom_service.fit.kriging import CROSS_MACHINE_OUTPUT_TOLERANCE
     from aerorom_service.assess.validation import simulate_cases
 
     build, _ = cfd_rom

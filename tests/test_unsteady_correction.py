@@ -10,7 +10,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from aerorom_service.offline.config import ConfigError, load_config
-from aerorom_service.offline.kriging import refit_with_theta
+from aerorom_service.fit.kriging import refit_with_theta
 from aerorom_service.fom import create_model
 from aerorom_service.assess.metrics import l1_error
 from aerorom_service.online.evaluator import Simulation, SimulationOptions, step_many

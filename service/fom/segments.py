@@ -302,7 +302,7 @@ class MethodOfSegments(FullOrderModel):
 
         from scipy.interpolate import CubicSpline
 
-        from ..offline.kriging import KrigingFitWarning, fit_surfaces, refit_with_theta
+        from ..fit.kriging import KrigingFitWarning, fit_surfaces, refit_with_theta
 
         x, y = self.rigid_table()
         n_alpha = 2 * self._alphas.size - 1

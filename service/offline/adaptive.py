@@ -54,7 +54,7 @@ from threadpoolctl import threadpool_limits
 
 from ..rom.surfaces import KrigingSurfaces
 from ..progress import Progress
-from .kriging import SMT_THETA_BOUNDS, ReducedLikelihood, optimal_log10_theta, refit_with_theta
+from ..fit.kriging import SMT_THETA_BOUNDS, ReducedLikelihood, optimal_log10_theta, refit_with_theta
 
 __all__ = ["MSEField", "mle_theta", "max_mse_search", "adaptive_sample", "AdaptiveResult", "SearchResult", "fc_targets"]
 

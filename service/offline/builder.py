@@ -32,7 +32,7 @@ from ..progress import Progress
 from ..rom.file import content_hash
 from ..rom.model import CorrectionSet, ReducedOrderModel
 from .config import BuildConfig
-from .kriging import ROBUST_HYPER_OPT, fit_surfaces
+from ..fit.kriging import ROBUST_HYPER_OPT, fit_surfaces
 from .sampling import sample_points
 
 __all__ = ["run_campaign", "build_rom", "build_from_config", "build_from_campaign", "settled_length", "choose_delta", "q0_at"]

@@ -32,7 +32,7 @@ from ..rom.unsteady import EXTRA_INPUTS, SCHEMES, ResidualSet, UnsteadyCorrectio
 from ..options import Options
 from ..progress import Progress
 from ..rom.model import ReducedOrderModel
-from .kriging import ROBUST_HYPER_OPT
+from ..fit.kriging import ROBUST_HYPER_OPT
 
 __all__ = ["declare_options", "attach_unsteady", "run_features", "farthest_points", "anchored_regions"]
 

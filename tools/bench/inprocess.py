@@ -14,7 +14,7 @@ from dataclasses import replace
 
 import numpy as np
 
-from aerorom_service.offline.kriging import refit_with_theta
+from aerorom_service.fit.kriging import refit_with_theta
 from aerorom_service.offline.sampling import latin_hypercube
 from aerorom_service.rom.file import content_hash
 from aerorom_service.rom.model import CorrectionSet, ReducedOrderModel
