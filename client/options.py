@@ -57,6 +57,8 @@ class SessionOption:
     applies_when: tuple | None = None
     #: choices an open cannot ask for (in-process runs only)
     offline_only: tuple = ()
+    #: the FMU (``aerorom fmu build``) has a parameter for it; the others run at their defaults there
+    fmu_parameter: bool = False
 
     @property
     def served_choices(self) -> tuple:
@@ -146,15 +148,15 @@ SESSION_OPTIONS: tuple[SessionOption, ...] = (
         "variant", str, "corrected",
         "corrected = C (f_c from full-order samples), linear = D (y_conv only), B (simplified-model samples), "
         "A (the simplified model evaluated at every step: in-process only)",
-        choices=("corrected", "C", "B", "linear", "D", "A"), offline_only=("A",), always_sent=True),
+        choices=("corrected", "C", "B", "linear", "D", "A"), offline_only=("A",), always_sent=True, fmu_parameter=True),
     SessionOption(
         "blend", str, "1", "Mach blending: 1 or linear, 2 or nearest (seed sec. 5.4)",
-        choices=("1", "2", "linear", "nearest"), always_sent=True),
+        choices=("1", "2", "linear", "nearest"), always_sent=True, fmu_parameter=True),
     SessionOption(
         "out_of_box", str, "clamp",
         "policy when an input leaves the sampled box: clamp (f_c and Q0 at the nearest point of the box), "
         "extrapolate, or error (the step is refused)",
-        choices=("clamp", "extrapolate", "error"), always_sent=True),
+        choices=("clamp", "extrapolate", "error"), always_sent=True, fmu_parameter=True),
     SessionOption(
         "fc_variance", bool, False, "also report the kriging variance of f_c per output (eq. 2.21)",
         always_sent=True),
@@ -164,16 +166,18 @@ SESSION_OPTIONS: tuple[SessionOption, ...] = (
         choices=("exact", "state-space")),
     SessionOption(
         "realization_tol", float, 1e-6,
-        "with convolution state-space: the largest relative step-response error of the realization",
-        bounds=(0.0, 1.0, True), applies_when=_STATE_SPACE),
+        "with convolution state-space: the largest relative step-response error of the realization; an open "
+        "it cannot meet is refused (bad_option)",
+        bounds=(0, 1, True), applies_when=_STATE_SPACE),
     SessionOption(
         "realization_max_order", int, 64,
         "with convolution state-space: at most this many states per mode and sign",
         bounds=(1, None, False), applies_when=_STATE_SPACE),
     SessionOption(
         "fc_scheme", str, None,
-        "where f_c is looked up: steady (the seed's), lagged or augmented; None: the ROM's own (the catalog's "
-        "fc_scheme; its fc_schemes lists what the ROM can run)",
+        "where f_c is looked up (docs/studies/unsteady-correction.md): steady (the seed's), lagged or augmented "
+        "(only on ROMs that list it in the catalog's fc_schemes, else bad_option); None: the ROM's own (the "
+        "catalog's fc_scheme)",
         choices=("steady", "lagged", "augmented"), nullable=True),
 )
 

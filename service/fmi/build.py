@@ -28,6 +28,9 @@ import uuid
 from pathlib import Path
 from typing import Any, Mapping
 
+from aerorom_client.options import OPTIONS as _OPTIONS
+from aerorom_client.options import SESSION_OPTIONS as _SESSION_OPTIONS
+
 __all__ = [
     "FmuBuildError",
     "spec_from_catalog",
@@ -46,11 +49,14 @@ CLIENT_COPY = "aerorom_fmu_client"
 SPEC_FILE = "aerorom_fmu.json"
 #: client modules the FMU does not need (the asyncio API)
 CLIENT_SKIP = ("aio.py",)
-VARIANTS = ("corrected", "linear", "B", "C", "D")
-OUT_OF_BOX = ("clamp", "extrapolate", "error")
+VARIANTS = _OPTIONS["variant"].served_choices
+OUT_OF_BOX = _OPTIONS["out_of_box"].choices
+#: the blend parameter's values: the methods' numbers
+BLENDS = tuple(int(c) for c in _OPTIONS["blend"].choices if c.isdigit())
+#: the session options the FMU has a parameter for (the slave's OPTION_PARAMETERS)
+OPTION_PARAMETERS = tuple(o.name for o in _SESSION_OPTIONS if o.fmu_parameter)
 #: FMU variable names besides the ROM's own (parameters and diagnostics)
-RESERVED = ("endpoint", "prefix", "rom_id", "variant", "blend", "out_of_box", "timeout", "seq", "out_of_box_mask",
-            "time")
+RESERVED = ("endpoint", "prefix", "rom_id", *OPTION_PARAMETERS, "timeout", "seq", "out_of_box_mask", "time")
 #: what the slave and the client copy import from the host's Python
 REQUIREMENTS = ("eclipse-zenoh>=1.10,<2", "msgpack>=1.0", "numpy>=2.0")
 #: what the importing machine needs, said in the FMU's description (modelDescription.xml)
@@ -91,7 +97,7 @@ def make_spec(entry: Mapping[str, Any], *, rom_id: str, endpoint: str, prefix: s
     if not (math.isfinite(dt) and dt > 0):
         raise FmuBuildError(f"ROM {rom_id!r} has dt = {dt!r}; an FMU needs a positive time step")
     blend = int(blend)
-    if blend not in (1, 2):
+    if blend not in BLENDS:
         raise FmuBuildError(f"blend must be 1 (linear) or 2 (nearest), got {blend}")
     if variant not in VARIANTS:
         raise FmuBuildError(f"variant must be one of {list(VARIANTS)}, got {variant!r}")

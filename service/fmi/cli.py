@@ -12,6 +12,8 @@ def add_fmu_parser(subparsers) -> argparse.ArgumentParser:
     """Add the ``fmu`` subcommand (``fmu build``) to an ``argparse`` subparsers object."""
     from aerorom_client.protocol import DEFAULT_ENDPOINT, DEFAULT_PREFIX
 
+    from .build import BLENDS, OUT_OF_BOX, VARIANTS
+
     f = subparsers.add_parser(
         "fmu", help="FMI 2.0 co-simulation FMUs that drive the service (Simulink, OpenModelica, FMPy)",
         description="FMI 2.0 co-simulation FMUs that wrap the aerorom client (docs/fmi.md).",
@@ -28,10 +30,10 @@ def add_fmu_parser(subparsers) -> argparse.ArgumentParser:
     b.add_argument("--endpoint", default=DEFAULT_ENDPOINT,
                    help=f"service's Zenoh endpoint, asked at build time and the FMU's default (default: {DEFAULT_ENDPOINT})")
     b.add_argument("--prefix", default=DEFAULT_PREFIX, help=f"key-expression prefix (default: {DEFAULT_PREFIX})")
-    b.add_argument("--variant", default="corrected", choices=["corrected", "linear", "B", "C", "D"],
+    b.add_argument("--variant", default="corrected", choices=list(VARIANTS),
                    help="default of the FMU's 'variant' parameter (default: corrected)")
-    b.add_argument("--blend", default="1", choices=["1", "2"], help="default of 'blend': 1 linear, 2 nearest (default: 1)")
-    b.add_argument("--out-of-box", default="clamp", choices=["clamp", "extrapolate", "error"],
+    b.add_argument("--blend", default="1", choices=[str(b) for b in BLENDS], help="default of 'blend': 1 linear, 2 nearest (default: 1)")
+    b.add_argument("--out-of-box", default="clamp", choices=list(OUT_OF_BOX),
                    help="default of 'out_of_box' (default: clamp)")
     b.add_argument("--timeout", type=float, default=10.0,
                    help="seconds to wait for the service, at build time and the FMU's default (default: 10)")

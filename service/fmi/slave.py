@@ -46,12 +46,18 @@ except ImportError:  # running from the source tree (tests of this module)
 SPEC_FILE = "aerorom_fmu.json"
 SPEC_FORMAT = "aerorom-fmu"
 SPEC_VERSION = 1
+_OPTIONS = _client.options
+#: the session options the FMU has a parameter for (declared in aerorom_client.options: ``fmu_parameter``)
+OPTION_PARAMETERS = tuple(o.name for o in _OPTIONS.SESSION_OPTIONS if o.fmu_parameter)
+#: the FMI type of a session option's parameter where it is not the option's (blend: the method's number)
+_FMI_KIND = {"blend": int}
 #: the FMU's parameters and their FMI types, in the order they are declared
 PARAMETERS = {
-    "endpoint": str, "prefix": str, "rom_id": str, "variant": str, "blend": int, "out_of_box": str,
+    "endpoint": str, "prefix": str, "rom_id": str,
+    **{n: _FMI_KIND.get(n, _OPTIONS.OPTIONS[n].type) for n in OPTION_PARAMETERS},
     "timeout": float,
 }
-OUT_OF_BOX = ("clamp", "extrapolate", "error")
+OUT_OF_BOX = _OPTIONS.OPTIONS["out_of_box"].choices
 #: units the FMU can define in SI base units (FMI 2.0 BaseUnit exponents and factor); any other is defined by name
 SI_UNITS = {
     "1": {}, "s": {"s": 1}, "ms": {"s": 1, "factor": 1e-3}, "m": {"m": 1}, "mm": {"m": 1, "factor": 1e-3},
@@ -214,6 +220,7 @@ class AeroRom(Fmi2Slave):
                           + ("; ".join(f"{k}: {v}" for k, v in policy.items()) or "clamp, extrapolate or error"),
             "timeout": "seconds to wait for the service (connect, open, each step) before an FMI error",
         }
+        descriptions = {**{n: _OPTIONS.OPTIONS[n].doc for n in OPTION_PARAMETERS}, **descriptions}
         for name, kind in PARAMETERS.items():
             cls = {str: String, int: Integer, float: Real}[kind]
             self.register_variable(cls(name, causality=par, variability=fixed, initial=Fmi2Initial.exact,
@@ -342,8 +349,7 @@ class AeroRom(Fmi2Slave):
             self._fail("bad_option", f"parameter timeout must be a positive number of seconds, got {p['timeout']!r}")
         try:
             self._service = _client.connect(p["endpoint"], prefix=p["prefix"], timeout=p["timeout"])
-            session = self._service.open(p["rom_id"], variant=p["variant"], blend=str(p["blend"]),
-                                         out_of_box=p["out_of_box"], timeout=p["timeout"],
+            session = self._service.open(p["rom_id"], **{n: p[n] for n in OPTION_PARAMETERS}, timeout=p["timeout"],
                                          retry_interval=min(1.0, p["timeout"]))
         except (_client.AeroromError, ValueError, TypeError) as e:
             self._fail(getattr(e, "code", "bad_option"), f"cannot open ROM {p['rom_id']!r} at {p['endpoint']} "
