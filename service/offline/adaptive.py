@@ -56,7 +56,8 @@ from ..rom.surfaces import KrigingSurfaces
 from ..progress import Progress
 from ..fit.kriging import SMT_THETA_BOUNDS, ReducedLikelihood, optimal_log10_theta, refit_with_theta
 
-__all__ = ["MSEField", "mle_theta", "max_mse_search", "adaptive_sample", "AdaptiveResult", "SearchResult", "fc_targets"]
+__all__ = ["MSEField", "mle_theta", "max_mse_search", "adaptive_sample", "AdaptiveSampler", "AdaptiveResult",
+           "SearchResult", "fc_targets"]
 
 _BLOCK = 512
 
@@ -68,6 +69,26 @@ class MSEField:
     with smt's input standardisation, kernel ``exp(-sum theta_k |dx_k|^power)``
     and ``nugget`` on the diagonal of ``R``: the same quantity as
     ``KrigingSurfaces.variance(x)[:, j] / sigma2[j]``.
+
+    Why a second evaluation of eq. 2.21 next to the ROM's one predictor and
+    variance (:class:`KrigingSurfaces`), kept on purpose:
+
+    * other bits: this one forms ``R^-1`` and ``(F^T R^-1 F)^-1`` once and
+      multiplies; ``KrigingSurfaces.variance`` solves with the Cholesky factor
+      of ``R`` and the QR of ``C^-1 F``. The two agree to ~1e-14 but not bit
+      for bit (381 of 400 points differ on tests/test_adaptive.py's rough
+      fit), and the loop's argmax and SLSQP steps follow those bits: using
+      ``variance`` would move the chosen points and so change every adaptive
+      campaign and ROM hash;
+    * the gradient: the maximum search needs ``d(s^2/sigma^2)/dx``
+      (:meth:`ratio_and_grad`), which ``KrigingSurfaces`` does not give;
+    * no fit: between re-optimizations the loop has theta and the points,
+      not a fitted surface (no mean, no ``sigma2``, no smt model), which a
+      ``KrigingSurfaces`` needs.
+
+    The fitter is already the one fitter: :func:`mle_theta` maximizes
+    :class:`.kriging.ReducedLikelihood` with :func:`.kriging.optimal_log10_theta`,
+    as :func:`.kriging.fit_surfaces` does.
     """
 
     def __init__(self, x_train, x_offset, x_scale, theta, *, nugget: float = 1e-10, poly: str = "constant",
@@ -320,38 +341,73 @@ def adaptive_sample(
     random start); other keys are ignored. Deterministic for a given ``seed``.
     ``keep_surfaces`` refits the final surfaces with smt at the final theta
     (:func:`.kriging.refit_with_theta`) into ``result.surfaces``.
+    The loop itself is :class:`AdaptiveSampler`.
     """
-    lo_a, hi_a = np.asarray(lo, dtype=np.float64), np.asarray(hi, dtype=np.float64)
-    x = np.array(x0, dtype=np.float64, ndmin=2)
-    if x.shape[1] != lo_a.size:
-        raise ValueError(f"x0 has {x.shape[1]} columns, the box {lo_a.size}")
-    if not 0 < tol < 1:
-        raise ValueError(f"tol must be in (0, 1), got {tol}")
-    y = np.asarray(oracle(x) if y0 is None else y0, dtype=np.float64)
-    if y.ndim == 1:
-        y = y[:, None]
-    targets = targets or (lambda xx, yy: yy.T[None])
-    kr = dict(corr="squar_exp", poly="constant", n_start=5, nugget=1e-10)
-    kr.update({k: v for k, v in (kriging or {}).items() if k in kr})
-    edges = None if region_edges is None else np.asarray(region_edges, dtype=np.float64)
-    R = 1 if edges is None or edges.size <= 2 else edges.size - 1
-    boxes = []
-    for r in range(R):
-        blo, bhi = lo_a.copy(), hi_a.copy()
-        if R > 1:
-            blo[0], bhi[0] = edges[r], edges[r + 1]
-        boxes.append((blo, bhi))
-    clouds = [_cloud(b[0], b[1], candidates, seed + 7919 * r) for r, b in enumerate(boxes)]
+    sampler = AdaptiveSampler(oracle, lo, hi, x0, targets=targets, y0=y0, region_edges=region_edges, tol=tol,
+                              budget=budget, candidates=candidates, local_starts=local_starts,
+                              refit_every=refit_every, kriging=kriging, seed=seed, names=names)
+    return sampler.run(keep_surfaces=keep_surfaces, progress=progress)
 
-    theta: dict[tuple[int, int], np.ndarray] = {}
-    power = 2.0 if kr["corr"] == "squar_exp" else 1.0
 
-    rng = np.random.default_rng(seed)
-    lb = np.log10(SMT_THETA_BOUNDS)
+class AdaptiveSampler:
+    """The state of one adaptive sampling loop (:func:`adaptive_sample`), one method per phase.
 
-    def fit(warm: bool, bar: Progress | None = None) -> None:
-        t = targets(x, y)
-        for r, sel in enumerate(_region_masks(x, edges)):
+    State: the points ``x`` and oracle values ``y`` so far, ``theta`` per
+    (group, region) surface set, the random generator of the likelihood
+    starts, and the re-optimization bookkeeping (``since``: points added
+    since theta was last re-optimized, ``n_at_fit``: the count then,
+    ``fresh``: theta fits the current points). Phases: :meth:`fit_theta`
+    (maximum likelihood), :meth:`search` (the point of largest ratio),
+    :meth:`add_point` (the oracle there), :meth:`run` (the loop and its
+    stopping rule) and :meth:`final_surfaces`.
+    """
+
+    def __init__(self, oracle: Callable[[np.ndarray], np.ndarray], lo: Sequence[float], hi: Sequence[float],
+                 x0: np.ndarray, *, targets: Callable[[np.ndarray, np.ndarray], np.ndarray] | None = None,
+                 y0: np.ndarray | None = None, region_edges: Sequence[float] | None = None, tol: float = 0.01,
+                 budget: int = 300, candidates: int = 4096, local_starts: int = 4, refit_every: int = 10,
+                 kriging: Mapping[str, Any] | None = None, seed: int = 1, names: Sequence[str] | None = None):
+        lo_a, hi_a = np.asarray(lo, dtype=np.float64), np.asarray(hi, dtype=np.float64)
+        x = np.array(x0, dtype=np.float64, ndmin=2)
+        if x.shape[1] != lo_a.size:
+            raise ValueError(f"x0 has {x.shape[1]} columns, the box {lo_a.size}")
+        if not 0 < tol < 1:
+            raise ValueError(f"tol must be in (0, 1), got {tol}")
+        y = np.asarray(oracle(x) if y0 is None else y0, dtype=np.float64)
+        self.oracle = oracle
+        self.x = x
+        self.y = y[:, None] if y.ndim == 1 else y
+        self.targets = targets or (lambda xx, yy: yy.T[None])
+        kr = dict(corr="squar_exp", poly="constant", n_start=5, nugget=1e-10)
+        kr.update({k: v for k, v in (kriging or {}).items() if k in kr})
+        self.kriging = kr
+        self.power = 2.0 if kr["corr"] == "squar_exp" else 1.0
+        self.tol, self.budget, self.refit_every = tol, budget, refit_every
+        self.local_starts, self.seed, self.names = local_starts, seed, names
+        self.edges = None if region_edges is None else np.asarray(region_edges, dtype=np.float64)
+        self.n_regions = 1 if self.edges is None or self.edges.size <= 2 else self.edges.size - 1
+        self.boxes = []
+        for r in range(self.n_regions):
+            blo, bhi = lo_a.copy(), hi_a.copy()
+            if self.n_regions > 1:
+                blo[0], bhi[0] = self.edges[r], self.edges[r + 1]
+            self.boxes.append((blo, bhi))
+        self.clouds = [_cloud(b[0], b[1], candidates, seed + 7919 * r) for r, b in enumerate(self.boxes)]
+        self.theta: dict[tuple[int, int], np.ndarray] = {}
+        self.rng = np.random.default_rng(seed)
+        self.n_initial = x.shape[0]
+        self.history: list[dict[str, Any]] = []
+        self.since, self.n_at_fit, self.fresh = 0, x.shape[0], True
+
+    def fit_theta(self, warm: bool, bar: Progress | None = None) -> None:
+        """Theta of every surface by maximum likelihood (:func:`mle_theta`) on the current points.
+
+        ``warm``: from the current theta and one random start; else from
+        smt's default 0.01 and ``n_start`` Latin-hypercube starts.
+        """
+        x, kr, lb = self.x, self.kriging, np.log10(SMT_THETA_BOUNDS)
+        t = self.targets(x, self.y)
+        for r, sel in enumerate(_region_masks(x, self.edges)):
             if sel.sum() < 2:
                 raise ValueError(f"adaptive sampling: Mach region {r} has {int(sel.sum())} points; need at least 2")
             d = x.shape[1]
@@ -359,71 +415,89 @@ def adaptive_sample(
                 rows = []
                 for j in range(t.shape[1]):
                     if warm:  # the current theta and one random start
-                        starts = np.vstack([theta[(g, r)][j], 10.0 ** rng.uniform(*lb, size=(1, d))])
+                        starts = np.vstack([self.theta[(g, r)][j], 10.0 ** self.rng.uniform(*lb, size=(1, d))])
                     else:  # smt's default 0.01 and n_start Latin-hypercube starts in log10 theta
-                        lhs = qmc.LatinHypercube(d=d, seed=rng).random(kr["n_start"])
+                        lhs = qmc.LatinHypercube(d=d, seed=self.rng).random(kr["n_start"])
                         starts = np.vstack([np.full(d, 0.01), 10.0 ** (lb[0] + lhs * (lb[1] - lb[0]))])
-                    rows.append(mle_theta(x[sel], t[g][j, sel], starts=starts, poly=kr["poly"], power=power,
+                    rows.append(mle_theta(x[sel], t[g][j, sel], starts=starts, poly=kr["poly"], power=self.power,
                                           nugget=kr["nugget"])[0])
-                theta[(g, r)] = np.array(rows)
+                self.theta[(g, r)] = np.array(rows)
                 if bar is not None:
                     bar.advance()
 
-    def search() -> tuple[SearchResult, tuple[int, int, int]]:
+    def refit(self) -> None:
+        """Re-optimize theta (warm) and restart the count of points since."""
+        self.fit_theta(warm=True)
+        self.since, self.fresh, self.n_at_fit = 0, True, self.x.shape[0]
+
+    def search(self) -> tuple[SearchResult, tuple[int, int, int]]:
+        """The largest ratio over every region's surfaces, and its (group, region, output)."""
         best, where = None, None
-        for r, sel in enumerate(_region_masks(x, edges)):
-            xr = x[sel]
+        kr = self.kriging
+        for r, sel in enumerate(_region_masks(self.x, self.edges)):
+            xr = self.x[sel]
             x_off, x_sc = standardise(xr)
-            keys = sorted(k for k in theta if k[1] == r)
+            keys = sorted(k for k in self.theta if k[1] == r)
             fields, labels = [], []
             for key in keys:
-                for j, th in enumerate(theta[key]):
-                    fields.append(MSEField(xr, x_off, x_sc, th, nugget=kr["nugget"], poly=kr["poly"], power=power))
+                for j, th in enumerate(self.theta[key]):
+                    fields.append(MSEField(xr, x_off, x_sc, th, nugget=kr["nugget"], poly=kr["poly"],
+                                           power=self.power))
                     labels.append((key[0], r, j))
-            res = max_mse_search(fields, *boxes[r], local_starts=local_starts, seed=seed, cloud=clouds[r])
+            res = max_mse_search(fields, *self.boxes[r], local_starts=self.local_starts, seed=self.seed,
+                                 cloud=self.clouds[r])
             if best is None or res.ratio > best.ratio:
                 best, where = res, labels[res.field]
         return best, where
 
-    n_initial = x.shape[0]
-    history: list[dict[str, Any]] = []
-    with Progress(R * targets(x, y).shape[0], "adaptive sampling: initial kriging fits", enabled=progress) as bar:
-        fit(warm=False, bar=bar)
-    since, n_at_fit = 0, x.shape[0]
-    fresh = True
-    converged = False
-    with Progress(max(budget - n_initial, 0), "adaptive sampling: points added (up to the budget)",
-                  enabled=progress) as bar:
-        while True:
-            res, (g, r, j) = search()
-            history.append({"points": int(x.shape[0]), "ratio": res.ratio, "group": g, "region": r,
-                            "output": names[j] if names else j, "theta_reoptimized": fresh})
-            if res.ratio < tol:
-                if fresh:
-                    converged = True
-                    break
-                fit(warm=True)
-                since, fresh, n_at_fit = 0, True, x.shape[0]
-                continue
-            if x.shape[0] >= budget:
-                break
-            y_new = np.asarray(oracle(res.x[None, :]), dtype=np.float64).reshape(1, -1)
-            x = np.vstack([x, res.x[None, :]])
-            y = np.vstack([y, y_new])
+    def add_point(self, x_new: np.ndarray, bar: Progress | None = None) -> None:
+        """Run the oracle at ``x_new`` (d,) and append the point; re-optimize theta when the interval is spent."""
+        y_new = np.asarray(self.oracle(x_new[None, :]), dtype=np.float64).reshape(1, -1)
+        self.x = np.vstack([self.x, x_new[None, :]])
+        self.y = np.vstack([self.y, y_new])
+        if bar is not None:
             bar.advance()
-            since += 1
-            fresh = False
-            if since >= min(refit_every, max(1, int(np.ceil(0.1 * n_at_fit)))):
-                fit(warm=True)
-                since, fresh, n_at_fit = 0, True, x.shape[0]
-    surfaces = {}
-    t = targets(x, y)
-    for r, sel in enumerate(_region_masks(x, edges) if keep_surfaces else []):
-        for g in range(t.shape[0]):
-            surfaces[(g, r)] = refit_with_theta(theta[(g, r)], x[sel], t[g][:, sel], corr=kr["corr"], poly=kr["poly"],
-                                                nugget=kr["nugget"], seed=seed)
-    return AdaptiveResult(x=x, y=y, n_initial=n_initial, converged=converged, ratio=float(history[-1]["ratio"]),
-                          tol=float(tol), history=history, surfaces=surfaces)
+        self.since += 1
+        self.fresh = False
+        if self.since >= min(self.refit_every, max(1, int(np.ceil(0.1 * self.n_at_fit)))):
+            self.refit()
+
+    def run(self, *, keep_surfaces: bool = True, progress: bool | None = None) -> AdaptiveResult:
+        """The loop of fig. 2.9: search, stop (eq. 2.22 with fresh theta) or add, until converged or the budget."""
+        n_groups = self.targets(self.x, self.y).shape[0]
+        with Progress(self.n_regions * n_groups, "adaptive sampling: initial kriging fits", enabled=progress) as bar:
+            self.fit_theta(warm=False, bar=bar)
+        converged = False
+        with Progress(max(self.budget - self.n_initial, 0), "adaptive sampling: points added (up to the budget)",
+                      enabled=progress) as bar:
+            while True:
+                res, (g, r, j) = self.search()
+                self.history.append({"points": int(self.x.shape[0]), "ratio": res.ratio, "group": g, "region": r,
+                                     "output": self.names[j] if self.names else j,
+                                     "theta_reoptimized": self.fresh})
+                if res.ratio < self.tol:
+                    if self.fresh:
+                        converged = True
+                        break
+                    self.refit()
+                    continue
+                if self.x.shape[0] >= self.budget:
+                    break
+                self.add_point(res.x, bar)
+        return AdaptiveResult(x=self.x, y=self.y, n_initial=self.n_initial, converged=converged,
+                              ratio=float(self.history[-1]["ratio"]), tol=float(self.tol), history=self.history,
+                              surfaces=self.final_surfaces() if keep_surfaces else {})
+
+    def final_surfaces(self) -> dict[tuple[int, int], KrigingSurfaces]:
+        """smt surfaces at the final theta (:func:`.kriging.refit_with_theta`), per (group, region)."""
+        kr, x = self.kriging, self.x
+        t = self.targets(x, self.y)
+        surfaces = {}
+        for r, sel in enumerate(_region_masks(x, self.edges)):
+            for g in range(t.shape[0]):
+                surfaces[(g, r)] = refit_with_theta(self.theta[(g, r)], x[sel], t[g][:, sel], corr=kr["corr"],
+                                                    poly=kr["poly"], nugget=kr["nugget"], seed=self.seed)
+        return surfaces
 
 
 def fc_targets(
