@@ -27,7 +27,7 @@ import csv
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any, Mapping, NamedTuple
 
 import numpy as np
 
@@ -230,9 +230,72 @@ def _float(path: Path, row: int, col: str, text: str) -> float:
 
 
 def read_campaign(folder: str | Path) -> Campaign:
-    """Read a campaign folder written by :func:`write_campaign` or by hand (see ``docs/campaign-format.md``)."""
+    """Read a campaign folder written by :func:`write_campaign` or by hand (see ``docs/campaign-format.md``).
+
+    One reader per file: :func:`_read_manifest` (``campaign.json``),
+    :func:`_read_step_responses`, :func:`_read_q0` (``q0.csv``, and each
+    baseline's ``q0_<source>.csv``), :func:`_read_samples` and
+    :func:`_read_baseline`; the assembled campaign is then validated.
+    """
     folder = Path(folder)
     mpath = folder / "campaign.json"
+    manifest = _read_manifest(mpath)
+    lay = _layout(manifest, mpath)
+    step_machs, stacks = _read_step_responses(folder / "step_responses.csv", lay, manifest.get("step_machs"))
+    qpath = folder / "q0.csv"
+    q0_machs, q0_values = _read_q0(qpath, lay.blend, lay.outputs)
+    if not lay.blend and q0_machs.size != 1:
+        raise CampaignError(f"{qpath}: without a condition the table has exactly one row")
+    samples = {src: _read_samples(folder / fname, lay.inputs, lay.outputs)
+               for src, fname in (manifest.get("samples") or {}).items()}
+    baselines = {}
+    for src, files in (manifest.get("baselines") or {}).items():
+        if not isinstance(files, Mapping) or not {"q0", "unit"} <= set(files):
+            raise CampaignError(f"{mpath}: baselines['{src}'] must name its 'q0' and 'unit' files")
+        baselines[src] = _read_baseline(folder, files, lay, step_machs)
+    c = Campaign(
+        name=str(manifest.get("name", folder.name)),
+        conditions=lay.conditions,
+        modes=lay.modes,
+        outputs=lay.outputs,
+        dt=lay.dt,
+        box_lo=lay.box_lo,
+        box_hi=lay.box_hi,
+        step_machs=step_machs,
+        step_plus=stacks["+"],
+        step_minus=stacks.get("-"),
+        q0_machs=q0_machs,
+        q0_values=q0_values,
+        samples=samples,
+        provenance=dict(manifest.get("provenance") or {}),
+        baselines=baselines,
+    )
+    return c.validate()
+
+
+class _Layout(NamedTuple):
+    """What ``campaign.json`` says the tables hold."""
+
+    conditions: tuple[str, ...]
+    modes: tuple[str, ...]
+    outputs: tuple[str, ...]
+    dt: float
+    box_lo: np.ndarray
+    box_hi: np.ndarray
+    signs: list[str]
+
+    @property
+    def inputs(self) -> tuple[str, ...]:
+        return self.conditions + self.modes
+
+    @property
+    def blend(self) -> str | None:
+        """The blend condition's column name (Mach), or None without a condition."""
+        return self.conditions[0] if self.conditions else None
+
+
+def _read_manifest(mpath: Path) -> dict[str, Any]:
+    """``campaign.json``, with its format name and version checked."""
     try:
         manifest = json.loads(mpath.read_text())
     except FileNotFoundError:
@@ -243,6 +306,11 @@ def read_campaign(folder: str | Path) -> Campaign:
         raise CampaignError(f"{mpath}: 'format' must be {CAMPAIGN_FORMAT!r}")
     if manifest.get("format_version") != CAMPAIGN_VERSION:
         raise CampaignError(f"{mpath}: format_version {manifest.get('format_version')!r} is not supported (expected {CAMPAIGN_VERSION})")
+    return manifest
+
+
+def _layout(manifest: Mapping[str, Any], mpath: Path) -> _Layout:
+    """The names, ``dt``, box and signs of the manifest."""
     try:
         conditions = tuple(manifest["conditions"])
         modes = tuple(manifest["modes"])
@@ -257,11 +325,15 @@ def read_campaign(folder: str | Path) -> Campaign:
         raise CampaignError(f"{mpath}: missing or malformed field ({e!r}); see docs/campaign-format.md") from None
     if len(conditions) > 1:
         raise CampaignError(f"{mpath}: at most one condition (the blend condition, Mach) is supported, got {list(conditions)}")
-    blend = conditions[0] if conditions else None
-    p = len(outputs)
+    return _Layout(conditions, modes, outputs, dt, box_lo, box_hi, signs)
 
-    # step responses
-    spath = folder / "step_responses.csv"
+
+def _read_step_responses(spath: Path, lay: _Layout, manifest_machs: Any) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+    """``step_responses.csv``: the step-response Machs and, per sign, the (S, m, N, p) histories.
+
+    Shorter histories have settled: their last value is held to the longest's length.
+    """
+    blend, modes, outputs = lay.blend, lay.modes, lay.outputs
     header, body = _read_table(spath, ([blend] if blend else []) + ["mode", "sign", "step", *outputs])
     col = {h: k for k, h in enumerate(header)}
     series: dict[tuple[float, str, str], dict[int, np.ndarray]] = {}
@@ -280,17 +352,16 @@ def read_campaign(folder: str | Path) -> Campaign:
         vals = np.array([_float(spath, row, o, r[col[o]]) for o in outputs])
         series.setdefault((ms, mode, sign), {})[n] = vals
     step_machs = np.array(sorted({key[0] for key in series})) if blend else np.array([0.0])
-    if blend and manifest.get("step_machs") and sorted(map(float, manifest["step_machs"])) != step_machs.tolist():
-        raise CampaignError(f"{spath}: step-response Machs {step_machs.tolist()} differ from campaign.json's {manifest['step_machs']}")
-    lengths = {len(v) for v in series.values()}
+    if blend and manifest_machs and sorted(map(float, manifest_machs)) != step_machs.tolist():
+        raise CampaignError(f"{spath}: step-response Machs {step_machs.tolist()} differ from campaign.json's {manifest_machs}")
     if not series:
         raise CampaignError(f"{spath}: no step responses")
-    N = max(lengths)
+    N = max(len(v) for v in series.values())
     stacks = {}
     for sign in ("+", "-"):
-        if sign not in signs:
+        if sign not in lay.signs:
             continue
-        arr = np.empty((step_machs.size, len(modes), N, p))
+        arr = np.empty((step_machs.size, len(modes), N, len(outputs)))
         for s, ms in enumerate(step_machs):
             for i, mode in enumerate(modes):
                 hist = series.get((float(ms), mode, sign))
@@ -302,72 +373,39 @@ def read_campaign(folder: str | Path) -> Campaign:
                 arr[s, i, : len(h)] = h
                 arr[s, i, len(h) :] = h[-1]  # shorter histories have settled: hold the last value
         stacks[sign] = arr
+    return step_machs, stacks
 
-    qpath = folder / "q0.csv"
+
+def _read_q0(qpath: Path, blend: str | None, outputs: tuple[str, ...]) -> tuple[np.ndarray, np.ndarray]:
+    """A ``Q0`` table (``q0.csv``, or a baseline's ``q0_<source>.csv``): its Machs, sorted and distinct, and values."""
     header, body = _read_table(qpath, ([blend] if blend else []) + list(outputs))
     col = {h: k for k, h in enumerate(header)}
-    q0_rows = []
+    rows = []
     for k, r in enumerate(body):
         ms = _float(qpath, k + 2, blend, r[col[blend]]) if blend else 0.0
-        q0_rows.append((ms, [_float(qpath, k + 2, o, r[col[o]]) for o in outputs]))
-    if not q0_rows:
-        raise CampaignError(f"{qpath}: no rows")
-    q0_rows.sort(key=lambda t: t[0])
-    q0_machs = np.array([t[0] for t in q0_rows])
-    if blend and np.any(np.diff(q0_machs) <= 0):
-        raise CampaignError(f"{qpath}: {blend} values must be distinct")
-    if not blend and len(q0_rows) != 1:
-        raise CampaignError(f"{qpath}: without a condition the table has exactly one row")
-
-    samples = {}
-    for src, fname in (manifest.get("samples") or {}).items():
-        path = folder / fname
-        header, body = _read_table(path, [*inputs, *outputs])
-        col = {h: k for k, h in enumerate(header)}
-        x = np.array([[_float(path, k + 2, n, r[col[n]]) for n in inputs] for k, r in enumerate(body)]).reshape(-1, len(inputs))
-        y = np.array([[_float(path, k + 2, o, r[col[o]]) for o in outputs] for k, r in enumerate(body)]).reshape(-1, p)
-        samples[src] = (x, y)
-
-    baselines = {}
-    for src, files in (manifest.get("baselines") or {}).items():
-        if not isinstance(files, Mapping) or not {"q0", "unit"} <= set(files):
-            raise CampaignError(f"{mpath}: baselines['{src}'] must name its 'q0' and 'unit' files")
-        baselines[src] = _read_baseline(folder, files, blend, modes, outputs, step_machs, signs)
-
-    c = Campaign(
-        name=str(manifest.get("name", folder.name)),
-        conditions=conditions,
-        modes=modes,
-        outputs=outputs,
-        dt=dt,
-        box_lo=box_lo,
-        box_hi=box_hi,
-        step_machs=step_machs,
-        step_plus=stacks["+"],
-        step_minus=stacks.get("-"),
-        q0_machs=q0_machs,
-        q0_values=np.array([t[1] for t in q0_rows]),
-        samples=samples,
-        provenance=dict(manifest.get("provenance") or {}),
-        baselines=baselines,
-    )
-    return c.validate()
-
-
-def _read_baseline(folder: Path, files: Mapping[str, Any], blend: str | None, modes: tuple[str, ...],
-                   outputs: tuple[str, ...], step_machs: np.ndarray, signs: list[str]) -> SourceBaseline:
-    """A source's ``q0_<source>.csv`` (as ``q0.csv``) and ``unit_<source>.csv`` (one row per step Mach, mode, sign)."""
-    qpath = folder / str(files["q0"])
-    header, body = _read_table(qpath, ([blend] if blend else []) + list(outputs))
-    col = {h: k for k, h in enumerate(header)}
-    rows = sorted(((_float(qpath, k + 2, blend, r[col[blend]]) if blend else 0.0,
-                    [_float(qpath, k + 2, o, r[col[o]]) for o in outputs]) for k, r in enumerate(body)),
-                  key=lambda t: t[0])
+        rows.append((ms, [_float(qpath, k + 2, o, r[col[o]]) for o in outputs]))
     if not rows:
         raise CampaignError(f"{qpath}: no rows")
-    q0_machs = np.array([t[0] for t in rows])
-    if blend and np.any(np.diff(q0_machs) <= 0):
+    rows.sort(key=lambda t: t[0])
+    machs = np.array([t[0] for t in rows])
+    if blend and np.any(np.diff(machs) <= 0):
         raise CampaignError(f"{qpath}: {blend} values must be distinct")
+    return machs, np.array([t[1] for t in rows])
+
+
+def _read_samples(path: Path, inputs: tuple[str, ...], outputs: tuple[str, ...]) -> tuple[np.ndarray, np.ndarray]:
+    """One source's ``samples_<source>.csv``: points x (n, d) and settled outputs y (n, p)."""
+    header, body = _read_table(path, [*inputs, *outputs])
+    col = {h: k for k, h in enumerate(header)}
+    x = np.array([[_float(path, k + 2, n, r[col[n]]) for n in inputs] for k, r in enumerate(body)]).reshape(-1, len(inputs))
+    y = np.array([[_float(path, k + 2, o, r[col[o]]) for o in outputs] for k, r in enumerate(body)]).reshape(-1, len(outputs))
+    return x, y
+
+
+def _read_baseline(folder: Path, files: Mapping[str, Any], lay: _Layout, step_machs: np.ndarray) -> SourceBaseline:
+    """A source's ``q0_<source>.csv`` (as ``q0.csv``) and ``unit_<source>.csv`` (one row per step Mach, mode, sign)."""
+    blend, modes, outputs, signs = lay.blend, lay.modes, lay.outputs, lay.signs
+    q0_machs, q0_values = _read_q0(folder / str(files["q0"]), blend, outputs)
     upath = folder / str(files["unit"])
     header, body = _read_table(upath, ([blend] if blend else []) + ["mode", "sign", *outputs])
     col = {h: k for k, h in enumerate(header)}
@@ -392,5 +430,4 @@ def _read_baseline(folder: Path, files: Mapping[str, Any], blend: str | None, mo
                     raise CampaignError(f"{upath}: no '{sign}' unit response of mode {mode}" + (f" at {blend} {ms}" if blend else ""))
                 arr[s, i] = v
         units[sign] = arr
-    return SourceBaseline(q0_machs=q0_machs, q0_values=np.array([t[1] for t in rows]), unit_plus=units["+"],
-                          unit_minus=units.get("-"))
+    return SourceBaseline(q0_machs=q0_machs, q0_values=q0_values, unit_plus=units["+"], unit_minus=units.get("-"))
