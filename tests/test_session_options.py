@@ -216,6 +216,11 @@ def test_the_catalog_lists_only_declared_choices(hypersonic_small):
 N_STEPS = 12
 #: values that are another name of the default (the same bits; recorded and replayed all the same)
 ALIASES = {"variant=C", "blend=linear"}
+#: values whose bits on this ROM happen to be the defaults' (piston theory's step responses are realized exactly,
+#: and it has no lag, so every fc_scheme is the seed's; tests/test_service_fc_scheme.py round-trips the schemes on
+#: the riccati ROM, where they differ): their recorded options are still checked, what a dropped option breaks
+SAME_BITS_HERE = {"convolution=state-space", "realization_tol=0.0001", "realization_max_order=4",
+                  "fc_scheme=steady", "fc_scheme=lagged"}
 
 
 def _cases(rom) -> dict[str, dict]:
@@ -322,7 +327,7 @@ def test_each_option_value_is_recorded_and_replays_bit_for_bit(recorded, case):
     opts = cases[case]
     rom, c, q = recorded["rom"], recorded["c"], recorded["q"]
     mine = _in_process(rom, opts, c, q)
-    if case not in ALIASES:
+    if case not in ALIASES | SAME_BITS_HERE:
         assert mine != _in_process(rom, {}, c, q), f"{case} gives the default bits: the case cannot fail"
     sid = recorded["sids"][case]
     info = recorded["read"].sessions[sid].info
