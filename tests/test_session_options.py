@@ -334,3 +334,11 @@ def test_each_option_value_is_recorded_and_replays_bit_for_bit(recorded, case):
     assert info["options"] == O.significant({**O.DEFAULTS, **opts})  # the log keeps it
     (rep,) = [r for r in recorded["report"].sessions if r.sid == sid]
     assert rep.ok and rep.steps + rep.refused >= N_STEPS - mine.count("OutOfBoxError"), rep
+
+
+def test_docs_protocol_lists_every_option_with_its_default():
+    text = (ROOT / "docs" / "protocol.md").read_text()
+    for o in O.SESSION_OPTIONS:
+        d = "nil" if o.default is None else str(o.default).lower() if isinstance(o.default, bool) else (
+            f"{o.default:g}" if isinstance(o.default, float) else str(o.default))
+        assert f"| `{o.name}` |" in text and f"| `{d}` | {o.doc.replace('|', '/')} |" in text, o.name
