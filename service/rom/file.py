@@ -400,11 +400,33 @@ def rom_from_bytes(data: bytes, source: str = "<bytes>") -> ReducedOrderModel:
     ``MAX_TOTAL_BYTES``, ``MAX_MANIFEST_BYTES``, ``MAX_RATIO``) before
     anything is unpacked, entries are read with a bounded reader, and every
     number is checked (``ReducedOrderModel.validate``).
+
+    The steps, each its own function: the archive (:func:`_open_archive`),
+    the manifest (:func:`_read_manifest`), the arrays (:func:`_read_arrays`),
+    the correction sets (:func:`_read_corrections`) and the unsteady
+    correction (:func:`_read_unsteady`), then the ROM itself
+    (:func:`_assemble`: validated, and its content hash checked).
     """
 
     def fail(msg: str) -> RomError:
         return RomError(f"{source}: {msg}")
 
+    by_name = _open_archive(data, fail)
+    manifest = _read_manifest(data, by_name, fail)
+    arrays = _read_arrays(data, manifest, by_name, fail)
+    surfaces = _SurfaceIndex(arrays, fail)
+    corrections = _read_corrections(manifest, surfaces, fail)
+    unsteady = _read_unsteady(manifest, arrays, corrections, surfaces, fail)
+    return _assemble(manifest, surfaces, corrections, unsteady, fail)
+
+
+def _open_archive(data: bytes, fail) -> dict[str, zipfile.ZipInfo]:
+    """The ZIP directory of ``data``, name -> entry, after every check that needs nothing unpacked.
+
+    The file's size and its directory's declared size are checked before
+    ``zipfile`` parses the directory; then :func:`_check_archive`; the
+    manifest entry must be there.
+    """
     if not data:
         raise fail("empty file; not an aerorom ROM")
     if len(data) > MAX_FILE_BYTES:
@@ -420,6 +442,12 @@ def rom_from_bytes(data: bytes, source: str = "<bytes>") -> ReducedOrderModel:
     by_name = _check_archive(infos, len(data), fail)
     if MANIFEST not in by_name:
         raise fail("no manifest.json; not an aerorom ROM file")
+    return by_name
+
+
+def _read_manifest(data: bytes, by_name: dict[str, zipfile.ZipInfo], fail) -> dict[str, Any]:
+    """``manifest.json``, strictly parsed (finite numbers, bounded integers and depth), its format, version and
+    top-level fields checked."""
     minfo = by_name[MANIFEST]
     try:
         raw = _read_member(data, minfo, minfo.file_size)
@@ -448,28 +476,40 @@ def rom_from_bytes(data: bytes, source: str = "<bytes>") -> ReducedOrderModel:
         raise fail(f"manifest field 'dt' is {manifest['dt']!r} s, outside [{DT_MIN:g}, {DT_MAX:g}]")
     if "provenance" in manifest and not isinstance(manifest["provenance"], dict):
         raise fail("manifest field 'provenance' must be an object")
+    return manifest
 
+
+def _read_arrays(data: bytes, manifest: dict[str, Any], by_name: dict[str, zipfile.ZipInfo], fail) -> dict[str, np.ndarray]:
+    """Every array the manifest lists: planned against the directory and the caps (:func:`_array_plan`) before any
+    is unpacked, then each read, checked against its header and checksum (:func:`_load_array`)."""
     plan = _array_plan(manifest, by_name, fail)
-    arrays: dict[str, np.ndarray] = {}
-    for name, p in plan.items():
-        arrays[name] = _load_array(data, name, p, manifest["arrays"][name]["sha256"], fail)
-    by_prefix: dict[str, dict[str, np.ndarray]] = {}
-    for name, a in arrays.items():
-        head, _, tail = name.rpartition("/")
-        by_prefix.setdefault(head, {})[tail] = a
+    return {name: _load_array(data, name, p, manifest["arrays"][name]["sha256"], fail) for name, p in plan.items()}
 
-    def need(name: str) -> np.ndarray:
-        if name not in arrays:
-            raise fail(f"required array '{name}' is missing")
-        return arrays[name]
 
-    if need("step_machs").ndim != 1:
-        raise fail("step_machs must be a 1-D array")
-    S = need("step_machs").shape[0]
-    listed: set[str] = set()
+class _SurfaceIndex:
+    """The arrays grouped by surface path (``corrections/<key>/s<i>/r<j>`` -> its arrays), and the step Mach x
+    region grids of surface paths the manifest lists, each path listed once over the whole ROM."""
 
-    def surface_paths(grid: Any, what: str, n_regions: int, optional: bool = False) -> list[list[Any]]:
+    def __init__(self, arrays: dict[str, np.ndarray], fail):
+        self.arrays, self.fail = arrays, fail
+        self.by_prefix: dict[str, dict[str, np.ndarray]] = {}
+        for name, a in arrays.items():
+            head, _, tail = name.rpartition("/")
+            self.by_prefix.setdefault(head, {})[tail] = a
+        if self.need("step_machs").ndim != 1:
+            raise fail("step_machs must be a 1-D array")
+        self.n_step_machs = self.need("step_machs").shape[0]
+        self.listed: set[str] = set()
+
+    def need(self, name: str) -> np.ndarray:
+        """A required array, or the error that names it."""
+        if name not in self.arrays:
+            raise self.fail(f"required array '{name}' is missing")
+        return self.arrays[name]
+
+    def paths(self, grid: Any, what: str, n_regions: int, optional: bool = False) -> list[list[Any]]:
         """A step Mach x region grid of surface paths, checked before any surface is built."""
+        S, fail = self.n_step_machs, self.fail
         if not isinstance(grid, list) or len(grid) != S or not all(isinstance(row, list) and len(row) == n_regions
                                                                     for row in grid):
             raise fail(f"{what} must list {S} step Machs x {n_regions} regions of surfaces")
@@ -479,57 +519,73 @@ def rom_from_bytes(data: bytes, source: str = "<bytes>") -> ReducedOrderModel:
                     continue
                 if not isinstance(sp, str):
                     raise fail(f"{what} names a surface with a non-string")
-                if sp in listed:
+                if sp in self.listed:
                     raise fail(f"{what} lists surface {sp[:80]!r} twice")
-                if sp not in by_prefix:
+                if sp not in self.by_prefix:
                     raise fail(f"{what} names surface {sp[:80]!r}, which has no arrays")
-                listed.add(sp)
+                self.listed.add(sp)
         return grid
 
+
+def _read_corrections(manifest: dict[str, Any], surfaces: _SurfaceIndex, fail) -> dict[str, CorrectionSet]:
+    """The correction sets of the manifest's ``corrections``: region edges and one kriging surface set per step
+    Mach and region."""
     corrections = {}
     for key, spec in manifest["corrections"].items():
         where = f"correction set '{key}'"
         if not isinstance(spec, dict) or not isinstance(spec.get("source", key), str):
             raise fail(f"{where} is malformed")
         try:
-            edges = need(f"corrections/{key}/region_edges")
+            edges = surfaces.need(f"corrections/{key}/region_edges")
             if edges.dtype != np.float64 or edges.ndim != 1 or edges.size < 2:
                 raise fail(f"{where}: region_edges must be a float64 array of 2 edges or more")
-            grid = surface_paths(spec.get("surfaces"), where, edges.size - 1)
-            surfaces = tuple(tuple(KrigingSurfaces.from_arrays(by_prefix[sp]) for sp in row) for row in grid)
+            grid = surfaces.paths(spec.get("surfaces"), where, edges.size - 1)
+            sets = tuple(tuple(KrigingSurfaces.from_arrays(surfaces.by_prefix[sp]) for sp in row) for row in grid)
         except RomError:
             raise
         except (KeyError, TypeError, ValueError, ArithmeticError) as e:
             raise fail(f"{where} is malformed ({e})") from None
-        corrections[key] = CorrectionSet(region_edges=edges, surfaces=surfaces, source=spec.get("source", key))
-    unsteady = None
-    if UNSTEADY_KEY in manifest:
-        entry = manifest[UNSTEADY_KEY]
-        where = "unsteady correction"
-        res = entry.get("residuals", {}) if isinstance(entry, dict) else None
-        if not isinstance(res, dict):
-            raise fail(f"{where} is malformed (no residuals object)")
-        for key, spec in res.items():
-            if key not in corrections or not isinstance(spec, dict):
-                raise fail(f"{where}: residuals of {str(key)[:40]!r} name no correction set of the ROM, or are malformed")
-            R = corrections[key].region_edges.size - 1
-            surface_paths(spec.get("surfaces"), f"{where} residuals of '{key}'", R)
-            if spec.get("anchors") is not None:
-                surface_paths(spec["anchors"], f"{where} anchors of '{key}'", R, optional=True)
-            taper = spec.get("anchor_taper", 0.25)
-            if isinstance(taper, bool) or not isinstance(taper, (int, float)):
-                raise fail(f"{where}: anchor_taper of '{key}' must be a number")
-            mi = spec.get("mach_index", -1)
-            if type(mi) is not int:
-                raise fail(f"{where}: mach_index of '{key}' must be an integer")
-        try:
-            own = {n: a for n, a in arrays.items() if n.startswith("unsteady/")}
-            unsteady = UnsteadyCorrection.from_manifest(entry, own)
-        except RomError:
-            raise
-        except (KeyError, TypeError, ValueError, ArithmeticError, IndexError) as e:
-            raise fail(f"{where} is malformed ({e})") from None
+        corrections[key] = CorrectionSet(region_edges=edges, surfaces=sets, source=spec.get("source", key))
+    return corrections
 
+
+def _read_unsteady(manifest: dict[str, Any], arrays: dict[str, np.ndarray], corrections: dict[str, CorrectionSet],
+                   surfaces: _SurfaceIndex, fail) -> UnsteadyCorrection | None:
+    """The unsteady correction, or None when the manifest has none: each residual set's grids checked against its
+    correction set before :meth:`UnsteadyCorrection.from_manifest` builds it from the ``unsteady/`` arrays."""
+    if UNSTEADY_KEY not in manifest:
+        return None
+    entry = manifest[UNSTEADY_KEY]
+    where = "unsteady correction"
+    res = entry.get("residuals", {}) if isinstance(entry, dict) else None
+    if not isinstance(res, dict):
+        raise fail(f"{where} is malformed (no residuals object)")
+    for key, spec in res.items():
+        if key not in corrections or not isinstance(spec, dict):
+            raise fail(f"{where}: residuals of {str(key)[:40]!r} name no correction set of the ROM, or are malformed")
+        R = corrections[key].region_edges.size - 1
+        surfaces.paths(spec.get("surfaces"), f"{where} residuals of '{key}'", R)
+        if spec.get("anchors") is not None:
+            surfaces.paths(spec["anchors"], f"{where} anchors of '{key}'", R, optional=True)
+        taper = spec.get("anchor_taper", 0.25)
+        if isinstance(taper, bool) or not isinstance(taper, (int, float)):
+            raise fail(f"{where}: anchor_taper of '{key}' must be a number")
+        mi = spec.get("mach_index", -1)
+        if type(mi) is not int:
+            raise fail(f"{where}: mach_index of '{key}' must be an integer")
+    try:
+        own = {n: a for n, a in arrays.items() if n.startswith("unsteady/")}
+        return UnsteadyCorrection.from_manifest(entry, own)
+    except RomError:
+        raise
+    except (KeyError, TypeError, ValueError, ArithmeticError, IndexError) as e:
+        raise fail(f"{where} is malformed ({e})") from None
+
+
+def _assemble(manifest: dict[str, Any], surfaces: _SurfaceIndex, corrections: dict[str, CorrectionSet],
+              unsteady: UnsteadyCorrection | None, fail) -> ReducedOrderModel:
+    """The ROM of the manifest's names and the top-level arrays, validated, and its content hash checked against
+    the manifest's."""
     try:
         rom = ReducedOrderModel(
             name=manifest["name"],
@@ -537,7 +593,7 @@ def rom_from_bytes(data: bytes, source: str = "<bytes>") -> ReducedOrderModel:
             modes=tuple(manifest["modes"]),
             outputs=tuple(manifest["outputs"]),
             dt=float(manifest["dt"]),
-            **{k: need(k) for k in _TOP_ARRAYS},
+            **{k: surfaces.need(k) for k in _TOP_ARRAYS},
             corrections=corrections,
             provenance=manifest.get("provenance") or {},
             content_hash=manifest["content_hash"],
