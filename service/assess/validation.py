@@ -24,8 +24,8 @@ from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 
-from ..offline.sampling import latin_hypercube
-from ..campaign.runner import RunSpec, run_all, sinusoid_inputs
+from ..offline.sampling import SinusoidCase, make_case, one_sided, sinusoid_cases  # the cases: offline/sampling.py
+from ..campaign.runner import RunSpec, run_all
 from .metrics import l1_error, linf_error
 from ..online.evaluator import Simulation, SimulationOptions
 from ..progress import Progress
@@ -33,92 +33,6 @@ from ..rom.model import ReducedOrderModel
 
 __all__ = ["SinusoidCase", "sinusoid_cases", "make_case", "one_sided", "Comparison", "compare", "truth_runs",
            "simulate_cases", "errors"]
-
-
-@dataclass(frozen=True)
-class SinusoidCase:
-    """``q_i = offsets_i + amplitudes_i sin(omegas_i t + phases_i)``, ``t = (n + 1) dt``, at constant conditions.
-
-    Empty ``offsets``/``phases`` mean zeros (the plain sinusoid of table 3.3).
-    """
-
-    conditions: tuple[float, ...]
-    amplitudes: tuple[float, ...]
-    omegas: tuple[float, ...]
-    n_steps: int
-    offsets: tuple[float, ...] = ()
-    phases: tuple[float, ...] = ()
-
-    @property
-    def plain(self) -> bool:
-        return not any(self.offsets) and not any(self.phases)
-
-    @property
-    def peaks(self) -> tuple[float, ...]:
-        """The modal amplitude that characterises the case (``d_i``: the sine amplitude, or the one-sided peak)."""
-        m = len(self.amplitudes)
-        off, ph = self.offsets or (0.0,) * m, self.phases or (0.0,) * m
-        return tuple(a + o if p else a for a, o, p in zip(self.amplitudes, off, ph))
-
-    def inputs(self, dt: float) -> np.ndarray:
-        """Modal inputs ``(n_steps, m)``, exactly the runner's ``sinusoid_inputs``."""
-        return sinusoid_inputs(self.amplitudes, self.omegas, self.n_steps, dt, self.offsets, self.phases)
-
-
-def one_sided(lo: float, hi: float) -> bool:
-    """A box ``[lo, hi]`` that does not straddle zero (and is not the point 0)."""
-    return (lo >= 0.0 or hi <= 0.0) and not lo == hi == 0.0
-
-
-def sinusoid_cases(
-    rom: ReducedOrderModel,
-    n_cases: int,
-    *,
-    omega: tuple[float, float],
-    n_steps: int,
-    amplitude_box: dict[str, tuple[float, float]] | None = None,
-    seed: int = 7,
-    criterion: str = "maximin",
-) -> list[SinusoidCase]:
-    """``n_cases`` Latin-hypercube cases over conditions, amplitudes (default: the ROM's box) and frequencies."""
-    box = dict(rom.box())
-    if amplitude_box:
-        box.update(amplitude_box)
-    nc, m = len(rom.conditions), len(rom.modes)
-    lo = np.array([box[n][0] for n in rom.inputs] + [omega[0]] * m)
-    hi = np.array([box[n][1] for n in rom.inputs] + [omega[1]] * m)
-    x = latin_hypercube(lo, hi, n_cases, criterion=criterion, seed=seed)
-    return [
-        make_case(rom, tuple(map(float, r[:nc])), tuple(map(float, r[nc : nc + m])), tuple(map(float, r[nc + m :])),
-                  n_steps, box=box)
-        for r in x
-    ]
-
-
-def make_case(
-    rom: ReducedOrderModel,
-    conditions: Sequence[float],
-    peaks: Sequence[float],
-    omegas: Sequence[float],
-    n_steps: int,
-    *,
-    box: Mapping[str, tuple[float, float]] | None = None,
-) -> SinusoidCase:
-    """The case with modal amplitudes ``peaks``: ``d sin(omega t)``, or ``d (1 - cos(omega t)) / 2`` on
-    modes whose box (default: the ROM's) is one-sided."""
-    box = dict(rom.box()) if box is None else box
-    sided = [one_sided(*box[n]) for n in rom.modes]
-    case = SinusoidCase(tuple(map(float, conditions)), tuple(map(float, peaks)), tuple(map(float, omegas)), int(n_steps))
-    if not any(sided):
-        return case
-    # d (1 - cos wt) / 2 = d/2 + d/2 sin(wt - pi/2): from rest to d and back (app. D)
-    return SinusoidCase(
-        case.conditions,
-        tuple(float(v / 2 if sd else v) for v, sd in zip(case.amplitudes, sided)),
-        case.omegas, case.n_steps,
-        offsets=tuple(float(v / 2 if sd else 0.0) for v, sd in zip(case.amplitudes, sided)),
-        phases=tuple(-np.pi / 2 if sd else 0.0 for sd in sided),
-    )
 
 
 def truth_runs(
