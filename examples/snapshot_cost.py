@@ -8,7 +8,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from tests.service_helpers import ServiceProcess
 from aerorom_client import connect
-from aerorom_service.serve.registry import ensure_default_rom
+from aerorom_service.defaults import ensure_default_rom
 rom = ensure_default_rom()
 for extra in ([], ["--snapshot-dir", tempfile.mkdtemp(), "--snapshot-every", "1"]):
     with ServiceProcess([rom], extra=extra) as svc, connect(svc.endpoint) as s, s.open("hypersonic-halfdiamond") as ss:

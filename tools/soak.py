@@ -164,7 +164,7 @@ def run(sessions: int = 100, steps: int = 100_000, workers: int = 2, rom: str | 
         record_max_bytes: int = 64 << 20, record_dir: str | None = None, seed: int = 1,
         progress=print) -> dict:
     """Run the soak (see the module docstring); returns the report (``ok`` False if any check failed)."""
-    from aerorom_service.serve.registry import ensure_default_rom
+    from aerorom_service.defaults import ensure_default_rom
 
     rom_path = str(rom or ensure_default_rom())
     own_dir = record_dir is None

@@ -1,40 +1,19 @@
-"""The default ROM: the seed's chapter-3 hypersonic half-diamond, built on first use.
+"""The default ROM: the seed's chapter-3 hypersonic half-diamond, built by one explicit call.
 
-Its configuration ships inside the package (``hypersonic_halfdiamond.toml``;
-``examples/hypersonic_halfdiamond.toml`` links to it). The built file is kept
-in ``$AEROROM_HOME/roms`` (default ``~/.cache/aerorom/roms``; ``$AEROROM_DEFAULT_ROM``
-overrides the path) under a name
-that carries the configuration's hash, so a changed configuration or a new
-aerorom version never serves a stale ROM.
+Its configuration ships inside this package (``hypersonic_halfdiamond.toml``;
+``examples/hypersonic_halfdiamond.toml`` links to it); where the built file
+lives is ``rom/default.py`` (a server finds it there without importing the
+builder). :func:`ensure_default_rom` builds it if it is absent; it sits on top
+of the builder, and nothing in the service calls it.
 """
 
 from __future__ import annotations
 
-import hashlib
-import os
 from pathlib import Path
 
-__all__ = ["DEFAULT_CONFIG", "aerorom_home", "default_rom_path", "ensure_default_rom"]
+from ..rom.default import DEFAULT_CONFIG, aerorom_home, build_command, default_rom_path
 
-DEFAULT_CONFIG = Path(__file__).with_name("hypersonic_halfdiamond.toml")
-
-
-def aerorom_home() -> Path:
-    env = os.environ.get("AEROROM_HOME")
-    if env:
-        return Path(env)
-    return Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "aerorom"
-
-
-def default_rom_path() -> Path:
-    """``$AEROROM_DEFAULT_ROM`` if set, else a file in ``$AEROROM_HOME/roms`` named after the config's hash."""
-    env = os.environ.get("AEROROM_DEFAULT_ROM")
-    if env:
-        return Path(env)
-    from .. import __version__
-
-    digest = hashlib.sha256(DEFAULT_CONFIG.read_bytes() + __version__.encode()).hexdigest()[:12]
-    return aerorom_home() / "roms" / f"hypersonic-halfdiamond-{digest}.arom"
+__all__ = ["DEFAULT_CONFIG", "aerorom_home", "default_rom_path", "build_command", "ensure_default_rom"]
 
 
 def ensure_default_rom(progress: bool | None = None, quiet: bool = False) -> Path:

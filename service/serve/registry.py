@@ -21,7 +21,7 @@ from typing import Iterable
 
 from aerorom_client.protocol import finite_or_none
 
-from ..defaults import default_rom_path, ensure_default_rom
+from ..rom.default import build_command, default_rom_path
 from ..rom.file import load_rom
 from ..rom.model import ReducedOrderModel, RomError
 
@@ -114,6 +114,11 @@ class Registry:
     def load(cls, paths: Iterable[str | Path]) -> "Registry":
         """Every valid ``.arom`` in the given files and folders (sorted); the default ROM if none given.
 
+        The default ROM is served if it is built (``rom/default.py`` says where); a
+        server does not build it: without it, :class:`RomError` says in one line
+        the ``aerorom build`` command that does (or call
+        ``aerorom_service.defaults.ensure_default_rom()`` once).
+
         A file that cannot be loaded (or a path that is neither a file nor a
         folder, or a folder without ``.arom`` files) is refused: logged, and
         listed in :attr:`refused` with the reason; the others are served.
@@ -137,10 +142,11 @@ class Registry:
             else:
                 refuse(p, f"ROM path {p} is neither a file nor a folder")
         if not files and not given:
-            if not default_rom_path().is_file():
-                log.info("building the default ROM %s (first use; takes a while; progress of each phase on stderr)",
-                         default_rom_path())
-            files = [ensure_default_rom(progress=None, quiet=True)]  # bar on a terminal, plain lines elsewhere
+            path = default_rom_path()
+            if not path.is_file():
+                raise RomError(f"no ROM given and the default ROM is not built yet: build it with `{build_command()}` "
+                               "(about 30 s), or give ROM files or folders")
+            files = [path]
         roms = []
         for f in files:
             try:
