@@ -513,11 +513,12 @@ def fc_targets(
     """``targets(x, y) -> (S, p, n)``: ``f_c = (y_nonlin + delta) / (y_lin + delta)`` (eq. 2.10) per step Mach.
 
     As in the builder: ``y_nonlin = y - Q0(M)`` on the linear ``Q0`` table
-    (``builder.q0_at``) and ``y_lin = sum_i (d_i+ H+_i + d_i- H-_i)[inf]``
+    (``rom.model.q0_at``) and ``y_lin = sum_i (d_i+ H+_i + d_i- H-_i)[inf]``
     from the settled step responses ``settled_plus/minus`` (S, m, p).
     ``outputs`` picks the output columns that drive the stopping rule.
     """
-    from .builder import q0_at
+    from ..rom.formulas import correction_factor
+    from ..rom.model import q0_at
 
     cols = None if outputs is None else np.asarray(outputs, dtype=np.int64)
 
@@ -529,7 +530,7 @@ def fc_targets(
         q = x[:, n_conditions:]
         qp, qm = np.maximum(q, 0.0), np.maximum(-q, 0.0)
         y_lin = np.einsum("ni,sip->snp", qp, settled_plus) + np.einsum("ni,sip->snp", qm, settled_minus)
-        fc = (y - y0 + delta) / (y_lin + delta)  # (S, n, p)
+        fc = correction_factor(y - y0, y_lin, delta)  # (S, n, p), eq. 2.10
         fc = np.swapaxes(fc, 1, 2)
         return fc if cols is None else fc[:, cols]
 

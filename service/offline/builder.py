@@ -30,20 +30,13 @@ from ..campaign.runner import RunSpec, default_cache_dir, run_all
 from ..fom import create_model
 from ..progress import Progress
 from ..rom.file import content_hash
-from ..rom.model import CorrectionSet, ReducedOrderModel
+from ..rom.formulas import correction_factor
+from ..rom.model import CorrectionSet, ReducedOrderModel, q0_at
 from .config import BuildConfig
 from ..fit.kriging import ROBUST_HYPER_OPT, fit_surfaces
 from .sampling import sample_points
 
 __all__ = ["run_campaign", "build_rom", "build_from_config", "build_from_campaign", "settled_length", "choose_delta", "q0_at"]
-
-
-def q0_at(q0_machs: np.ndarray, q0_values: np.ndarray, mach: np.ndarray | float) -> np.ndarray:
-    """``Q0`` interpolated linearly on the grid (held constant past its ends), shape ``(..., p)``."""
-    mach = np.asarray(mach, dtype=np.float64)
-    if q0_machs.size == 1:
-        return np.broadcast_to(q0_values[0], mach.shape + q0_values.shape[1:]).copy()
-    return np.stack([np.interp(mach, q0_machs, q0_values[:, k]) for k in range(q0_values.shape[1])], axis=-1)
 
 
 def settled_length(h: np.ndarray, tol: float) -> int:
@@ -317,7 +310,7 @@ def build_rom(
     jobs = []  # one kriging fit per (source, step Mach, region), independent and seeded
     for source, (x, y_nonlin, y_lin) in fits.items():
         for s in range(S):
-            fc = (y_nonlin + delta_arr) / (y_lin[s] + delta_arr)  # (n, p), eq. 2.10
+            fc = correction_factor(y_nonlin, y_lin[s], delta_arr)  # (n, p), eq. 2.10
             for r in range(edges.size - 1):
                 if has_mach and edges.size > 2:
                     sel = (x[:, 0] >= edges[r]) & (x[:, 0] <= edges[r + 1])

@@ -34,8 +34,8 @@ import numpy as np
 
 from ..fom import create_model
 from ..fom.interface import FullOrderModel
+from ..rom.formulas import correction_factor
 from ..rom.model import ReducedOrderModel
-from .builder import q0_at
 
 __all__ = ["DirectCorrection"]
 
@@ -103,7 +103,7 @@ class DirectCorrection:
         elif self._mach is None:
             y0 = self.rom.q0_values[0]
         else:
-            y0 = q0_at(self.rom.q0_machs, self.rom.q0_values, float(x[self._mach]))
+            y0 = self.rom.q0_at(float(x[self._mach]))
         self._last_nl = y - y0
         self._last_x = np.array(x, dtype=np.float64, copy=True)
         self.calls += 1
@@ -116,4 +116,4 @@ class DirectCorrection:
     def __call__(self, s: int, x: np.ndarray, out: np.ndarray) -> None:
         y_nl = self.y_nonlin(x)
         y_lin = self.y_lin(s, x[self._nc :])
-        np.divide(y_nl + self._delta, y_lin + self._delta, out=out)
+        correction_factor(y_nl, y_lin, self._delta, out=out)  # eq. 2.10

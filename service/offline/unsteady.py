@@ -31,6 +31,7 @@ from ..online.unsteady_correction import UnsteadyState, lag_functions
 from ..rom.unsteady import EXTRA_INPUTS, SCHEMES, ResidualSet, UnsteadyCorrection
 from ..options import Options
 from ..progress import Progress
+from ..rom.formulas import correction_factor
 from ..rom.model import ReducedOrderModel
 from ..fit.kriging import ROBUST_HYPER_OPT
 
@@ -137,8 +138,6 @@ def _training(rom, key, cases, histories, hp, hm, extra, anchor_of, bar=None):
     (or ``None``); an anchor case contributes to every region that has its step
     Mach as an edge, each with that region's seed surface.
     """
-    from .builder import q0_at
-
     nc = len(rom.conditions)
     cs = rom.corrections[key]
     S = rom.step_machs.size
@@ -156,7 +155,7 @@ def _training(rom, key, cases, histories, hp, hm, extra, anchor_of, bar=None):
         yc, qe, lag, lag_rate, v = run_features(rom, ("lagged", hp, hm), cond, q)
         if has_mach:
             mach = cond[:, mi]
-            q0 = q0_at(rom.q0_machs, rom.q0_values, mach)
+            q0 = rom.q0_at(mach)
             regions = {int(cs.region_of(float(mach[0])))}
             if anchor_of[j] is not None:
                 regions |= set(anchored_regions(cs.region_edges, float(rom.step_machs[anchor_of[j]])))
@@ -170,7 +169,7 @@ def _training(rom, key, cases, histories, hp, hm, extra, anchor_of, bar=None):
             for region in sorted(regions):
                 base = cs.surfaces[s][region].predict(pts)
                 Z[(s, region)].append(z)
-                T[(s, region)].append((y - q0 + rom.delta) / (yc[:, s] + rom.delta) - base)
+                T[(s, region)].append(correction_factor(y - q0, yc[:, s], rom.delta) - base)
                 A[(s, region)].append(np.full(N, anchor_of[j] == s))
         if bar is not None:
             bar.advance()
@@ -187,7 +186,7 @@ def training_cases(rom: ReducedOrderModel, n_runs: int, anchor_runs: int, omega:
                    seed: int):
     """``n_runs`` Latin-hypercube sinusoid cases over the box and ``omega``, then ``anchor_runs`` at each step Mach
     in the box; and, per case, the index of the step Mach it anchors (``None`` for the others)."""
-    from ..assess.validation import sinusoid_cases
+    from .sampling import sinusoid_cases
 
     cases = sinusoid_cases(rom, n_runs, omega=omega, n_steps=n_steps, seed=seed)
     anchor_of: list[int | None] = [None] * len(cases)
@@ -218,7 +217,7 @@ def _runs(cfg, settings, rom, cases, progress, label):
 
 def _select_per_output(rom, uc, cfg, opts, progress):
     """Per output, the scheme with the lowest mean L1 (eq. 2.19) on held-out full-order runs; ties: the simpler."""
-    from ..assess.metrics import l1_error
+    from ..rom.metrics import l1_error
     from ..online.evaluator import Simulation
 
     omega = tuple(map(float, opts["omega"]))

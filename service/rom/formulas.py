@@ -56,12 +56,17 @@ def interp_row(xp, fp, x, extrapolate, out):  # pragma: no cover - compiled
     """``Q0(x)`` piecewise linear over the table ``xp`` ``(G,)``, ``fp`` ``(G, p)`` into ``out`` ``(p,)``.
 
     numpy's ``interp`` arithmetic, ``fp[j] + slope (x - xp[j])`` with
-    ``slope = (fp[j+1] - fp[j]) / (xp[j+1] - xp[j])``, and its ends: outside the
-    table the end values, or with ``extrapolate`` the end segments continued.
+    ``slope = (fp[j+1] - fp[j]) / (xp[j+1] - xp[j])``, its branches (``x`` on a
+    node gives the node's value; a NaN from infinite values is retried from the
+    other end), and its ends: outside the table the end values, or with
+    ``extrapolate`` the end segments continued.
     """
     G = xp.size
     if G == 1:
         out[:] = fp[0]
+        return
+    if x != x:  # numpy: a NaN query gives NaN (with two or more nodes)
+        out[:] = x
         return
     if not extrapolate:
         if x < xp[0]:
@@ -71,9 +76,18 @@ def interp_row(xp, fp, x, extrapolate, out):  # pragma: no cover - compiled
             out[:] = fp[G - 1]
             return
     j = interval(xp, x)
+    if x == xp[j]:  # numpy's exact-node branch: keeps the node's value (a -0.0, an inf) as it is
+        for k in range(out.size):
+            out[k] = fp[j, k]
+        return
     for k in range(out.size):
         slope = (fp[j + 1, k] - fp[j, k]) / (xp[j + 1] - xp[j])
-        out[k] = slope * (x - xp[j]) + fp[j, k]
+        v = slope * (x - xp[j]) + fp[j, k]
+        if v != v:  # numpy's fallbacks when a value is infinite: from the other end, then the common value
+            v = slope * (x - xp[j + 1]) + fp[j + 1, k]
+            if v != v and fp[j, k] == fp[j + 1, k]:
+                v = fp[j, k]
+        out[k] = v
 
 
 @njit(cache=True, nogil=True)

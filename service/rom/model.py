@@ -20,10 +20,11 @@ from typing import Any, Mapping
 
 import numpy as np
 
+from .formulas import interp_rows, region_index
 from .surfaces import KrigingSurfaces
 from .unsteady import UnsteadyCorrection
 
-__all__ = ["ReducedOrderModel", "CorrectionSet", "RomError", "DT_MIN", "DT_MAX", "MAX_MAGNITUDE", "MIN_SCALE",
+__all__ = ["ReducedOrderModel", "CorrectionSet", "RomError", "q0_at", "DT_MIN", "DT_MAX", "MAX_MAGNITUDE", "MIN_SCALE",
            "MAX_NAME_LENGTH"]
 
 #: the time step a ROM may have, in seconds (both ends included)
@@ -91,6 +92,17 @@ def _check_surface(surf: KrigingSurfaces, what: str) -> None:
         raise RomError(f"{what}: kriging 'power' must be in (0, 2], got {power!r}")
 
 
+def q0_at(q0_machs: np.ndarray, q0_values: np.ndarray, mach: np.ndarray | float) -> np.ndarray:
+    """``Q0`` interpolated linearly on the grid (held constant past its ends), shape ``(..., p)``.
+
+    ``rom.formulas.interp_rows``: numpy ``interp``'s arithmetic, so the same bits as ``np.interp`` per column.
+    """
+    mach = np.asarray(mach, dtype=np.float64)
+    xp = np.ascontiguousarray(q0_machs, dtype=np.float64)
+    fp = np.ascontiguousarray(q0_values, dtype=np.float64)
+    return interp_rows(xp, fp, np.ascontiguousarray(mach.reshape(-1)), False).reshape(mach.shape + fp.shape[1:])
+
+
 @dataclass(frozen=True, eq=False)
 class CorrectionSet:
     """Correction-factor surfaces ``f_c`` (eq. 2.10) for every ``Ms`` and Mach region.
@@ -106,9 +118,8 @@ class CorrectionSet:
     source: str = "fom"  # what the samples came from: "fom" (ROM C) or "simplified" (ROM B)
 
     def region_of(self, mach: float) -> int:
-        edges = self.region_edges
-        r = int(np.searchsorted(edges, mach, side="right")) - 1
-        return min(max(r, 0), edges.size - 2)
+        """The region of ``mach`` (outside the edges, the nearest end region): ``rom.formulas.region_index``."""
+        return int(region_index(np.ascontiguousarray(self.region_edges, dtype=np.float64), float(mach)))
 
 
 @dataclass(frozen=True, eq=False)
@@ -146,6 +157,10 @@ class ReducedOrderModel:
     @property
     def memory_length(self) -> int:
         return int(self.step_plus.shape[2])
+
+    def q0_at(self, mach: np.ndarray | float) -> np.ndarray:
+        """``Q0(mach)`` off the ROM's table, shape ``(..., p)`` (:func:`q0_at`)."""
+        return q0_at(self.q0_machs, self.q0_values, mach)
 
     def box(self) -> dict[str, tuple[float, float]]:
         return {n: (float(lo), float(hi)) for n, lo, hi in zip(self.inputs, self.box_lo, self.box_hi)}
