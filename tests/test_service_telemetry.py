@@ -11,6 +11,7 @@ Every wait is bounded; no test asserts a timing.
 from __future__ import annotations
 
 import csv
+import os
 import signal
 import subprocess
 import threading
@@ -176,11 +177,23 @@ def test_recorded_by_the_service_replays_to_rerun_too(recorded, tmp_path):
 
 
 # -- a crash -------------------------------------------------------------------------------------
-def test_a_killed_service_leaves_a_log_that_recovers_and_verifies(served_rom_file, tmp_path):
+def _recorder_children(pid: int) -> list[int]:
+    import psutil
+
+    return [c.pid for c in psutil.Process(pid).children() if "telemetry.worker" in " ".join(c.cmdline())]
+
+
+@pytest.mark.parametrize("kill", ["service, thread writer", "service and recorder process", "service"])
+def test_a_killed_service_leaves_a_log_that_recovers_and_verifies(served_rom_file, tmp_path, kill):
+    """kill -9 of the service: with the thread writer, or with its recorder process killed too, the log is
+    truncated and ``aerorom recover`` makes it whole; with the recorder process alive, that process takes
+    what the service handed over and finishes the log itself: every step the client was answered is in it."""
     from aerorom_service.telemetry.reader import read_log
 
     logs = tmp_path / "logs"
-    proc = ServiceProcess([served_rom_file], extra=["--record", str(logs), "--record-encoding", "json"])
+    writer = "thread" if "thread" in kill else "process"
+    proc = ServiceProcess([served_rom_file], extra=["--record", str(logs), "--record-encoding", "json",
+                                                    "--record-writer", writer])
     got: list[dict] = []
     stop = threading.Event()
 
@@ -196,6 +209,7 @@ def test_a_killed_service_leaves_a_log_that_recovers_and_verifies(served_rom_fil
             pass
 
     th = threading.Thread(target=drive, daemon=True)
+    children = []
     try:
         th.start()
         path = wait_until(lambda: next(iter(sorted(logs.glob("*.mcap"))), None), 30, what="a log file")
@@ -208,13 +222,39 @@ def test_a_killed_service_leaves_a_log_that_recovers_and_verifies(served_rom_fil
             return sum(len(s.steps) for s in lg.sessions.values())
 
         seen = wait_until(lambda: (n := durable_steps()) >= 300 and n, 60, what="300 steps in the log")
+        children = _recorder_children(proc.proc.pid)
+        assert len(children) == (writer == "process")
+        if kill == "service and recorder process":
+            os.kill(children[0], signal.SIGKILL)
         proc.signal(signal.SIGKILL)
         assert proc.proc.wait(timeout=20) == -signal.SIGKILL
+        answered = len(got)  # replies the client had when the service died
     finally:
         stop.set()
         proc.stop()
         th.join(timeout=30)
     assert not th.is_alive()
+
+    if kill == "service":  # the recorder process finishes the log on its own
+        import psutil
+
+        for pid in children:
+            try:
+                psutil.Process(pid).wait(timeout=60)
+            except psutil.NoSuchProcess:
+                pass
+        lg = read_log([path])
+        assert not lg.truncated
+        p = aerorom("replay", str(path), "--verify")
+        assert p.returncode == 0 and "bit-identical" in p.stdout, p.stdout + p.stderr
+        (sess,) = lg.sessions.values()
+        steps = sess.steps
+        assert len(steps) >= max(seen, answered)  # nothing the client was answered is lost
+        assert [x.seq for x in steps] == list(range(1, len(steps) + 1))
+        for x in steps[: len(got)]:
+            r = got[x.seq - 1]
+            assert (x.t, x.reply["outputs"], x.reply["fc"]) == (r["t"], r["outputs"], r["fc"])
+        return
 
     cut = read_log([path])
     assert cut.truncated  # no summary, no footer

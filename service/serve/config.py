@@ -123,6 +123,10 @@ def declare_serve_options(opts: Options) -> Options:
       desc="start the next MCAP file once one reaches this size in bytes (0: never)")
     d("record_max_seconds", 0.0, types=float, check=_non_negative, check_desc="must be >= 0",
       desc="start the next MCAP file once one spans this many seconds (0: never)")
+    d("record_writer", "process", types=str, values=("process", "thread"),
+      desc="where the MCAP log and the Rerun stream are encoded and written: process (a child process fed "
+           "through a shared-memory ring: never holds the step thread's GIL; it finishes the log if the service "
+           "dies) or thread (writer threads in the service's process); docs/telemetry.md")
     d("rerun", [], types=list, check=_rerun_targets_ok,
       check_desc="must be Rerun targets: FILE.rrd, connect[:PORT], serve[:PORT] or rerun+http://127.0.0.1:PORT/proxy "
                  "(127.0.0.1 only)",

@@ -315,10 +315,20 @@ class Service:
                     open(target.value, "ab").close()
                 except OSError as e:
                     raise RecordingError(f"cannot write the Rerun recording {target.value}: {e.strerror or e}") from None
+        meta = {"version": __version__, "instance": self.iid, "config": cfg.as_dict()}
         try:
-            recorder = make_recorders(record=cfg.record, rerun=cfg.rerun, encoding=cfg.record_encoding,
-                                      max_bytes=cfg.record_max_bytes, max_seconds=cfg.record_max_seconds,
-                                      service={"version": __version__, "instance": self.iid, "config": cfg.as_dict()})
+            if getattr(cfg, "record_writer", "thread") == "process":  # docs/telemetry.md, "Off the step path"
+                from ..telemetry.worker import RecorderProcess
+
+                mcap = None
+                if cfg.record:
+                    mcap = {"directory": cfg.record, "service": meta, "encoding": cfg.record_encoding,
+                            "max_bytes": cfg.record_max_bytes, "max_seconds": cfg.record_max_seconds}
+                recorder = RecorderProcess(mcap, cfg.rerun)
+            else:
+                recorder = make_recorders(record=cfg.record, rerun=cfg.rerun, encoding=cfg.record_encoding,
+                                          max_bytes=cfg.record_max_bytes, max_seconds=cfg.record_max_seconds,
+                                          service=meta)
         except OSError as e:
             where = e.filename or cfg.record
             raise RecordingError(f"cannot record to folder {cfg.record} ({where}: {e.strerror or e})") from None
