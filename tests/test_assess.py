@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from aerorom_service.assess.cli import add_assess_parser
-from aerorom_service.assess.core import AssessError, Target, assess, default_omega
+from aerorom_service.assess.core import AssessError, Sweep, Target, assess, default_omega
 from aerorom_service.assess.report import write_report
 from aerorom_service.rom.file import save_rom
 from tests.conftest import HYPERSONIC, RICCATI
@@ -68,8 +68,8 @@ def test_report_of_a_rom_file_has_every_output_and_variant(tmp_path, hypersonic_
 
 def test_amplitude_sweep_and_its_figure(tmp_path, hypersonic_small, run_cache):
     rom, campaign = hypersonic_small
-    a = assess(Target(rom, None, campaign, "small"), sweep="amplitude", values=[1.0, 20.0, 60.0], sweep_omega=600.0,
-               mach=8.0, n_steps=700, variants=["C", "D"], cache_dir=run_cache, progress=False)
+    a = assess(Target(rom, None, campaign, "small"), sweep=Sweep("amplitude", [1.0, 20.0, 60.0], omega=600.0, mach=8.0),
+               n_steps=700, variants=["C", "D"], cache_dir=run_cache, progress=False)
     assert [c.peaks[0] for c in a.cases] == [1.0, 20.0, 60.0] and all(c.peaks[1:] == (0.0, 0.0) for c in a.cases)
     k = a.sweep["k"]
     assert k[0] == pytest.approx(0.8 * 600.0 / (8.0 * 301.8), rel=0.01)  # eq. 3.1, b = c/2, U = M a_inf at 27 km
@@ -88,9 +88,9 @@ def test_bad_requests_are_refused(hypersonic_small, run_cache):
     with pytest.raises(AssessError, match="variant"):
         assess(t, variants=["E"], cache_dir=run_cache)
     with pytest.raises(AssessError, match="--omega"):
-        assess(t, sweep="amplitude", values=[1.0], cache_dir=run_cache)
+        assess(t, sweep=Sweep("amplitude", [1.0]), cache_dir=run_cache)
     with pytest.raises(AssessError, match="--mode"):
-        assess(t, sweep="frequency", values=[100.0], amplitude=1.0, mode="q9", cache_dir=run_cache)
+        assess(t, sweep=Sweep("frequency", [100.0], amplitude=1.0, mode="q9"), cache_dir=run_cache)
     assert run_cli(["assess", str(HYPERSONIC), "--out", "x", "--omega", "5,1"]) == 2
 
 

@@ -81,7 +81,7 @@ def _command(args) -> str:
 
 
 def cmd_assess(args) -> int:
-    from .core import AssessError, assess, check_arguments, load_target
+    from .core import AssessError, Sweep, assess, check_arguments, load_target
     from .report import write_report
 
     progress = False if args.quiet else None
@@ -105,10 +105,11 @@ def cmd_assess(args) -> int:
             omega = tuple(args.omega)
     try:
         target = load_target(args.target, args.set or [], progress=progress)
+        sweep = None if args.sweep is None else Sweep(args.sweep, args.values, mode=args.mode, mach=args.mach,
+                                                      omega=sweep_omega, amplitude=args.amplitude)
         a = assess(target, n_cases=args.cases, against=args.against, variants=args.variants, n_steps=args.steps,
                    seed=args.seed, omega=omega, workers=args.workers or None, convergence=args.convergence,
-                   sweep=args.sweep, values=args.values, mode=args.mode, mach=args.mach, sweep_omega=sweep_omega,
-                   amplitude=args.amplitude, a_baseline=args.a_baseline, progress=progress)
+                   sweep=sweep, a_baseline=args.a_baseline, progress=progress)
     except AssessError as e:
         print(f"aerorom assess: error: {e}", file=sys.stderr)
         return 2

@@ -32,9 +32,8 @@ from ..progress import Progress
 from ..rom.model import ReducedOrderModel
 from .validation import Comparison, SinusoidCase, compare, errors, make_case, simulate_cases, sinusoid_cases
 
-__all__ = ["Target", "Assessment", "AssessError", "load_target", "assess", "check_arguments", "VARIANT_TEXT",
-           "SEED_CH3_NAME",
-           "reduced_frequency", "default_omega"]
+__all__ = ["Target", "Sweep", "Assessment", "AssessError", "load_target", "assess", "check_arguments", "VARIANT_TEXT",
+           "SEED_CH3_NAME", "reduced_frequency", "default_omega"]
 
 VARIANT_TEXT = {
     "A": "f_c from the simplified model at every step (no kriging)",
@@ -125,6 +124,26 @@ def reduced_frequency(settings: Mapping[str, Any], mach: float, omega: float) ->
 
 
 @dataclass
+class Sweep:
+    """A single-mode sweep (the tests of tables 3.1-3.2): one mode driven at one Mach, one parameter varied.
+
+    ``kind`` ``"amplitude"`` varies the modal amplitude over ``values`` at
+    the frequency ``omega`` (rad/s); ``"frequency"`` varies the frequency over
+    ``values`` at ``amplitude``. ``mode`` defaults to the first mode with a
+    non-empty box, ``mach`` to the ROM's last step-response Mach. The
+    ``aerorom assess`` flags: ``--sweep``, ``--values``, ``--mode``,
+    ``--mach``, ``--omega W``, ``--amplitude``.
+    """
+
+    kind: str
+    values: Sequence[float]
+    mode: str | None = None
+    mach: float | None = None
+    omega: float | None = None
+    amplitude: float | None = None
+
+
+@dataclass
 class Assessment:
     target: Target
     kind: str  # "lhs", "amplitude" or "frequency"
@@ -179,8 +198,33 @@ def available_variants(rom: ReducedOrderModel, simplified: Mapping[str, Any] | N
     }
 
 
-def _sweep_cases(rom: ReducedOrderModel, kind: str, values: Sequence[float], *, mode: str | None,
-                 mach: float | None, omega: float | None, amplitude: float | None, n_steps: int):
+def _choose_variants(avail: Mapping[str, str | None], variants: Sequence[str] | None) -> tuple[list[str], dict[str, str]]:
+    """The variants to run and, when none were named, those left out and why (see :func:`assess`)."""
+    if variants is None:
+        return [v for v in "ABCD" if avail[v] is None], {v: why for v, why in avail.items() if why is not None}
+    chosen: list[str] = []
+    for v in variants:
+        v = {"corrected": "C", "linear": "D"}.get(v, v)
+        if v not in avail:
+            raise AssessError(f"unknown variant {v!r}; variants are A, B, C, D")
+        if avail[v] is not None:
+            raise AssessError(f"variant {v} cannot run: {avail[v]}")
+        if v not in chosen:
+            chosen.append(v)
+    return chosen, {}
+
+
+def _default_cache_dir(target: Target) -> str | None:
+    """The truth runs' cache: the config's (None when it turns the cache off), else the default one."""
+    if target.cfg is not None and not target.cfg["build"]["cache"]:
+        return None
+    return (target.cfg["build"]["cache_dir"] if target.cfg is not None else "") or default_cache_dir()
+
+
+def _sweep_cases(rom: ReducedOrderModel, sweep: Sweep, n_steps: int):
+    """The sinusoid cases of ``sweep`` and the record of it (``Assessment.sweep``, without ``k``)."""
+    kind, values, mode, mach = sweep.kind, sweep.values, sweep.mode, sweep.mach
+    omega, amplitude = sweep.omega, sweep.amplitude
     live = [n for n, (lo, hi) in zip(rom.modes, zip(rom.box_lo[len(rom.conditions):], rom.box_hi[len(rom.conditions):]))
             if hi > lo]
     mode = mode or (live[0] if live else rom.modes[0])
@@ -216,7 +260,12 @@ def check_arguments(*, n_cases: int = 45, n_steps: int = 2500, convergence: int 
                     omega: Sequence[float] | None = None, sweep: str | None = None,
                     values: Sequence[float] | None = None, mach: float | None = None,
                     sweep_omega: float | None = None, amplitude: float | None = None) -> None:
-    """Refuse (:class:`AssessError`) counts and numbers no assessment can use, before anything is built or run."""
+    """Refuse (:class:`AssessError`) counts and numbers no assessment can use, before anything is built or run.
+
+    The keywords are ``aerorom assess``'s flags as given (``sweep`` the
+    ``--sweep`` kind, ``sweep_omega`` a sweep's ``--omega W``), so the command
+    line checks them before it knows whether they make a :class:`Sweep`.
+    """
     if sweep is None and n_cases < 1:
         raise AssessError(f"--cases must be at least 1 (the Latin-hypercube test cases), got {n_cases}")
     if n_steps < 2:
@@ -243,12 +292,7 @@ def assess(
     workers: int | None = None,
     cache_dir: str | Path | None = None,
     convergence: int = 4,
-    sweep: str | None = None,
-    values: Sequence[float] | None = None,
-    mode: str | None = None,
-    mach: float | None = None,
-    sweep_omega: float | None = None,
-    amplitude: float | None = None,
+    sweep: Sweep | None = None,
     a_baseline: str = "model",
     progress: bool | None = None,
 ) -> Assessment:
@@ -257,53 +301,40 @@ def assess(
     ``variants=None`` takes every variant the ROM and config allow (A needs a
     [simplified] model, B the ROM's simplified-model correction set) and
     records why the others were left out; naming a variant that cannot run is
-    an error. ``convergence`` (lhs runs only) is the number of sample-count
-    levels of the fig. 5.4 study, 0 to skip it. ``a_baseline`` is variant A's
-    baseline (:class:`..build.direct.DirectCorrection`): ``"model"`` (the
+    an error. ``sweep`` runs a single-mode sweep (:class:`Sweep`) instead of
+    ``n_cases`` Latin-hypercube cases over ``omega``. ``convergence`` (lhs
+    runs only) is the number of sample-count levels of the fig. 5.4 study, 0
+    to skip it. ``a_baseline`` is variant A's baseline
+    (:class:`..offline.direct.DirectCorrection`): ``"model"`` (the
     simplified model's own ``Q0`` and unit responses, what B's samples use) or
     ``"rom"`` (the ROM's ``Q0`` and step responses, the form before issue 5).
     """
     rom = target.rom
     t_start = time.perf_counter()
-    check_arguments(n_cases=n_cases, n_steps=n_steps, convergence=convergence, omega=omega, sweep=sweep,
-                    values=values, mach=mach, sweep_omega=sweep_omega, amplitude=amplitude)
+    if sweep is None:
+        check_arguments(n_cases=n_cases, n_steps=n_steps, convergence=convergence, omega=omega)
+    else:
+        check_arguments(n_cases=n_cases, n_steps=n_steps, convergence=convergence, omega=omega, sweep=sweep.kind,
+                        values=sweep.values, mach=sweep.mach, sweep_omega=sweep.omega, amplitude=sweep.amplitude)
     if against not in ("fom", "simplified"):
         raise AssessError(f"--against must be 'fom' or 'simplified', got {against!r}")
     simplified = target.simplified_settings
     truth_settings = target.fom_settings if against == "fom" else simplified
     if truth_settings is None:
         raise AssessError("--against simplified needs a [simplified] model in the config")
-    avail = available_variants(rom, simplified)
-    if variants is None:
-        chosen = [v for v in "ABCD" if avail[v] is None]
-        skipped = {v: why for v, why in avail.items() if why is not None}
-    else:
-        chosen = []
-        for v in variants:
-            v = {"corrected": "C", "linear": "D"}.get(v, v)
-            if v not in avail:
-                raise AssessError(f"unknown variant {v!r}; variants are A, B, C, D")
-            if avail[v] is not None:
-                raise AssessError(f"variant {v} cannot run: {avail[v]}")
-            if v not in chosen:
-                chosen.append(v)
-        skipped = {}
+    chosen, skipped = _choose_variants(available_variants(rom, simplified), variants)
     if workers is None:
         workers = target.cfg["build"]["workers"] if target.cfg is not None else 1
     if cache_dir is None:
-        if target.cfg is not None and not target.cfg["build"]["cache"]:
-            cache_dir = None
-        else:
-            cache_dir = (target.cfg["build"]["cache_dir"] if target.cfg is not None else "") or default_cache_dir()
+        cache_dir = _default_cache_dir(target)
     sweep_info = None
     if sweep is None:
         omega = tuple(omega) if omega is not None else default_omega(n_steps, rom.dt)
         cases = sinusoid_cases(rom, n_cases, omega=omega, n_steps=n_steps, seed=seed)
     else:
-        if not values:
+        if not sweep.values:
             raise AssessError("a sweep needs --values v1,v2,...")
-        cases, sweep_info = _sweep_cases(rom, sweep, values, mode=mode, mach=mach, omega=sweep_omega,
-                                         amplitude=amplitude, n_steps=n_steps)
+        cases, sweep_info = _sweep_cases(rom, sweep, n_steps)
         if rom.conditions:
             ks = [reduced_frequency(target.fom_settings, c.conditions[0], c.omegas[rom.modes.index(sweep_info["mode"])])
                   for c in cases]
@@ -316,8 +347,8 @@ def assess(
         fc_source = DirectCorrection(rom, simplified, baseline=a_baseline)
     cmp = compare(rom, truth_settings, cases, variants=chosen, workers=workers, cache_dir=cache_dir,
                   progress=progress, fc_source=fc_source)
-    result = Assessment(target=target, kind=sweep or "lhs", against=against, truth_settings=dict(truth_settings),
-                        variants=chosen, skipped=skipped, comparison=cmp, n_steps=n_steps, seed=seed,
+    result = Assessment(target=target, kind=sweep.kind if sweep is not None else "lhs", against=against,
+                        truth_settings=dict(truth_settings), variants=chosen, skipped=skipped, comparison=cmp, n_steps=n_steps, seed=seed,
                         omega=omega, sweep=sweep_info, a_baseline=a_baseline)
     if sweep is None and convergence > 0:
         result.convergence = _convergence(result, convergence, progress)

@@ -14,9 +14,9 @@ import json
 import os
 from concurrent.futures import Executor, ProcessPoolExecutor, as_completed
 from contextlib import contextmanager
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Iterable, Iterator, Mapping, Sequence
+from typing import Any, Iterator, Mapping, Sequence
 
 import numpy as np
 
@@ -96,7 +96,6 @@ def ramp_hold_inputs(q: np.ndarray, ramp_steps: int, hold_steps: int) -> np.ndar
 def execute(model: FullOrderModel, spec: RunSpec) -> np.ndarray:
     """Run ``spec`` on ``model`` (in this process)."""
     info = model.info
-    m = len(info.modes)
     cond = dict(spec.conditions)
     if spec.kind == "step":
         return model.step_response(cond, spec.mode, spec.sign, spec.n_steps)
