@@ -23,6 +23,12 @@ sends ``q_n`` at Mach ``M(t_n)`` and gets ``gaf(t_n)``, which drives the
 structure from ``n`` to ``n + 1``. The Mach number ramps linearly from
 ``--mach-start`` to ``--mach-end``.
 
+Pacing (``--pace-hz``, default 1000): as a hardware-in-the-loop rig would,
+step ``n`` is sent at ``t_start + n / pace_hz`` of wall time (at once after
+an overrun), and a reply later than the next frame is a deadline **miss**;
+the summary gives the misses and the round trip's p50, p99 and p99.9
+(``--pace-hz 0``: as fast as the service answers).
+
     python examples/coupled_simulator.py --endpoint tcp/127.0.0.1:7447 --steps 5000 --plot out.png
 """
 
@@ -75,7 +81,8 @@ class ModalStructure:
 
 def main(endpoint: str, steps: int, *, prefix: str = "aerorom", rom: str | None = None, mach_start: float = 6.0,
          mach_end: float = 8.0, p_inf: float = P_INF_27KM, chord: float = CHORD, h: float = MODE_AMPLITUDE,
-         variant: str = "corrected", convolution: str = "exact", plot: str | None = None, quiet: bool = False) -> dict:
+         variant: str = "corrected", convolution: str = "exact", plot: str | None = None, quiet: bool = False,
+         pace_hz: float = 1000.0) -> dict:
     with connect(endpoint, prefix=prefix) as service:
         catalog = service.catalog()
         entry = next((e for e in catalog if rom in (None, e["id"], e["name"])), None)
@@ -93,12 +100,22 @@ def main(endpoint: str, steps: int, *, prefix: str = "aerorom", rom: str | None 
         cl_hist = np.zeros(steps)
         oob = 0
         rtt = np.zeros(steps)
+        late = np.zeros(steps, dtype=bool)
+        period = 1.0 / pace_hz if pace_hz > 0 else 0.0
         with service.open(entry["id"], variant=variant, convolution=convolution) as session:
             q = structure.q.copy()
+            start = time.perf_counter() + 0.01
             for n in range(steps):
+                if period:  # the frame's start: wait for it (a late frame starts at once)
+                    due = start + n * period
+                    left = due - time.perf_counter()
+                    if left > 0:
+                        time.sleep(left)
                 t0 = time.perf_counter()
                 r = session.step(t=t[n], q=q, mach=mach[n])
-                rtt[n] = time.perf_counter() - t0
+                t1 = time.perf_counter()
+                rtt[n] = t1 - t0
+                late[n] = bool(period) and t1 > due + period
                 gaf = np.array([r.outputs[g] for g in gafs])
                 q_inf = 0.5 * GAMMA * p_inf * mach[n] ** 2
                 force = q_inf * chord * h * gaf
@@ -121,7 +138,10 @@ def main(endpoint: str, steps: int, *, prefix: str = "aerorom", rom: str | None 
         "out_of_box_steps": oob,
         "round_trip_us_median": float(np.median(rtt) * 1e6),
         "round_trip_us_p99": float(np.percentile(rtt, 99) * 1e6),
+        "round_trip_us_p999": float(np.percentile(rtt, 99.9) * 1e6),
         "wall_s": float(rtt.sum()),
+        "pace_hz": float(pace_hz),
+        "deadline_misses": int(late.sum()),
     }
     if not quiet:
         print(f"coupled {steps} steps ({steps * dt * 1e3:.1f} ms simulated) of ROM {entry['id']} "
@@ -132,6 +152,11 @@ def main(endpoint: str, steps: int, *, prefix: str = "aerorom", rom: str | None 
         print(f"  steps outside the sampled box: {oob}")
         print(f"  service round trip: median {summary['round_trip_us_median']:.0f} us, "
               f"p99 {summary['round_trip_us_p99']:.0f} us, {summary['wall_s']:.2f} s in all")
+        if period:
+            print(f"  paced at {pace_hz:g} Hz: {summary['deadline_misses']} of {steps} replies missed their "
+                  f"{period * 1e6:.0f} us deadline ({summary['deadline_misses'] * 1e4 / steps:.1f} per 10,000); "
+                  f"round trip p50 {summary['round_trip_us_median']:.0f} us, p99 {summary['round_trip_us_p99']:.0f}"
+                  f" us, p99.9 {summary['round_trip_us_p999']:.0f} us")
     if plot:
         write_plot(plot, t, mach, q_hist, gaf_hist, cl_hist, gafs)
         summary["plot"] = plot
@@ -180,7 +205,10 @@ if __name__ == "__main__":
     parser.add_argument("--convolution", default="exact", choices=["exact", "state-space"],
                         help="state-space: the service's ERA realization of the step responses (docs/protocol.md)")
     parser.add_argument("--plot", metavar="PNG", help="write a plot of the coupled response")
+    parser.add_argument("--pace-hz", type=float, default=1000.0,
+                        help="send step n at n / PACE_HZ s of wall time, count replies later than the next frame "
+                             "(0: unpaced)")
     parser.add_argument("-q", "--quiet", action="store_true")
     a = parser.parse_args()
     main(a.endpoint, a.steps, prefix=a.prefix, rom=a.rom, mach_start=a.mach_start, mach_end=a.mach_end,
-         variant=a.variant, convolution=a.convolution, plot=a.plot, quiet=a.quiet)
+         variant=a.variant, convolution=a.convolution, plot=a.plot, quiet=a.quiet, pace_hz=a.pace_hz)

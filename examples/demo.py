@@ -8,7 +8,8 @@
 3. starts ``aerorom serve`` (the embedded default ROM) on a free loopback
    port with ``--record recordings --rerun recordings/demo.rrd``, runs the
    external modal simulator (``examples/coupled_simulator.py``) against it
-   through a Mach schedule, stops the service cleanly, verifies the MCAP
+   through a Mach schedule, paced at 1 kHz as a hardware-in-the-loop rig
+   would (its deadline misses and round-trip p50/p99/p99.9 printed), stops the service cleanly, verifies the MCAP
    log bit for bit and prints how to open the log and the ``.rrd``
    (``examples/serve_and_simulate.py``).
 
@@ -50,6 +51,12 @@ def serve(steps: int, recordings: str) -> dict:
           f"({summary['content_hash'][:19]}...) served by instance {summary['instance']}; "
           f"round trip median {summary['round_trip_us_median']:.0f} us, p99 {summary['round_trip_us_p99']:.0f} us; "
           f"log {'bit-identical offline' if summary.get('verified') else 'NOT verified'}", flush=True)
+    if summary.get("pace_hz"):
+        n = summary["steps"]
+        print(f"paced at {summary['pace_hz']:g} Hz (MCAP + Rerun on): {summary['deadline_misses']} of {n} replies "
+              f"missed their deadline ({summary['deadline_misses'] * 1e4 / n:.1f} per 10,000); round trip "
+              f"p50 {summary['round_trip_us_median']:.0f} us, p99 {summary['round_trip_us_p99']:.0f} us, "
+              f"p99.9 {summary['round_trip_us_p999']:.0f} us", flush=True)
     return summary
 
 

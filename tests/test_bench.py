@@ -30,3 +30,19 @@ def test_served_bench_quick_reports_every_row_and_target(served_rom_file, tmp_pa
     assert len(data["soak"]["samples"]) >= 2 and "slope" in text
     for png in ("served_latency.png", "served_throughput.png", "served_rss.png"):
         assert (tmp_path / png).read_bytes()[:8] == PNG
+
+
+def test_paced_bench_quick_reports_misses_and_percentiles_next_to_bare(served_rom_file):
+    from tools.bench import paced
+
+    data = paced.measure(quick=True, rom=str(served_rom_file), steps=300, concurrent_steps=100, sessions=2)
+    lines = paced.report(data)
+    text = "\n".join(lines)
+    for row in ("| bare Zenoh ping-pong, 1 session |", "| served, MCAP + Rerun on, 1 session |",
+                "| bare Zenoh ping-pong, 2 at once |", "| served, MCAP + Rerun on, 2 sessions |"):
+        assert row in text
+    for v in (*data["single"].values(), *(data["concurrent"][k] for k in ("bare", "served"))):
+        assert v["n"] > 0 and 0 <= v["misses"] <= v["n"] and 0 < v["median"] <= v["p99"] <= v["p999"] <= v["max"]
+    assert data["single"]["served"]["n"] == 300 and data["concurrent"]["served"]["n"] == 200
+    assert any("recorded" in x for x in data["service_lines"])  # the service recorded the paced steps
+    assert all(("**met**" in ln or "**not met**" in ln) for ln in lines if ln.startswith("| paced 1 kHz, MCAP"))

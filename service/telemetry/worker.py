@@ -714,7 +714,7 @@ class _Child:
                         break
                     continue
                 idle += 1
-                time.sleep(0.0002 if idle < 50 else 0.002)
+                time.sleep(0.001 if idle < 100 else 0.005)  # what waits here is not due: nobody waits for it
                 continue
             idle = 0
             while tail < head:
@@ -763,6 +763,10 @@ def _child_main() -> int:
         signal.signal(sig, signal.SIG_IGN)
     if not logging.getLogger().handlers:
         logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    try:  # throughput, not latency: on a busy machine the service's step thread gets the CPU first
+        os.nice(10)
+    except OSError:
+        pass
     spec = _pickle.loads(_sys.stdin.buffer.read())
     c = _Child(spec)
     c.start()

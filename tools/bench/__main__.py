@@ -1,6 +1,6 @@
 """``make bench``: measure everything side by side in one run and write ``docs/benchmarks.md``.
 
-    python -m tools.bench --out docs/benchmarks.md [--quick] [--only inprocess,served]
+    python -m tools.bench --out docs/benchmarks.md [--quick] [--only inprocess,served,paced]
 """
 
 from __future__ import annotations
@@ -202,12 +202,12 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m tools.bench", description=__doc__)
     ap.add_argument("--out", default="docs/benchmarks.md", help="Markdown report to write")
     ap.add_argument("--quick", action="store_true", help="fewer samples (a smoke run, not for the record)")
-    ap.add_argument("--only", default="", help="comma-separated sections: inprocess, served")
+    ap.add_argument("--only", default="", help="comma-separated sections: inprocess, served, paced")
     a = ap.parse_args(argv)
     out = Path(a.out)
     fig_dir = out.parent / "figures"
     fig_dir.mkdir(parents=True, exist_ok=True)
-    sections = set(filter(None, a.only.split(","))) or {"inprocess", "served"}
+    sections = set(filter(None, a.only.split(","))) or {"inprocess", "served", "paced"}
     t0 = time.perf_counter()
     facts = machine_facts()
     lines = ["# Benchmarks", "",
@@ -225,6 +225,15 @@ def main(argv=None) -> int:
             s_lines, s_data = served.run(quick=a.quick, fig_dir=fig_dir)
             lines += s_lines
             data["served"] = s_data
+    if "paced" in sections:  # the hardware-in-the-loop frame: 1 kHz, MCAP + Rerun on (tools/bench/paced.py)
+        try:
+            from . import paced
+        except ImportError as e:
+            lines += ["## Paced at 1 kHz", "", f"not run: {e}", ""]
+        else:
+            p_lines, p_data = paced.run(quick=a.quick)
+            lines += p_lines
+            data["paced"] = p_data
     if "inprocess" in sections:
         i_lines, i_data = run_inprocess(a.quick, fig_dir)
         lines += i_lines
