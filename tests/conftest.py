@@ -65,6 +65,24 @@ def riccati_linear(run_cache):
     return rom, campaign
 
 
+@pytest.fixture(scope="session")
+def riccati_rom_file(riccati, tmp_path_factory) -> Path:
+    """``riccati``'s ROM saved as a .arom file (no simplified set, no conditions: unbounded Mach region edges)."""
+    from aerorom_service.rom.file import save_rom
+
+    path = tmp_path_factory.mktemp("riccati-rom") / "riccati.arom"
+    save_rom(riccati[0], path)
+    return path
+
+
+@pytest.fixture(scope="module")
+def wing():
+    """The AGARD 445.6 wing full-order model with its defaults (one per module)."""
+    from aerorom_service.fom.wing import AgardWing
+
+    return AgardWing()
+
+
 WING_STEP_MACHS = [0.3, 0.9, 1.05, 1.1, 1.7, 3.0]  # seed table 5.2 plus 1.7 (fig. 5.27b)
 
 
@@ -96,6 +114,16 @@ def served_rom_file(hypersonic_small, tmp_path_factory) -> Path:
 @pytest.fixture(scope="session")
 def served(served_rom_file):
     """One ``aerorom serve`` process shared by the tests that do not stop or overload it."""
+    from .service_helpers import ServiceProcess
+
+    with ServiceProcess([served_rom_file]) as proc:
+        yield proc
+
+
+@pytest.fixture(scope="module")
+def own_service(served_rom_file):
+    """A service process of the module's own, for tests whose traffic (hostile, or the examples') must not reach
+    the shared ``served`` one."""
     from .service_helpers import ServiceProcess
 
     with ServiceProcess([served_rom_file]) as proc:

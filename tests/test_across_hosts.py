@@ -37,6 +37,7 @@ from aerorom_service.online.evaluator import Simulation, SimulationOptions
 from aerorom_service.serve.security import make_test_pki
 
 from .netns import ROUTER_ADDR, Client, Topology, namespaces_unavailable, netem_delay
+from .helpers import same_bits
 from .service_helpers import PY, ROOT
 
 pytestmark = [pytest.mark.slow,
@@ -51,11 +52,6 @@ INSTANCES = ("east", "west")
 GRACE = {"east": None, "west": 60.0}  # --client-grace: east the default (1 s), west longer than a router restart
 CLIENTS = ("alice", "bob")
 N_STEPS = 30  # per session and phase
-
-
-def same_bits(a, b) -> bool:
-    a, b = np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64)
-    return a.shape == b.shape and np.array_equal(a.view(np.uint64), b.view(np.uint64))
 
 
 def _router_certificate(pki: dict, folder, name: str = "aerorom-router") -> tuple:

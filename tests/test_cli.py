@@ -31,7 +31,7 @@ def read_csv(path):
 
 
 @pytest.fixture
-def riccati_file(riccati, tmp_path):
+def riccati_and_file(riccati, tmp_path):
     rom, _ = riccati
     path = tmp_path / "riccati.arom"
     save_rom(rom, path)
@@ -66,8 +66,8 @@ def test_build_info_simulate_truth_end_to_end(tmp_path, run_cache):
     assert err < 0.03  # alpha = 2: short memory, the corrected ROM is good (app. D)
 
 
-def test_simulate_matches_the_library_bit_for_bit(riccati_file, tmp_path):
-    rom, path = riccati_file
+def test_simulate_matches_the_library_bit_for_bit(riccati_and_file, tmp_path):
+    rom, path = riccati_and_file
     x = np.linspace(0, 40, 50)
     t = (np.arange(50) + 1) * rom.dt
     write_inputs(tmp_path / "in.csv", ["x", "t"], [[repr(float(b)), repr(float(a))] for a, b in zip(t, x)])  # column order is free
@@ -92,8 +92,8 @@ def test_simulate_matches_the_library_bit_for_bit(riccati_file, tmp_path):
         (["t", "x"], [], "no data rows"),
     ],
 )
-def test_bad_input_files_name_row_and_column(riccati_file, tmp_path, capsys, header, rows, match):
-    _, path = riccati_file
+def test_bad_input_files_name_row_and_column(riccati_and_file, tmp_path, capsys, header, rows, match):
+    _, path = riccati_and_file
     write_inputs(tmp_path / "in.csv", header, rows)
     code = main(["simulate", str(path), "--inputs", str(tmp_path / "in.csv"), "-o", str(tmp_path / "o.csv")])
     assert code == 2

@@ -11,16 +11,7 @@ import sys
 import pytest
 
 from aerorom_service.cli import main
-from aerorom_service.rom.file import save_rom
 from tests.conftest import RICCATI, ROOT
-
-
-@pytest.fixture(scope="module")
-def rom_file(riccati, tmp_path_factory):
-    """examples/riccati.toml's ROM (no simplified set, no conditions: unbounded Mach region edges)."""
-    path = tmp_path_factory.mktemp("cli-errors") / "riccati.arom"
-    save_rom(riccati[0], path)
-    return path
 
 
 @pytest.fixture
@@ -43,23 +34,23 @@ def one_error(capsys, argv, pattern):
     return lines[0]
 
 
-def test_variant_b_without_a_simplified_set(rom_file, good_inputs, tmp_path, capsys):
-    one_error(capsys, ["simulate", rom_file, "--inputs", good_inputs, "-o", tmp_path / "o.csv", "--variant", "B"],
+def test_variant_b_without_a_simplified_set(riccati_rom_file, good_inputs, tmp_path, capsys):
+    one_error(capsys, ["simulate", riccati_rom_file, "--inputs", good_inputs, "-o", tmp_path / "o.csv", "--variant", "B"],
               r"riccati\.arom: variant 'B' needs the ROM's 'simplified' correction set")
     assert not (tmp_path / "o.csv").exists()
 
 
-def test_input_csv_not_utf8(rom_file, tmp_path, capsys):
+def test_input_csv_not_utf8(riccati_rom_file, tmp_path, capsys):
     bad = tmp_path / "in.csv"
     bad.write_bytes(b"t,x\n0.01,1\n0.02,\xff\xfe\n")
-    one_error(capsys, ["simulate", rom_file, "--inputs", bad, "-o", tmp_path / "o.csv"],
+    one_error(capsys, ["simulate", riccati_rom_file, "--inputs", bad, "-o", tmp_path / "o.csv"],
               r"in\.csv, line 3: not UTF-8 text \(byte 0xff at offset 16\)")
 
 
-def test_input_csv_field_over_the_csv_limit(rom_file, tmp_path, capsys):
+def test_input_csv_field_over_the_csv_limit(riccati_rom_file, tmp_path, capsys):
     bad = tmp_path / "in.csv"
     bad.write_text("t,x\n0.01," + "1" * (128 * 1024 + 10) + "\n")
-    one_error(capsys, ["simulate", rom_file, "--inputs", bad, "-o", tmp_path / "o.csv"],
+    one_error(capsys, ["simulate", riccati_rom_file, "--inputs", bad, "-o", tmp_path / "o.csv"],
               r"in\.csv, line 2: a field is longer than 131072 characters")
 
 
@@ -105,14 +96,14 @@ def test_config_nested_too_deeply(tmp_path, capsys):
         load_config(raw)
 
 
-def test_assess_zero_cases(rom_file, tmp_path, capsys):
-    one_error(capsys, ["assess", rom_file, "--out", tmp_path / "rep", "--cases", "0", "-q"],
+def test_assess_zero_cases(riccati_rom_file, tmp_path, capsys):
+    one_error(capsys, ["assess", riccati_rom_file, "--out", tmp_path / "rep", "--cases", "0", "-q"],
               r"--cases must be at least 1")
     one_error(capsys, ["assess", RICCATI, "--out", tmp_path / "rep", "--cases", "-3", "-q"],  # before any build
               r"--cases must be at least 1")
-    one_error(capsys, ["assess", rom_file, "--out", tmp_path / "rep", "--steps", "1", "-q"],
+    one_error(capsys, ["assess", riccati_rom_file, "--out", tmp_path / "rep", "--steps", "1", "-q"],
               r"--steps must be at least 2")
-    one_error(capsys, ["assess", rom_file, "--out", tmp_path / "rep", "--sweep", "amplitude", "--values", "1,nan",
+    one_error(capsys, ["assess", riccati_rom_file, "--out", tmp_path / "rep", "--sweep", "amplitude", "--values", "1,nan",
                        "--omega", "1", "-q"], r"--values must be finite numbers")
     assert not (tmp_path / "rep").exists()
     from aerorom_service.assess.core import AssessError, Target, assess
@@ -125,8 +116,8 @@ def _refuse(constant):
     raise ValueError(f"not strict JSON: {constant}")
 
 
-def test_info_json_is_strict(rom_file, capsys):
-    assert main(["info", str(rom_file), "--json"]) == 0
+def test_info_json_is_strict(riccati_rom_file, capsys):
+    assert main(["info", str(riccati_rom_file), "--json"]) == 0
     out = capsys.readouterr().out
     summary = json.loads(out, parse_constant=_refuse)
     assert summary["corrections"]["fom"]["regions"] == ["-inf", "inf"]  # a ROM without conditions: one unbounded region
@@ -134,12 +125,12 @@ def test_info_json_is_strict(rom_file, capsys):
     assert summary["modes"] == ["x"] and summary["dt"] == 0.01
 
 
-def test_errors_as_a_process_have_no_traceback(rom_file, good_inputs, tmp_path):
+def test_errors_as_a_process_have_no_traceback(riccati_rom_file, good_inputs, tmp_path):
     """The same one-line errors from the installed command line (not only main())."""
     env = {**os.environ, "AEROROM_PROGRESS": "0"}
     cmd = [sys.executable, "-m", "aerorom_service.cli"]
     for args, pattern in [
-        (["simulate", rom_file, "--inputs", good_inputs, "-o", tmp_path / "o.csv", "--variant", "B"], "variant 'B'"),
+        (["simulate", riccati_rom_file, "--inputs", good_inputs, "-o", tmp_path / "o.csv", "--variant", "B"], "variant 'B'"),
         (["build", RICCATI, "-o", tmp_path / "r.arom", "--set", "rom.delta=nan"], "not a finite number"),
     ]:
         out = subprocess.run(cmd + [str(a) for a in args], capture_output=True, text=True, env=env, cwd=ROOT,

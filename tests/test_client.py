@@ -14,14 +14,10 @@ from aerorom_client import aio, connect, errors
 from aerorom_client.config import zenoh_config
 from aerorom_service.online.evaluator import Simulation, SimulationOptions
 
+from .helpers import same_bits
 from .service_helpers import PY, ROOT, ServiceProcess, free_port, wait_until
 
 pytestmark = pytest.mark.slow
-
-
-def same_bits(a, b) -> bool:
-    a, b = np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64)
-    return a.shape == b.shape and np.array_equal(a.view(np.uint64), b.view(np.uint64))
 
 
 def inputs(n: int, seed: int = 0):

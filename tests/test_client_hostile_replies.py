@@ -30,30 +30,9 @@ from aerorom_client.config import zenoh_config
 from aerorom_client.errors import OutOfBoxRejected, ProtocolViolation
 from aerorom_service.online.evaluator import Simulation, SimulationOptions
 
-from .service_helpers import ServiceProcess
+from .helpers import hypersonic_schedule, same_bits
 
 pytestmark = pytest.mark.slow
-
-
-def same_bits(a, b) -> bool:
-    a, b = np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64)
-    return a.shape == b.shape and np.array_equal(a.view(np.uint64), b.view(np.uint64))
-
-
-def schedule(n: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
-    """Mach 5.5 -> 8.6 across both step-response Machs (once out of the box) and modal inputs."""
-    rng = np.random.default_rng(seed)
-    mach = np.linspace(5.5, 8.6, n)
-    mach[n // 3] = 9.4
-    q = np.column_stack([40 * np.sin(np.arange(n) / 7.0), rng.uniform(-20, 20, n), rng.uniform(-25, 25, n)])
-    return mach, q
-
-
-@pytest.fixture(scope="module")
-def svc(served_rom_file):
-    """A service of its own: the hostile traffic here must not reach the other tests' shared one."""
-    with ServiceProcess([served_rom_file]) as proc:
-        yield proc
 
 
 class Hostile:
@@ -172,13 +151,13 @@ def _check_stats(stats: dict, reasons=DROP_REASONS) -> None:
         assert stats[r] > 0, (r, stats)  # the hostile messages did reach the victim's subscriber, and were dropped
 
 
-def test_a_healthy_session_steps_through_hostile_replies_bit_for_bit(svc, hypersonic_small):
+def test_a_healthy_session_steps_through_hostile_replies_bit_for_bit(own_service, hypersonic_small):
     rom = hypersonic_small[0]
     n, n_run = 40, 160
-    mach, q = schedule(n + n_run, seed=3)
+    mach, q = hypersonic_schedule(n + n_run, seed=3)
     ref = Simulation(rom).run(mach[:, None], q)
     max_seq = n + n_run
-    with connect(svc.endpoint, timeout=10) as service, Hostile(svc.endpoint) as h:
+    with connect(own_service.endpoint, timeout=10) as service, Hostile(own_service.endpoint) as h:
         s = service.open(rom.name)
         h.watch(s.keys["out"])
         steps = []
@@ -205,15 +184,15 @@ def test_a_healthy_session_steps_through_hostile_replies_bit_for_bit(svc, hypers
     _check_stats(stats)
 
 
-def test_an_asyncio_session_steps_through_hostile_replies_bit_for_bit(svc, hypersonic_small):
+def test_an_asyncio_session_steps_through_hostile_replies_bit_for_bit(own_service, hypersonic_small):
     rom = hypersonic_small[0]
     n, n_run = 20, 60
-    mach, q = schedule(n + n_run, seed=4)
+    mach, q = hypersonic_schedule(n + n_run, seed=4)
     ref = Simulation(rom, SimulationOptions(blend="2")).run(mach[:, None], q)
     max_seq = n + n_run
 
     async def main(h: Hostile):
-        async with await aio.connect(svc.endpoint, timeout=10) as service:
+        async with await aio.connect(own_service.endpoint, timeout=10) as service:
             s = await service.open(rom.name, blend="2")
             h.watch(s.keys["out"])
             steps = []
@@ -228,7 +207,7 @@ def test_an_asyncio_session_steps_through_hostile_replies_bit_for_bit(svc, hyper
             await s.close()
             return steps, run, stats
 
-    with Hostile(svc.endpoint) as h:
+    with Hostile(own_service.endpoint) as h:
         steps, run, stats = asyncio.run(asyncio.wait_for(main(h), 300))
     assert [r.seq for r in steps] == list(range(1, n + 1))
     assert same_bits([[r.outputs[o] for o in rom.outputs] for r in steps], ref.outputs[:n])
@@ -236,12 +215,12 @@ def test_an_asyncio_session_steps_through_hostile_replies_bit_for_bit(svc, hyper
     _check_stats(stats)
 
 
-def test_rpc_and_batched_steps_are_not_disturbed_by_hostile_traffic(svc, hypersonic_small):
+def test_rpc_and_batched_steps_are_not_disturbed_by_hostile_traffic(own_service, hypersonic_small):
     rom = hypersonic_small[0]
     n = 30
-    mach, q = schedule(n, seed=5)
+    mach, q = hypersonic_schedule(n, seed=5)
     ref = Simulation(rom).run(mach[:, None], q)
-    with connect(svc.endpoint, timeout=10) as service, Hostile(svc.endpoint) as h:
+    with connect(own_service.endpoint, timeout=10) as service, Hostile(own_service.endpoint) as h:
         a = service.open(rom.name, rpc=True)
         b = service.open(rom.name)
         with h.flooding(a, n), h.flooding(b, n):
@@ -256,10 +235,10 @@ def test_rpc_and_batched_steps_are_not_disturbed_by_hostile_traffic(svc, hyperso
         assert same_bits([[r.outputs[o] for o in rom.outputs] for r in got], ref.outputs)
 
 
-def test_errors_of_the_session_for_its_step_are_still_raised(svc, hypersonic_small):
+def test_errors_of_the_session_for_its_step_are_still_raised(own_service, hypersonic_small):
     """With seq (out_of_box under 'error'), and without seq once the service confirms it (too_large)."""
     rom = hypersonic_small[0]
-    with connect(svc.endpoint, timeout=10) as service, Hostile(svc.endpoint) as h:
+    with connect(own_service.endpoint, timeout=10) as service, Hostile(own_service.endpoint) as h:
         s = service.open(rom.name, out_of_box="error")
         h.barrage(s, 1, 10)
         with pytest.raises(OutOfBoxRejected) as e:
@@ -274,7 +253,7 @@ def test_errors_of_the_session_for_its_step_are_still_raised(svc, hypersonic_sma
         s.close()
 
 
-def test_a_refusal_confirmed_by_query_does_not_answer_the_corrected_retry(svc, hypersonic_small):
+def test_a_refusal_confirmed_by_query_does_not_answer_the_corrected_retry(own_service, hypersonic_small):
     """An error without seq naming the session, then a refused step: the client asks the step queryable,
     raises the refusal, and the refusal of the copy it had published (errors are not cached) must not be
     taken for the answer to the corrected step under the same seq (sync step and run, asyncio step)."""
@@ -285,7 +264,7 @@ def test_a_refusal_confirmed_by_query_does_not_answer_the_corrected_retry(svc, h
         service.zenoh.put(s.keys["out"], P.encode({"v": 1, "error": "unknown_session", "message": "forged, no seq",
                                                    "session": s.id}))
 
-    with connect(svc.endpoint, timeout=10) as service:
+    with connect(own_service.endpoint, timeout=10) as service:
         s = service.open(rom.name, out_of_box="error")
         forge(service, s)
         with pytest.raises(OutOfBoxRejected):
@@ -302,7 +281,7 @@ def test_a_refusal_confirmed_by_query_does_not_answer_the_corrected_retry(svc, h
         s.close()
 
     async def main():
-        async with await aio.connect(svc.endpoint, timeout=10) as service:
+        async with await aio.connect(own_service.endpoint, timeout=10) as service:
             s = await service.open(rom.name, out_of_box="error")
             forge(service.sync, s)
             with pytest.raises(OutOfBoxRejected):

@@ -8,7 +8,6 @@ client's bit for bit. Each FMU run is bounded: a run that hangs fails.
 
 from __future__ import annotations
 
-import argparse
 import json
 import re
 import subprocess
@@ -27,18 +26,13 @@ from fmpy.validation import validate_fmu  # noqa: E402
 
 from aerorom_client import connect  # noqa: E402
 from aerorom_service.fmi import FmuBuildError, build_fmu, make_spec, spec_from_catalog, spec_from_rom_file  # noqa: E402
-from aerorom_service.fmi.cli import add_fmu_parser  # noqa: E402
 
+from .helpers import fmu_cli, same_bits  # noqa: E402
 from .service_helpers import PY, ROOT, ServiceProcess, free_port, wait_until  # noqa: E402
 
 pytestmark = pytest.mark.slow
 FMI2_FATAL = 4
 RUN_BOUND = 120.0  # seconds: far beyond any run here; only a hang reaches it
-
-
-def same_bits(a, b) -> bool:
-    a, b = np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64)
-    return a.shape == b.shape and np.array_equal(a.view(np.uint64), b.view(np.uint64))
 
 
 def bounded(fn, *args, **kwargs):
@@ -301,13 +295,6 @@ def test_an_unknown_rom_or_a_name_clash_is_refused_at_build_time(served, tmp_pat
 
 
 # -- command line and example -------------------------------------------------------------------
-def fmu_cli(argv: list[str]) -> int:
-    p = argparse.ArgumentParser(prog="aerorom")
-    add_fmu_parser(p.add_subparsers(dest="command", required=True))
-    args = p.parse_args(argv)
-    return args.func(args)
-
-
 def test_the_cli_builds_from_the_catalog_and_offline(served, served_rom_file, tmp_path, capsys):
     online, offline = tmp_path / "online.fmu", tmp_path / "offline.fmu"
     assert fmu_cli(["fmu", "build", "--rom", "hypersonic-halfdiamond", "--endpoint", served.endpoint,

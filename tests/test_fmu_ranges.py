@@ -7,7 +7,6 @@ independent importer; every FMU validates with FMPy's ``validate_fmu`` (the FMI 
 
 from __future__ import annotations
 
-import argparse
 import zipfile
 from xml.etree import ElementTree
 
@@ -20,7 +19,7 @@ from fmpy.model_description import read_model_description  # noqa: E402
 from fmpy.validation import validate_fmu  # noqa: E402
 
 from aerorom_service.fmi import FmuBuildError, build_fmu, spec_from_rom_file  # noqa: E402
-from aerorom_service.fmi.cli import add_fmu_parser  # noqa: E402
+from .helpers import fmu_cli  # noqa: E402
 
 pytestmark = pytest.mark.slow
 ENDPOINT = "tcp/127.0.0.1:7447"  # only the FMU's default: nothing is contacted here
@@ -120,13 +119,6 @@ def test_the_descriptions_say_the_out_of_box_policy_and_what_the_host_needs(buil
         assert f"bit {k} of out_of_box_mask" in d, d
     d = sv["out_of_box"].get("description")
     assert all(p in d for p in ("clamp: ", "extrapolate: ", "error: "))
-
-
-def fmu_cli(argv: list[str]) -> int:
-    p = argparse.ArgumentParser(prog="aerorom")
-    add_fmu_parser(p.add_subparsers(dest="command", required=True))
-    args = p.parse_args(argv)
-    return args.func(args)
 
 
 def test_the_cli_takes_units_and_says_the_ranges_and_the_policy(served_rom_file, tmp_path, capsys):

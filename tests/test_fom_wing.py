@@ -19,11 +19,6 @@ from aerorom_service.options import OptionError
 BOX = np.array([50.0, 35.0, 30.0])  # seed tables 4.6 / 5.1 amplitude ranges
 
 
-@pytest.fixture(scope="module")
-def wing():
-    return AgardWing()
-
-
 def step(n: int, mode: int, amp: float = 1.0) -> np.ndarray:
     q = np.zeros((n, 3))
     q[:, mode] = amp

@@ -46,7 +46,7 @@ def aerorom(*args, timeout: float = 120) -> subprocess.CompletedProcess:
 
 
 @pytest.fixture(scope="module")
-def logs(hypersonic_small, tmp_path_factory):
+def legacy_logs(hypersonic_small, tmp_path_factory):
     """One small two-session log per encoding, recorded in-process as the service does.
 
     In the legacy layout (``/sessions/{sid}/...`` topics, which these tests corrupt by name); the named
@@ -134,10 +134,10 @@ def corrupt(src, dst, targets: dict[tuple[str, int], bytes]) -> dict[tuple[str, 
 
 # -- an undecodable message ----------------------------------------------------------------------
 @pytest.mark.parametrize("enc, garbage", [("msgpack", b"\xc1"), ("json", b"{not json")])
-def test_an_undecodable_message_is_named_and_everything_else_verifies(logs, tmp_path, enc, garbage):
+def test_an_undecodable_message_is_named_and_everything_else_verifies(legacy_logs, tmp_path, enc, garbage):
     bad = tmp_path / f"bad-{enc}.mcap"
     # msgpack 0xc1 is the byte whose error (FormatError) has an empty message: the reason must not be
-    times = corrupt(logs[enc], bad, {("/sessions/b/outputs", 10): garbage})
+    times = corrupt(legacy_logs[enc], bad, {("/sessions/b/outputs", 10): garbage})
     t = times[("/sessions/b/outputs", 10)]
 
     p = aerorom("replay", bad, "--verify")
@@ -163,9 +163,9 @@ def test_an_undecodable_message_is_named_and_everything_else_verifies(logs, tmp_
     assert aerorom("replay", fixed, "--verify").returncode == 1
 
 
-def test_an_unreadable_request_leaves_its_session_unverifiable_only_until_the_next_reset(logs, tmp_path):
+def test_an_unreadable_request_leaves_its_session_unverifiable_only_until_the_next_reset(legacy_logs, tmp_path):
     bad = tmp_path / "bad-request.mcap"
-    corrupt(logs["msgpack"], bad, {("/sessions/a/inputs", 20): b"\x92\x01"})  # msgpack cut short
+    corrupt(legacy_logs["msgpack"], bad, {("/sessions/a/inputs", 20): b"\x92\x01"})  # msgpack cut short
     report = verify(bad)
     assert not report.ok and "incomplete input" in str(report.bad[0])
     a = next(s for s in report.sessions if s.sid == "a")
@@ -174,9 +174,9 @@ def test_an_unreadable_request_leaves_its_session_unverifiable_only_until_the_ne
     assert next(s for s in report.sessions if s.sid == "b").ok
 
 
-def test_an_unreadable_open_event_is_named_and_its_session_reported_not_verifiable(logs, tmp_path):
+def test_an_unreadable_open_event_is_named_and_its_session_reported_not_verifiable(legacy_logs, tmp_path):
     bad = tmp_path / "bad-event.mcap"
-    corrupt(logs["msgpack"], bad, {("/sessions/b/events", 0): b"\xff\xff"})  # b's open and close events
+    corrupt(legacy_logs["msgpack"], bad, {("/sessions/b/events", 0): b"\xff\xff"})  # b's open and close events
     report = verify(bad)
     assert not report.ok and report.bad and all(x.topic == "/sessions/b/events" and x.reason for x in report.bad)
     a, b = (next(s for s in report.sessions if s.sid == sid) for sid in "ab")
@@ -217,8 +217,8 @@ def chunk_record(compression: str, data: bytes, declared: int, crc: int = 0) -> 
 
 
 @pytest.mark.parametrize("kind", ["declares-1GiB", "declares-64KiB-zstd", "declares-64KiB-lz4"])
-def test_a_chunk_bomb_is_refused_with_a_reason_and_recover_keeps_every_message_after_it(logs, tmp_path, kind):
-    src = logs["msgpack"]
+def test_a_chunk_bomb_is_refused_with_a_reason_and_recover_keeps_every_message_after_it(legacy_logs, tmp_path, kind):
+    src = legacy_logs["msgpack"]
     data = src.read_bytes()
     at = chunks(data)[2][0]  # before the third chunk: session records on both sides
     if kind == "declares-1GiB":
@@ -248,8 +248,8 @@ def test_a_chunk_bomb_is_refused_with_a_reason_and_recover_keeps_every_message_a
 
 
 # -- a damaged chunk, lost framing --------------------------------------------------------------------
-def test_a_damaged_chunk_is_skipped_and_recover_keeps_every_message_after_it(logs, tmp_path):
-    src = logs["msgpack"]
+def test_a_damaged_chunk_is_skipped_and_recover_keeps_every_message_after_it(legacy_logs, tmp_path):
+    src = legacy_logs["msgpack"]
     data = bytearray(src.read_bytes())
     off, ln = chunks(bytes(data))[2]
     _, end_time = struct.unpack_from("<QQ", data, off + 9)
@@ -271,8 +271,8 @@ def test_a_damaged_chunk_is_skipped_and_recover_keeps_every_message_after_it(log
     assert after and all(m in kept for m in after)  # every message after the damaged chunk
 
 
-def test_lost_framing_resumes_at_the_next_readable_record(logs, tmp_path):
-    src = logs["msgpack"]
+def test_lost_framing_resumes_at_the_next_readable_record(legacy_logs, tmp_path):
+    src = legacy_logs["msgpack"]
     data = bytearray(src.read_bytes())
     off, _ = chunks(bytes(data))[2]
     data[off + 5] ^= 0x40  # the chunk's length: now far past the end of the file
@@ -288,8 +288,8 @@ def test_lost_framing_resumes_at_the_next_readable_record(logs, tmp_path):
 
 
 # -- a cut ------------------------------------------------------------------------------------------
-def test_a_log_cut_at_60_percent_fails_verify_naming_what_is_missing_unless_allowed(logs, tmp_path):
-    data = logs["msgpack"].read_bytes()
+def test_a_log_cut_at_60_percent_fails_verify_naming_what_is_missing_unless_allowed(legacy_logs, tmp_path):
+    data = legacy_logs["msgpack"].read_bytes()
     cut = tmp_path / "cut.mcap"
     cut.write_bytes(data[: int(len(data) * 0.6)])
     p = aerorom("replay", cut, "--verify")
@@ -306,7 +306,7 @@ def test_a_log_cut_at_60_percent_fails_verify_naming_what_is_missing_unless_allo
 
 
 # -- unusable files: one line, exit 2 -------------------------------------------------------------------
-def test_unusable_files_are_one_line_errors(logs, tmp_path):
+def test_unusable_files_are_one_line_errors(legacy_logs, tmp_path):
     empty = tmp_path / "empty.mcap"
     empty.write_bytes(b"")
     junk = tmp_path / "junk.mcap"
@@ -322,13 +322,13 @@ def test_unusable_files_are_one_line_errors(logs, tmp_path):
             assert len(p.stderr.strip().splitlines()) == 1 and "error: " in p.stderr and "Traceback" not in p.stderr
     blocked = tmp_path / "file"
     blocked.write_text("x")
-    p = aerorom("recover", logs["msgpack"], "-o", blocked / "sub" / "out.mcap")
+    p = aerorom("recover", legacy_logs["msgpack"], "-o", blocked / "sub" / "out.mcap")
     assert p.returncode == 2 and len(p.stderr.strip().splitlines()) == 1, p.stderr
 
 
 # -- random damage: never a crash ------------------------------------------------------------------------
-def test_random_damage_is_read_or_refused_never_a_crash(logs, tmp_path):
-    data = logs["json"].read_bytes()
+def test_random_damage_is_read_or_refused_never_a_crash(legacy_logs, tmp_path):
+    data = legacy_logs["json"].read_bytes()
     rng = random.Random(18)
     for i in range(40):
         b = bytearray(data)

@@ -9,7 +9,6 @@ msgpack, and stays under 60 lines.
 from __future__ import annotations
 
 import ast
-import struct
 import subprocess
 import sys
 
@@ -18,38 +17,29 @@ import pytest
 from aerorom_service.online.evaluator import Simulation
 from aerorom_service.rom.file import load_rom
 
-from .service_helpers import PY, ROOT, ServiceProcess
+from .helpers import float_bits
+from .service_helpers import PY, ROOT
 
 pytestmark = pytest.mark.slow
 EXAMPLE = ROOT / "examples" / "plain_zenoh_client.py"
 RUN_BOUND = 90.0  # seconds: far beyond a run; only a hang reaches it
 
 
-def bits(x: float) -> int:
-    return struct.unpack("<Q", struct.pack("<d", x))[0]
-
-
 def pairs(fields: list[str]) -> dict[str, str]:
     return dict(f.split("=", 1) for f in fields)
-
-
-@pytest.fixture(scope="module")
-def service(served_rom_file):
-    with ServiceProcess([served_rom_file]) as proc:
-        yield proc
 
 
 def run_example(*argv: str) -> subprocess.CompletedProcess:
     return subprocess.run([PY, str(EXAMPLE), *argv], capture_output=True, text=True, timeout=RUN_BOUND, cwd=ROOT)
 
 
-def test_the_example_prints_outputs_by_name_equal_to_the_simulation_bit_for_bit(service, served_rom_file):
+def test_the_example_prints_outputs_by_name_equal_to_the_simulation_bit_for_bit(own_service, served_rom_file):
     rom = load_rom(served_rom_file)
     n_steps = 12
-    p = run_example(service.endpoint, "--steps", str(n_steps), "--prefix", service.prefix)
+    p = run_example(own_service.endpoint, "--steps", str(n_steps), "--prefix", own_service.prefix)
     assert p.returncode == 0, p.stderr
     lines = p.stdout.splitlines()
-    assert lines[0].startswith("session ") and f"at instance {service.instance}" in lines[0]
+    assert lines[0].startswith("session ") and f"at instance {own_service.instance}" in lines[0]
     assert lines[-1].endswith(f"after {n_steps} steps")
     ins = [ln.split() for ln in lines if " in " in ln and ln.startswith("step ")]
     outs = [ln.split() for ln in lines if " out " in ln and ln.startswith("step ")]
@@ -65,12 +55,12 @@ def test_the_example_prints_outputs_by_name_equal_to_the_simulation_bit_for_bit(
         assert int(got.pop("out_of_box")) == ref.out_of_box
         assert list(got) == list(rom.outputs)  # every output, by its name
         for name, value in zip(rom.outputs, ref.outputs.tolist()):
-            assert bits(float(got[name])) == bits(value), (k + 1, name, got[name], value)
+            assert float_bits(float(got[name])) == float_bits(value), (k + 1, name, got[name], value)
 
 
-def test_the_example_picks_a_rom_by_name_and_closes_its_session(service, served_rom_file):
+def test_the_example_picks_a_rom_by_name_and_closes_its_session(own_service, served_rom_file):
     rom = load_rom(served_rom_file)
-    p = run_example(service.endpoint, "--steps", "2", "--rom", rom.name)
+    p = run_example(own_service.endpoint, "--steps", "2", "--rom", rom.name)
     assert p.returncode == 0, p.stderr
     assert f"on {rom.name} " in p.stdout and "after 2 steps" in p.stdout
 

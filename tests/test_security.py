@@ -28,16 +28,12 @@ from aerorom_service.online.evaluator import Simulation, SimulationOptions
 from tools.service_process import LineReader, free_port
 from aerorom_service.serve.security import make_test_pki, router_acl, router_config
 
+from .helpers import same_bits
 from .service_helpers import PY, ROOT
 
 pytestmark = pytest.mark.skipif(shutil.which("openssl") is None, reason="needs the openssl CLI for test certificates")
 
 START = 60.0
-
-
-def same_bits(a, b) -> bool:
-    a, b = np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64)
-    return a.shape == b.shape and np.array_equal(a.view(np.uint64), b.view(np.uint64))
 
 
 class _Proc:

@@ -28,11 +28,6 @@ MAX_TOL = {"cl": 0.02, "cd": 0.05, "cm": 0.06, "gaf1": 0.02, "gaf2": 0.04, "gaf3
 
 
 @pytest.fixture(scope="module")
-def wing():
-    return AgardWing()
-
-
-@pytest.fixture(scope="module")
 def mos():
     m = MethodOfSegments()
     m.surfaces()

@@ -19,24 +19,10 @@ from aerorom_client import protocol as P
 from aerorom_client.errors import SessionLost
 from aerorom_service.online.evaluator import Simulation, SimulationOptions
 
+from .helpers import hypersonic_schedule, same_bits
 from .service_helpers import PY, ROOT, RawClient, RouterProcess, ServiceProcess, free_port, wait_until
 
 pytestmark = pytest.mark.slow
-
-
-def same_bits(a, b) -> bool:
-    a, b = np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64)
-    return a.shape == b.shape and np.array_equal(a.view(np.uint64), b.view(np.uint64))
-
-
-def schedule(n: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
-    """Mach 5.5 -> 8.6 (across both step-response Machs, briefly out of the box) and modal inputs."""
-    rng = np.random.default_rng(seed)
-    mach = np.linspace(5.5, 8.6, n)
-    mach[n // 3] = 9.4  # outside the box: flagged, clamped
-    q = np.column_stack([40 * np.sin(np.arange(n) / 7.0), rng.uniform(-20, 20, n), rng.uniform(-25, 25, n)])
-    q[n // 2, 0] = 75.0  # q1 outside the box
-    return mach, q
 
 
 def reference(rom, mach, q, **options):
@@ -69,7 +55,7 @@ def test_catalog_describes_the_rom_names_box_machs_hash_and_variants(served, hyp
 ])
 def test_served_steps_equal_the_in_process_simulation_bit_for_bit(served, hypersonic_small, options):
     rom = hypersonic_small[0]
-    mach, q = schedule(60, seed=1)
+    mach, q = hypersonic_schedule(60, seed=1, q1_out_of_box=True)
     ref = reference(rom, mach, q, **options)
     with connect(served.endpoint) as service, service.open(rom.name, **options) as session:
         replies = [session.step(t=i * rom.dt, q=q[i], mach=mach[i]) for i in range(len(mach))]
@@ -88,7 +74,7 @@ def test_served_steps_equal_the_in_process_simulation_bit_for_bit(served, hypers
 
 def test_query_reply_steps_and_pipelined_run_equal_pub_sub_steps(served, hypersonic_small):
     rom = hypersonic_small[0]
-    mach, q = schedule(80, seed=2)
+    mach, q = hypersonic_schedule(80, seed=2, q1_out_of_box=True)
     ref = reference(rom, mach, q)
     with connect(served.endpoint) as service:
         with service.open(rom.name, rpc=True) as s:
@@ -213,7 +199,7 @@ def test_malformed_oversized_and_non_finite_steps_get_clear_errors_and_the_sessi
         e = raw.step(s, payload)
         assert e.get("error") == code, (payload[:40], e)
         assert e["message"] and e.get("expected_seq", 1) == 1
-    mach, q = schedule(5, seed=3)
+    mach, q = hypersonic_schedule(5, seed=3, q1_out_of_box=True)
     ref = reference(rom, mach, q)
     for i in range(5):
         r = raw.step(s, P.step_request(i + 1, 0.0, [mach[i]], q[i].tolist()))
@@ -222,7 +208,7 @@ def test_malformed_oversized_and_non_finite_steps_get_clear_errors_and_the_sessi
 
 def test_errors_in_one_session_leave_a_concurrent_session_exact(served, hypersonic_small):
     rom = hypersonic_small[0]
-    mach, q = schedule(40, seed=4)
+    mach, q = hypersonic_schedule(40, seed=4, q1_out_of_box=True)
     ref = reference(rom, mach, q)
     with RawClient(served.endpoint) as raw, connect(served.endpoint) as service, service.open(rom.name) as good:
         bad = _open(raw, served)
@@ -260,7 +246,7 @@ def test_unknown_rom_session_op_and_bad_options_are_named(raw, served):
 
 def test_open_by_content_hash_and_reset_restarts_from_rest(served, hypersonic_small):
     rom = hypersonic_small[0]
-    mach, q = schedule(10, seed=5)
+    mach, q = hypersonic_schedule(10, seed=5, q1_out_of_box=True)
     ref = reference(rom, mach, q)
     with connect(served.endpoint) as service, service.open(rom.content_hash) as s:
         first = [s.step(q=q[i], mach=mach[i]).outputs["cl"] for i in range(10)]
@@ -336,7 +322,7 @@ def test_sigterm_tells_the_sessions_undeclares_tokens_and_exits_cleanly(served_r
 
 def test_two_instances_behind_a_router_share_the_sessions(served_rom_file, hypersonic_small):
     rom = hypersonic_small[0]
-    mach, q = schedule(20, seed=6)
+    mach, q = hypersonic_schedule(20, seed=6, q1_out_of_box=True)
     ref = reference(rom, mach, q)
     with RouterProcess() as router:
         up = [router.endpoint]
@@ -428,7 +414,7 @@ def test_batched_steps_across_sessions_equal_stepping_each_alone(hypersonic_smal
                                                 {"variant": "linear"}, {})]
     sessions = [ServedSession(f"s{k}", "c", entry, o) for k, o in enumerate(opts)]
     refs = [Simulation(rom, SimulationOptions(**o)) for o in opts]
-    mach, q = schedule(30, seed=7)
+    mach, q = hypersonic_schedule(30, seed=7, q1_out_of_box=True)
     sent = [0] * len(sessions)
     rng = np.random.default_rng(0)
     for _ in range(12):

@@ -21,6 +21,7 @@ from aerorom_client.client import _open_options
 from aerorom_client.errors import OptionRejected
 from aerorom_service.online.evaluator import Simulation, SimulationOptions
 
+from .helpers import array_bytes
 from .service_helpers import PY, ROOT, RawClient, ServiceProcess, free_port, wait_until
 
 pytestmark = pytest.mark.slow
@@ -40,22 +41,9 @@ def reference(rom, q, **options):
     return Simulation(rom, SimulationOptions(**options)).run(np.zeros((len(q), 0)), q)
 
 
-def bits(a) -> bytes:
-    return np.ascontiguousarray(a, dtype=np.float64).tobytes()
-
-
 @pytest.fixture(scope="module")
-def riccati_file(riccati, tmp_path_factory):
-    from aerorom_service.rom.file import save_rom
-
-    path = tmp_path_factory.mktemp("riccati-rom") / "riccati.arom"
-    save_rom(riccati[0], path)
-    return path
-
-
-@pytest.fixture(scope="module")
-def served_riccati(riccati_file):
-    with ServiceProcess([riccati_file]) as proc:
+def served_riccati(riccati_rom_file):
+    with ServiceProcess([riccati_rom_file]) as proc:
         yield proc
 
 
@@ -109,8 +97,8 @@ def test_a_state_space_session_gives_the_bits_of_the_in_process_simulation(serve
         run = session.run({"q": q[20:], "t": np.arange(20, len(q)) * rom.dt})  # pipelined
     outputs = np.vstack([[[r.outputs[o] for o in rom.outputs] for r in first], run.outputs])
     y_conv = np.vstack([[[r.y_conv[o] for o in rom.outputs] for r in first], run.y_conv])
-    assert bits(outputs) == bits(ref.outputs) and bits(y_conv) == bits(ref.y_conv)
-    assert bits(ref.y_conv) != bits(exact.y_conv)  # the option reached the evaluator: not the exact bits
+    assert array_bytes(outputs) == array_bytes(ref.outputs) and array_bytes(y_conv) == array_bytes(ref.y_conv)
+    assert array_bytes(ref.y_conv) != array_bytes(exact.y_conv)  # the option reached the evaluator: not the exact bits
     tol = options.get("realization_tol", 1e-6)
     assert np.abs(ref.y_conv - exact.y_conv).max() <= 1e3 * tol * np.abs(exact.y_conv).max()
 
@@ -123,7 +111,7 @@ def test_the_default_session_stays_exact(served_riccati, riccati):
     with connect(served_riccati.endpoint) as service, service.open("riccati") as session:
         assert session.options["convolution"] == "exact"
         run = session.run({"q": q})
-    assert bits(run.outputs) == bits(ref.outputs) and bits(run.y_conv) == bits(ref.y_conv)
+    assert array_bytes(run.outputs) == array_bytes(ref.outputs) and array_bytes(run.y_conv) == array_bytes(ref.y_conv)
 
 
 # -- refusals at open -------------------------------------------------------------------------
@@ -153,7 +141,7 @@ def test_bad_convolution_options_and_an_impossible_tolerance_are_bad_option_at_o
 
 
 # -- restart, resume and replay ---------------------------------------------------------------
-def test_a_state_space_session_resumes_after_a_restart_and_its_log_replays_bit_for_bit(riccati, riccati_file,
+def test_a_state_space_session_resumes_after_a_restart_and_its_log_replays_bit_for_bit(riccati, riccati_rom_file,
                                                                                         tmp_path):
     """Snapshots keep the convolution options; an older snapshot without them resumes exact; the first
     instance's log (both sessions, 60 steps each) verifies bit for bit."""
@@ -163,7 +151,7 @@ def test_a_state_space_session_resumes_after_a_restart_and_its_log_replays_bit_f
     snaps, logs = tmp_path / "snaps", tmp_path / "logs"
     extra = ["--snapshot-dir", str(snaps)]
     port = free_port()
-    svc = ServiceProcess([riccati_file], port=port, extra=[*extra, "--record", str(logs)])
+    svc = ServiceProcess([riccati_rom_file], port=port, extra=[*extra, "--record", str(logs)])
     try:
         with connect(svc.endpoint) as service:
             ss, ex = service.open("riccati", **SS), service.open("riccati")
@@ -175,7 +163,7 @@ def test_a_state_space_session_resumes_after_a_restart_and_its_log_replays_bit_f
             for k in ("convolution", "realization_tol", "realization_max_order"):  # as written before they existed
                 del snap["options"][k]
             (snaps / f"{ex.id}.snap").write_bytes(P.encode(snap))
-            svc = ServiceProcess([riccati_file], port=port, extra=extra)
+            svc = ServiceProcess([riccati_rom_file], port=port, extra=extra)
             wait_until(lambda: service.instances(timeout=1.0), timeout=30, what="reconnected")
             ss2, ex2 = ss.resume(), ex.resume()
             assert (ss2.next_seq, ex2.next_seq) == (61, 61)
@@ -185,8 +173,8 @@ def test_a_state_space_session_resumes_after_a_restart_and_its_log_replays_bit_f
             ex2.close()
     finally:
         svc.stop()
-    assert bits(np.vstack([a.outputs, a2.outputs])) == bits(ref_ss.outputs)
-    assert bits(np.vstack([b.outputs, b2.outputs])) == bits(ref_exact.outputs)
+    assert array_bytes(np.vstack([a.outputs, a2.outputs])) == array_bytes(ref_ss.outputs)
+    assert array_bytes(np.vstack([b.outputs, b2.outputs])) == array_bytes(ref_exact.outputs)
     from aerorom_service.telemetry.reader import read_log
 
     (log,) = sorted(logs.glob("*.mcap"))

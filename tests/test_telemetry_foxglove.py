@@ -43,7 +43,7 @@ def messages(path):
 
 
 @pytest.fixture(scope="module")
-def recorded(hypersonic_small, tmp_path_factory):
+def named_recordings(hypersonic_small, tmp_path_factory):
     """Two recordings of the same run (different session ids) with the recorder's defaults, and a msgpack one."""
     rom = hypersonic_small[0]
     d = tmp_path_factory.mktemp("foxglove")
@@ -56,8 +56,8 @@ def recorded(hypersonic_small, tmp_path_factory):
     return out
 
 
-def test_the_default_recording_is_json_in_the_named_layout(recorded):
-    rec, _ = recorded["a"]
+def test_the_default_recording_is_json_in_the_named_layout(named_recordings):
+    rec, _ = named_recordings["a"]
     assert (rec.encoding, rec.layout) == ("json", "named")
     lg = read_log(rec.path)
     assert lg.info["layout"] == "named" and lg.info["format_version"] == "2" and lg.encodings == {"json"}
@@ -65,11 +65,11 @@ def test_the_default_recording_is_json_in_the_named_layout(recorded):
         assert schema.encoding == "jsonschema" and ch.message_encoding == "json"
 
 
-def test_every_message_validates_against_the_schema_embedded_in_its_channel(recorded):
+def test_every_message_validates_against_the_schema_embedded_in_its_channel(named_recordings):
     jsonschema = pytest.importorskip("jsonschema")
     for name in ("a", "b"):
         validators, n = {}, 0
-        for schema, ch, _, value in messages(recorded[name][0].path):
+        for schema, ch, _, value in messages(named_recordings[name][0].path):
             v = validators.get(schema.id) or validators.setdefault(
                 schema.id, jsonschema.Draft202012Validator(json.loads(schema.data)))
             v.validate(value)
@@ -94,10 +94,10 @@ def _foxglove_readable(schema: dict, where: str = "") -> None:
                 _foxglove_readable(it, f"{where}.{name}[]")
 
 
-def test_the_schemas_name_every_value_and_stay_in_what_foxglove_reads(recorded, hypersonic_small):
+def test_the_schemas_name_every_value_and_stay_in_what_foxglove_reads(named_recordings, hypersonic_small):
     rom = hypersonic_small[0]
     seen = {}
-    for schema, ch, _, _ in messages(recorded["a"][0].path):
+    for schema, ch, _, _ in messages(named_recordings["a"][0].path):
         seen[C.parse_topic(ch.topic)[1]] = json.loads(schema.data)
     for kind, s in seen.items():
         _foxglove_readable(s, kind)
@@ -110,9 +110,9 @@ def test_the_schemas_name_every_value_and_stay_in_what_foxglove_reads(recorded, 
             assert list(seen[kind]["properties"][f]["properties"]) == list(rom.outputs), (kind, f)
 
 
-def test_values_are_under_their_names_and_every_message_carries_its_session(recorded, hypersonic_small):
+def test_values_are_under_their_names_and_every_message_carries_its_session(named_recordings, hypersonic_small):
     rom = hypersonic_small[0]
-    rec, runs = recorded["a"]
+    rec, runs = named_recordings["a"]
     by_sid = {r.sid: r for r in runs}
     first = {}
     for _, ch, m, value in messages(rec.path):
@@ -138,9 +138,9 @@ def test_values_are_under_their_names_and_every_message_carries_its_session(reco
     assert len(raws) == 1 and raws[0]["raw"]["q"][0] == "NaN" and raws[0]["session"] == "a-linear"
 
 
-def test_topics_are_the_same_across_recordings_of_the_same_rom(recorded):
+def test_topics_are_the_same_across_recordings_of_the_same_rom(named_recordings):
     def topics(name):
-        return sorted({ch.topic for _, ch, _ in _iter(recorded[name][0].path)})
+        return sorted({ch.topic for _, ch, _ in _iter(named_recordings[name][0].path)})
 
     a, b = topics("a"), topics("b")
     assert a == b
@@ -149,9 +149,9 @@ def test_topics_are_the_same_across_recordings_of_the_same_rom(recorded):
     assert topics("msgpack") == a  # the encoding does not change the layout
 
 
-def test_named_logs_verify_bit_for_bit_in_both_encodings(recorded, capsys):
+def test_named_logs_verify_bit_for_bit_in_both_encodings(named_recordings, capsys):
     for name in ("a", "msgpack"):
-        rec, runs = recorded[name]
+        rec, runs = named_recordings[name]
         report = verify(rec.path)
         assert report.ok and report.steps == sum(len(r.applied) for r in runs), report.summary()
         assert run_cli("replay", rec.path, "--verify") == 0
@@ -177,9 +177,9 @@ def _resolve(lg_messages, path: str):
     return found
 
 
-def test_the_shipped_layout_plots_inputs_fc_and_outputs_of_a_default_rom_recording(recorded):
+def test_the_shipped_layout_plots_inputs_fc_and_outputs_of_a_default_rom_recording(named_recordings):
     layout = json.loads(LAYOUT.read_text())
-    msgs = messages(recorded["a"][0].path)
+    msgs = messages(named_recordings["a"][0].path)
     plots = {pid: cfg for pid, cfg in layout["configById"].items() if pid.startswith("Plot!")}
     assert len(plots) == 3
     ids = set()
@@ -203,8 +203,8 @@ def test_the_shipped_layout_plots_inputs_fc_and_outputs_of_a_default_rom_recordi
         assert len(values) > 50 and all(isinstance(v, float) and math.isfinite(v) for v in values), p
 
 
-def test_replay_writes_a_layout_for_the_logs_sessions(recorded, tmp_path, capsys):
-    path = recorded["b"][0].path
+def test_replay_writes_a_layout_for_the_logs_sessions(named_recordings, tmp_path, capsys):
+    path = named_recordings["b"][0].path
     out = tmp_path / "layout.json"
     assert run_cli("replay", path, "--foxglove-layout", out) == 0
     assert "Foxglove layout" in capsys.readouterr().out
@@ -219,14 +219,14 @@ def test_replay_writes_a_layout_for_the_logs_sessions(recorded, tmp_path, capsys
 
 
 @pytest.mark.parametrize("enc", ["msgpack", "json"])
-def test_legacy_layout_logs_still_read_and_verify_the_same(recorded, hypersonic_small, tmp_path, enc):
+def test_legacy_layout_logs_still_read_and_verify_the_same(named_recordings, hypersonic_small, tmp_path, enc):
     rec = McapRecorder(path=tmp_path / f"old-{enc}.mcap", encoding=enc, layout="legacy")
     runs = drive(rec, hypersonic_small[0], _sessions("a"))
     rec.close()
     topics = {ch.topic for _, ch, _ in _iter(rec.path)}
     assert "/sessions/a-corrected/outputs" in topics and read_log(rec.path).info["format_version"] == "1"
     assert verify(rec.path).ok
-    old, new = read_log(rec.path), read_log(recorded["a"][0].path)
+    old, new = read_log(rec.path), read_log(named_recordings["a"][0].path)
     for r in runs:
         xo = [x for k, x in old.sessions[r.sid].records if k == "exchange"]
         xn = [x for k, x in new.sessions[r.sid].records if k == "exchange"]
@@ -251,8 +251,8 @@ def _iter(path):
         return list(make_reader(f).iter_messages())
 
 
-def test_a_named_message_that_does_not_fit_is_named_and_the_rest_verifies(recorded, tmp_path):
-    src = recorded["a"][0].path
+def test_a_named_message_that_does_not_fit_is_named_and_the_rest_verifies(named_recordings, tmp_path):
+    src = named_recordings["a"][0].path
     bad = tmp_path / "bad.mcap"
     target = ("/rom/hypersonic-halfdiamond/s2/outputs", 7)
 
