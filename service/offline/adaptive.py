@@ -26,7 +26,7 @@ checks it against a brute-force grid.
 Hyperparameters: ``s^2 / sigma^2`` depends only on theta and the point
 locations, not on the sampled values, so between re-optimizations the loop
 keeps theta frozen and only refactors ``R`` (what
-:func:`.kriging.refit_with_theta` does, without the mean). Theta is
+:func:`..fit.kriging.refit_with_theta` does, without the mean). Theta is
 re-optimized by maximum likelihood (:func:`mle_theta`: smt's reduced
 likelihood, maximized with SLSQP and its analytic gradient; 10-100x faster
 than smt's own optimizers at these sizes) from the current theta plus one
@@ -87,8 +87,8 @@ class MSEField:
       ``KrigingSurfaces`` needs.
 
     The fitter is already the one fitter: :func:`mle_theta` maximizes
-    :class:`.kriging.ReducedLikelihood` with :func:`.kriging.optimal_log10_theta`,
-    as :func:`.kriging.fit_surfaces` does.
+    :class:`..fit.kriging.ReducedLikelihood` with :func:`..fit.kriging.optimal_log10_theta`,
+    as :func:`..fit.kriging.fit_surfaces` does.
     """
 
     def __init__(self, x_train, x_offset, x_scale, theta, *, nugget: float = 1e-10, poly: str = "constant",
@@ -177,7 +177,7 @@ def mle_theta(
     """Maximum-likelihood theta (d,) of one surface over ``x`` (n, d), ``y`` (n,), in smt's standardised units.
 
     smt ``KRG``'s reduced likelihood maximised as ``fit_surfaces`` does
-    (:func:`.kriging.optimal_log10_theta`) from each row of ``starts`` (k, d),
+    (:func:`..fit.kriging.optimal_log10_theta`) from each row of ``starts`` (k, d),
     within ``bounds``. Returns theta and the likelihood there.
     """
     off, sc = standardise(x)
@@ -335,12 +335,12 @@ def adaptive_sample(
     (default: ``y`` itself, one group), fitted separately per group and per
     Mach region (``region_edges`` on input 0, inclusive as in the builder).
     ``budget`` counts every point, the initial ones included. ``kriging``
-    may set ``corr``, ``poly``, ``nugget`` (as in :func:`.kriging.fit_surfaces`)
+    may set ``corr``, ``poly``, ``nugget`` (as in :func:`..fit.kriging.fit_surfaces`)
     and ``n_start`` (Latin-hypercube starts of the first likelihood
     maximization; re-optimizations start from the current theta plus one
     random start); other keys are ignored. Deterministic for a given ``seed``.
     ``keep_surfaces`` refits the final surfaces with smt at the final theta
-    (:func:`.kriging.refit_with_theta`) into ``result.surfaces``.
+    (:func:`..fit.kriging.refit_with_theta`) into ``result.surfaces``.
     The loop itself is :class:`AdaptiveSampler`.
     """
     sampler = AdaptiveSampler(oracle, lo, hi, x0, targets=targets, y0=y0, region_edges=region_edges, tol=tol,
@@ -489,7 +489,7 @@ class AdaptiveSampler:
                               surfaces=self.final_surfaces() if keep_surfaces else {})
 
     def final_surfaces(self) -> dict[tuple[int, int], KrigingSurfaces]:
-        """smt surfaces at the final theta (:func:`.kriging.refit_with_theta`), per (group, region)."""
+        """smt surfaces at the final theta (:func:`..fit.kriging.refit_with_theta`), per (group, region)."""
         kr, x = self.kriging, self.x
         t = self.targets(x, self.y)
         surfaces = {}
