@@ -70,7 +70,7 @@ def test_long_batched_runs_with_zero_and_signed_modes_equal_single_steps(which, 
     together = [Simulation(rom) for _ in range(B)]
     nc, m = alone[0]._nc, alone[0]._m
     lo, hi = alone[0]._lo, alone[0]._hi
-    for _ in range(3 * min(together[0]._conv.length, 40) + 5):
+    for _ in range(3 * min(rom.memory_length, 40) + 5):
         X = rng.uniform(lo, hi, (B, nc + m))
         X[:, nc:][rng.random((B, m)) < 0.3] = 0.0
         res = step_many(together, X)

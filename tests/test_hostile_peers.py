@@ -285,25 +285,15 @@ def test_opening_and_closing_sessions_in_rounds_does_not_grow_the_services_rss(s
     assert "Traceback" not in svc.log()
 
 
-def test_sessions_share_their_kriging_workspaces_per_thread_and_give_the_same_bits(riccati):
-    from aerorom_service.rom.surfaces import KrigingWorkspace
+def test_sessions_share_their_packed_rom_and_keep_only_a_small_state_each_with_the_same_bits(riccati):
     from aerorom_service.serve.registry import RomEntry
     from aerorom_service.serve.session import ServedSession
 
     rom = riccati[0]
     entry = RomEntry(id=rom.name, rom=rom, source="<test>")
     a, b = (ServedSession(x, "c", entry, dict(P.OPEN_OPTIONS)) for x in ("a", "b"))
-    owners = [o for o in (a.sim, a.sim._uc) if o is not None and hasattr(o, "_work")]
-    assert owners, "the riccati ROM has kriging surfaces"
-    for oa, ob in zip(owners, (b.sim, b.sim._uc)):
-        for key in oa._work._shapes:
-            wa, wb = oa._work[key], ob._work[key]
-            assert type(wa) is KrigingWorkspace and wa is wb  # one per surface and thread, not per session
-            other = []
-            t = threading.Thread(target=lambda: other.append(oa._work[key]))
-            t.start()
-            t.join()
-            assert other[0] is not wa  # another thread has its own
+    assert a.sim.packed is b.sim.packed  # the ROM's constants (surfaces, responses) once, not per session
+    assert a.sim.state_nbytes < a.sim.packed.F.nbytes  # each session: its own state and scratch only
     lo, hi = rom.box()["x"]
     x = np.linspace(lo, hi, 50)
     ref = Simulation(rom, SimulationOptions()).run(np.zeros((50, 0)), x[:, None])

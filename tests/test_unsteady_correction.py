@@ -266,12 +266,12 @@ def test_scheme_selection_and_its_errors(riccati_linear, riccati_augmented):
         SimulationOptions(fc_scheme="unsteady")
     with pytest.raises(ValueError, match="residual surfaces for correction set 'fom'"):
         Simulation(rom, fc_scheme="augmented")
-    assert Simulation(riccati_augmented)._uc.scheme == "augmented"  # the ROM's own scheme by default
-    assert Simulation(riccati_augmented, fc_scheme="steady")._uc is None
-    assert Simulation(riccati_augmented, variant="linear")._uc is None
+    assert Simulation(riccati_augmented).fc_scheme == "augmented"  # the ROM's own scheme by default
+    assert Simulation(riccati_augmented, fc_scheme="steady").fc_scheme is None
+    assert Simulation(riccati_augmented, variant="linear").fc_scheme is None
     no_scheme = replace(rom, unsteady=None)
-    assert Simulation(no_scheme)._uc is None  # a ROM file without a scheme: the seed's form
-    assert Simulation(no_scheme, fc_scheme="lagged")._uc.scheme == "lagged"  # derived from its step responses
+    assert Simulation(no_scheme).fc_scheme is None  # a ROM file without a scheme: the seed's form
+    assert Simulation(no_scheme, fc_scheme="lagged").fc_scheme == "lagged"  # derived from its step responses
 
 
 def test_rom_files_keep_the_scheme_and_old_files_load_as_the_seed_form(riccati_augmented, riccati):
@@ -343,8 +343,8 @@ def test_a_served_session_snapshot_carries_the_scheme_state(riccati_augmented):
 def test_an_augmented_rom_runs_sets_without_residuals_lagged(lagging_multi_mach):
     rom = lagging_multi_mach["augmented"]
     only_fom = replace(rom, unsteady=replace(rom.unsteady, residuals={"fom": rom.unsteady.residuals["fom"]}))
-    assert Simulation(only_fom)._uc.scheme == "augmented"
-    assert Simulation(only_fom, variant="B")._uc.scheme == "lagged"
+    assert Simulation(only_fom).fc_scheme == "augmented"
+    assert Simulation(only_fom, variant="B").fc_scheme == "lagged"
     with pytest.raises(ValueError, match="correction set 'simplified'"):
         Simulation(only_fom, variant="B", fc_scheme="augmented")
 
@@ -398,7 +398,7 @@ def test_each_output_gets_the_bits_of_its_own_scheme(lagging_multi_mach):
         assert var[:, k].tobytes() == ref[:, k].tobytes(), (k, sch)
     # without residual surfaces for the set (variant B here), 'augmented' outputs run 'lagged'
     only_fom = replace(rom, unsteady=replace(rom.unsteady, residuals={"fom": rom.unsteady.residuals["fom"]}))
-    assert Simulation(only_fom, variant="B")._uc.output_schemes == tuple(
+    assert Simulation(only_fom, variant="B").output_schemes == tuple(
         "lagged" if c == "augmented" else c for c in chosen)
     with pytest.raises(ValueError, match="output schemes"):
         replace(rom, unsteady=replace(rom.unsteady, output_schemes=("augmented",))).validate()

@@ -9,14 +9,17 @@ Per step ``n``, with flight conditions ``c`` (Mach) and modal inputs ``q``:
 3. ``y_corr[s] = f_c[s] (y_conv[s] + delta) - delta`` (eq. C.4);
 4. ``Q = Q0(M) + sum_s w_s y_corr[s]`` with Method 1 or 2 weights (sec. 5.4).
 
-Pure numpy, no I/O. ``step`` and ``run`` share one code path, so a streamed
-run and a batch run give identical bits.
+No I/O. ``step``, ``run`` and ``step_many`` are one compiled kernel
+(``online/kernel.py``), so streamed, batched, served and replayed runs give
+identical bits.
 """
 
 from __future__ import annotations
 
-import bisect
-import math
+import os
+import threading
+import weakref
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Mapping, Sequence
 
@@ -25,11 +28,10 @@ from aerorom_client.options import OPTIONS as _SESSION_OPTIONS
 from aerorom_client.options import SessionOptions
 
 from ..rom.model import ReducedOrderModel
-from .blend import BLEND_METHODS, MachBlend
-from .convolution import SignedConvolution
-from .kriging import ThreadWorkspaces
-from .statespace import StateSpaceConvolution, rom_realization
-from .unsteady_correction import SCHEMES, UnsteadyState, fc_many as _uc_fc_many, resolve_scheme
+from .blend import BLEND_METHODS
+from .kernel import IS_N, KernelState, Packed, advance, advance_run, begin, box_mask, finish, pack
+from .statespace import rom_realization
+from .unsteady_correction import SCHEMES, resolve_scheme
 
 __all__ = [
     "SimulationOptions",
@@ -52,7 +54,6 @@ OUT_OF_BOX_POLICIES = _SESSION_OPTIONS["out_of_box"].choices
 CONVOLUTIONS = _SESSION_OPTIONS["convolution"].choices
 #: the per-output fields of a step, in the row order of ``BatchResult.rows``
 FIELDS = ("outputs", "y_conv", "y_lin", "fc", "y_corr", "q0")
-_ZERO_INDEX = np.zeros(1, dtype=np.int64)
 
 
 class InputError(ValueError):
@@ -154,60 +155,61 @@ class Simulation:
         self._nc = len(rom.conditions)
         self._m = len(rom.modes)
         self._p = len(rom.outputs)
-        self._mach_idx = rom.conditions.index(rom.blend_condition) if rom.blend_condition else None
-        S = rom.step_machs.size
-        if options.convolution == "state-space":  # channels (S, p), as below; computed once per ROM and tolerance
-            self._conv = rom_realization(rom, options.realization_tol, options.realization_max_order).convolution()
-        else:
-            # (m, L, S, p): one contiguous block per mode, so each step is m axpy's
-            self._conv = SignedConvolution(
-                np.ascontiguousarray(rom.step_plus.transpose(1, 2, 0, 3)),
-                np.ascontiguousarray(rom.step_minus.transpose(1, 2, 0, 3)),
-            )
-        self._blend = MachBlend(rom.step_machs, options.blend) if self._mach_idx is not None else None
-        self._one_weight = np.ones(1)
+        # the state-space convolution runs outside the kernel, which then reads its y_conv[s]
+        self._ss = (rom_realization(rom, options.realization_tol, options.realization_max_order).convolution()
+                    if options.convolution == "state-space" else None)
         self._lo, self._hi = rom.box_lo, rom.box_hi
-        self._delta = rom.delta
-        self._x_eval = np.zeros(self._nc + self._m)
         self._x_row = np.zeros(self._nc + self._m)  # step()'s input row: scratch, nothing keeps it
-        self._fc_s = np.zeros(self._p)
-        self._work = ThreadWorkspaces(() if self._corr is None else
-                                      (surf for per_region in self._corr.surfaces for surf in per_region))
-        self._ylin_s = np.zeros((S, self._p))
-        self._tmp = np.zeros(self._p)
-        self._var_s = np.zeros(self._p)
-        self._ylin_acc = np.zeros(self._p)
-        self._extrapolate = options.out_of_box == "extrapolate"
         self._bits = (1 << np.arange(self._nc + self._m, dtype=np.int64))
-        self._lo_list, self._hi_list = rom.box_lo.tolist(), rom.box_hi.tolist()
-        self._q0_grid = rom.q0_machs.tolist()
-        self._q0_slopes = np.diff(rom.q0_values, axis=0) if rom.q0_machs.size > 1 else None
-        self._edges = self._corr.region_edges.tolist() if self._corr is not None else [-np.inf, np.inf]
-        resolved = resolve_scheme(rom, options.fc_scheme, key, fc_source is not None)
-        self._uc = None if resolved is None else UnsteadyState(
-            resolved, n_conditions=self._nc, dt=rom.dt, lo=rom.box_lo, hi=rom.box_hi, extrapolate=self._extrapolate)
+        self._resolved = resolve_scheme(rom, options.fc_scheme, key, fc_source is not None)
+        self._packed = _packed(rom, options, key, self._corr, fc_source is not None, self._resolved)
+        self._kernel = KernelState(self._packed)
         self.n = 0
+
+    @property
+    def fc_scheme(self) -> str | None:
+        """The correction-factor scheme this run uses beyond the seed's form (``None``: the seed's ``f_c(c, q[n])``)."""
+        return None if self._resolved is None else self._resolved[0]
+
+    @property
+    def output_schemes(self) -> tuple[str, ...] | None:
+        """Per output, the scheme this run looks ``f_c`` up by, where the ROM chose per output (else ``None``)."""
+        return None if self._resolved is None else self._resolved[5]
+
+    @property
+    def packed(self) -> Packed:
+        """The kernel's constants of this ROM and options, shared by every run of them."""
+        return self._packed
+
+    @property
+    def state_nbytes(self) -> int:
+        """Bytes this run holds of its own (kernel state and scratch)."""
+        return self._kernel.st.nbytes + self._kernel.ist.nbytes
 
     # -- state --------------------------------------------------------------
     def reset(self) -> None:
         """Back to rest: undeformed, no history."""
-        self._conv.reset()
-        if self._uc is not None:
-            self._uc.reset()
+        self._kernel.reset()
+        if self._ss is not None:
+            self._ss.reset()
         self.n = 0
 
     def state(self) -> dict[str, np.ndarray]:
         """A snapshot of the run's state; ``load_state`` resumes it bit for bit."""
-        st = self._conv.state()
-        if self._uc is not None:
-            st.update(self._uc.state())  # keys unsteady_*
+        st = self._ss.state() if self._ss is not None else self._kernel.conv_state()
+        if self._resolved is not None:
+            st.update(self._kernel.unsteady_state())  # keys unsteady_*
         return st
 
     def load_state(self, state: Mapping[str, np.ndarray]) -> None:
-        if self._uc is not None:
-            self._uc.load_state(state)
-        self._conv.load_state(dict(state))
-        self.n = self._conv.n
+        if self._resolved is not None:
+            self._kernel.load_unsteady_state(state)
+        if self._ss is not None:
+            self._ss.load_state(dict(state))
+            self._kernel.ist[IS_N] = self._ss.n
+        else:
+            self._kernel.load_conv_state(state)
+        self.n = self._kernel.n
 
     # -- stepping -----------------------------------------------------------
     def step(self, conditions: Mapping[str, float] | Sequence[float] | np.ndarray | None, q) -> StepResult:
@@ -217,16 +219,18 @@ class Simulation:
         x[self._nc :] = self._modes_row(q)
         mask = self._check_one(x)
         rows = np.empty((len(FIELDS), self._p))
-        weights = np.empty(self._conv.channels[0])
+        weights = np.empty(self.rom.step_machs.size)
         var = np.empty(self._p) if self.options.fc_variance else None
-        self._advance(x, rows, weights, var, mask)
+        self._advance(x, rows, weights, var)
         return StepResult(n=self.n, outputs=rows[0], y_conv=rows[1], y_lin=rows[2], fc=rows[3], y_corr=rows[4],
                           q0=rows[5], weights=weights, out_of_box=mask, fc_variance=var)  # rows in FIELDS order
 
     def run(self, conditions, q) -> RunResult:
         """Advance ``N`` steps: ``conditions`` ``(N, n_conditions)`` or a mapping of ``(N,)`` arrays, ``q`` ``(N, m)``.
 
-        All rows are checked before the state moves, so a bad row leaves the run untouched.
+        All rows are checked before the state moves, so a bad row leaves the run untouched. The whole
+        history is one compiled call where the kernel does everything (no state-space convolution,
+        variant A or variances).
         """
         try:
             qa = np.asarray(q, dtype=np.float64)
@@ -241,123 +245,75 @@ class Simulation:
         X[:, : self._nc] = self._conditions_table(conditions, N)
         X[:, self._nc :] = qa
         masks = self._check(X, where="row {i}: ")
-        S, p = self._conv.channels
+        S, p = self.rom.step_machs.size, self._p
         rows = np.empty((N, len(FIELDS), p))
         weights = np.empty((N, S))
         var = np.empty((N, p)) if self.options.fc_variance else None
-        for i in range(N):
-            self._advance(X[i], rows[i], weights[i], None if var is None else var[i], int(masks[i]))
+        if self._in_kernel_only():
+            P, k = self._packed, self._kernel
+            advance_run(P.F, P.I, k.st, k.ist, X, rows, weights)
+            self.n = k.n
+        else:
+            for i in range(N):
+                self._advance(X[i], rows[i], weights[i], None if var is None else var[i])
         names = {"outputs": self.rom.outputs, "modes": self.rom.modes, "conditions": self.rom.conditions}
         fields = {f: np.ascontiguousarray(rows[:, k]) for k, f in enumerate(FIELDS)}
         return RunResult(weights=weights, out_of_box=masks, fc_variance=var, names=names, **fields)
 
     # -- internals ----------------------------------------------------------
-    def _advance(self, x: np.ndarray, rows: np.ndarray, weights: np.ndarray, var, mask: int) -> None:
-        """One step from the checked input row ``x`` (conditions, modes; out-of-box ``mask``) into ``rows``."""
-        if mask == 0 or self._extrapolate:
-            xe = x  # inside the box, clamping changes nothing
-        else:
-            xe = np.clip(x, self._lo, self._hi, out=self._x_eval)
-        q = x[self._nc :]
-        y_conv_s = self._conv.push(q)  # (S, p)
-        self.n = self._conv.n
-        if self._uc is not None:
-            self._uc.push(q)
-        if self._mach_idx is None:
-            mach = None
-            w = self._one_weight
-        else:
-            mach = float(xe[self._mach_idx])
-            w = self._blend.weights(mach)
-        weights[:] = w
-        outputs, y_conv, y_lin, fc, y_corr, q0 = rows[0], rows[1], rows[2], rows[3], rows[4], rows[5]
-        self._q0(mach, q0)
-        ylin_s = self._conv.settled(q, out=self._ylin_s)
-        region = self._region(mach)
-        if w.size == 1 or w[0] == 1.0 or w[-1] == 1.0:
-            # one step-response Mach carries the whole weight: evaluate straight into the rows
-            s = 0 if w.size == 1 or w[0] == 1.0 else w.size - 1
-            np.copyto(y_conv, y_conv_s[s])
-            np.copyto(y_lin, ylin_s[s])
-            self._correct(s, region, xe, y_conv, fc, y_corr, var)
-        else:
-            self._ylin_acc.fill(0.0)
-            for buf in (y_corr, fc, y_conv, y_lin):
-                buf.fill(0.0)
-            fc_s, tmp = self._fc_s, self._tmp
+    def _in_kernel_only(self) -> bool:
+        return self._ss is None and self._fc_source is None and not self.options.fc_variance
+
+    def _advance(self, x: np.ndarray, rows: np.ndarray, weights: np.ndarray, var) -> None:
+        """One step from the checked input row ``x`` (conditions, modes) into ``rows`` and ``weights``."""
+        P, k = self._packed, self._kernel
+        if self._ss is not None:
+            np.copyto(k.y_conv_channels(), self._ss.push(x[self._nc :]))
+        if self._fc_source is None:
+            advance(P.F, P.I, k.st, k.ist, x, rows, weights)
+        else:  # variant A: f_c of every weighted step Mach from the model, between the kernel's halves
+            begin(P.F, P.I, k.st, k.ist, x)
+            fc_ext, w = k.fc_external(), k.weights()
             for s in np.flatnonzero(w):
-                ws = float(w[s])
-                vs = self._var_s if var is not None else None
-                self._correct(s, region, xe, y_conv_s[s], fc_s, tmp, vs)
-                y_corr += ws * tmp
-                fc += ws * fc_s
-                y_conv += ws * y_conv_s[s]
-                y_lin += ws * ylin_s[s]
-                if var is not None:
-                    self._ylin_acc += ws * vs
-            if var is not None:
-                np.copyto(var, self._ylin_acc)
-        np.add(q0, y_corr, out=outputs)
-
-    def _correct(self, s: int, region: int, xe: np.ndarray, ycs: np.ndarray, fc: np.ndarray, y_corr: np.ndarray,
-                 var) -> None:
-        """``f_c`` off the surface of step Mach ``s`` and ``y_corr = f_c (y_conv + delta) - delta`` (eq. C.4)."""
-        if self._corr is None:
-            if self._fc_source is None:
-                fc.fill(1.0)
-                np.copyto(y_corr, ycs)
-            else:
-                self._fc_source(s, xe if self._uc is None else self._uc.point(s, xe), fc)
-                np.add(ycs, self._delta, out=y_corr)
-                np.multiply(y_corr, fc, out=y_corr)
-                np.subtract(y_corr, self._delta, out=y_corr)
-            if var is not None:
-                var.fill(0.0)
-            return
-        surf = self._corr.surfaces[s][region]
-        if self._uc is None:
-            surf.predict_into(xe, fc, self._work[id(surf)])
-        else:
-            self._uc.fc_into(s, region, surf, self._work[id(surf)], xe, fc)
-        np.add(ycs, self._delta, out=y_corr)
-        np.multiply(y_corr, fc, out=y_corr)
-        np.subtract(y_corr, self._delta, out=y_corr)
+                self._fc_source(int(s), self._lookup_point(int(s)), fc_ext[s])
+            finish(P.F, P.I, k.st, k.ist, rows, weights)
+        self.n = k.n
         if var is not None:
-            if self._uc is None:
-                np.copyto(var, surf.variance(xe[None, :])[0])
-            else:  # at the point each output's scheme looks f_c up (the seed surface's variance, eq. 2.21)
-                np.copyto(var, surf.variance(self._uc.point(s, xe)[None, :])[0])
-                if self._uc._steady_mask is not None:
-                    np.copyto(var, surf.variance(xe[None, :])[0], where=self._uc._steady_mask)
+            self._variance(weights, var)
 
-    def _region(self, mach: float | None) -> int:
-        edges = self._edges
-        if mach is None or len(edges) <= 2:
-            return 0
-        r = bisect.bisect_right(edges, mach) - 1
-        return min(max(r, 0), len(edges) - 2)
+    def _lookup_point(self, s: int) -> np.ndarray:
+        """Where ``f_c`` of step Mach ``s`` is looked up this step: ``xe``, or ``(c, q_eff[s])`` for a scheme."""
+        xe = self._kernel.x_eval().copy()
+        if self._resolved is not None:
+            xe[self._nc :] = self._kernel.q_eff()[s]
+        return xe
 
-    def _q0(self, mach: float | None, out: np.ndarray) -> None:
-        grid, vals = self._q0_grid, self.rom.q0_values
-        if mach is None or len(grid) == 1:
-            np.copyto(out, vals[0])
+    def _variance(self, weights: np.ndarray, var: np.ndarray) -> None:
+        """Kriging variance ``s^2`` of ``f_c`` (eq. 2.21) at this step's lookup points, blended like ``f_c``."""
+        var.fill(0.0)
+        if self._corr is None:
             return
-        j = min(max(bisect.bisect_right(grid, mach) - 1, 0), len(grid) - 2)
-        t = (mach - grid[j]) / (grid[j + 1] - grid[j])
-        if not self._extrapolate:
-            t = min(max(t, 0.0), 1.0)
-        np.multiply(self._q0_slopes[j], t, out=out)
-        out += vals[j]
+        region = self._kernel.region()
+        xe = self._kernel.x_eval()
+        per_output = self._resolved[5] if self._resolved is not None else None
+        steady = None if per_output is None else (np.array(per_output) == "steady")
+        single = weights.size == 1 or weights[0] == 1.0 or weights[-1] == 1.0
+        for s in np.flatnonzero(weights):
+            surf = self._corr.surfaces[s][region]
+            vs = surf.variance(self._lookup_point(int(s))[None, :])[0]
+            if steady is not None and steady.any():
+                np.copyto(vs, surf.variance(xe[None, :])[0], where=steady)
+            if single:
+                np.copyto(var, vs)
+                return
+            var += float(weights[s]) * vs
 
     def _check_one(self, x: np.ndarray) -> int:
-        """:meth:`_check` for one row, in plain floats (the common case of a served step)."""
-        mask = 0
-        for k, (v, lo, hi) in enumerate(zip(x.tolist(), self._lo_list, self._hi_list)):
-            if not (lo <= v <= hi):
-                if not math.isfinite(v) or self.options.out_of_box == "error":
-                    return int(self._check(x[None, :], where="")[0])  # raises, naming the input
-                mask |= 1 << k
-        return mask
+        """:meth:`_check` for one row, in compiled code (the common case of a served step)."""
+        mask = box_mask(self._packed.F, self._packed.I, x)
+        if mask < 0 or (mask and self.options.out_of_box == "error"):
+            return int(self._check(x[None, :], where="")[0])  # raises, naming the input
+        return int(mask)
 
     def _check(self, X: np.ndarray, where: str) -> np.ndarray:
         """Out-of-box masks ``(N,)`` of the input rows ``X``; raises :class:`InputError` on a bad row."""
@@ -450,14 +406,13 @@ class BatchResult:
 
 
 def step_many(sims: Sequence[Simulation], X: np.ndarray) -> BatchResult:
-    """Advance several runs of one ROM (same options) by one step each, evaluated together.
+    """Advance several runs of one ROM (same options) by one step each: the kernel of :meth:`Simulation.step`.
 
     Row ``b`` of ``X`` (conditions, then modes) goes to ``sims[b]``; every run
-    appears at most once. The kriging surfaces are evaluated for all rows at
-    once; every other operation is the elementwise arithmetic of
-    :meth:`Simulation.step`, so each row gets exactly the bits it would get
-    stepped alone. A row with bad inputs is refused (``errors[b]``) without
-    affecting the others.
+    appears at most once. Each row gets exactly the bits it would get stepped
+    alone; from ``PARALLEL_BATCH`` rows on, the rows are shared among the
+    machine's cores (the kernel runs without the GIL). A row with bad inputs
+    is refused (``errors[b]``) without affecting the others.
     """
     B = len(sims)
     if B == 0:
@@ -467,7 +422,7 @@ def step_many(sims: Sequence[Simulation], X: np.ndarray) -> BatchResult:
     if any(s.rom is not rom or (s.options is not opts and s.options != opts) for s in sims) \
             or len({id(s) for s in sims}) != B:
         raise ValueError("step_many: all runs must share one ROM object and options, each run at most once")
-    S, p = first._conv.channels
+    S, p = rom.step_machs.size, first._p
     nc, m = first._nc, first._m
     X = np.ascontiguousarray(X, dtype=np.float64)
     if X.shape != (B, nc + m):
@@ -475,16 +430,6 @@ def step_many(sims: Sequence[Simulation], X: np.ndarray) -> BatchResult:
     rows = np.zeros((B, len(FIELDS), p))
     weights = np.zeros((B, S))
     errors: list = [None] * B
-    if first._fc_source is not None or opts.fc_variance:
-        masks = np.zeros(B, dtype=np.int64)
-        for b, sim in enumerate(sims):  # not batched: per-step model calls or O(n^2) variances
-            try:
-                masks[b] = int(sim._check(X[b : b + 1], where="")[0])
-                sim._advance(X[b], rows[b], weights[b], None if not opts.fc_variance else np.empty(p), int(masks[b]))
-            except InputError as e:
-                errors[b] = e
-        return BatchResult(rows, weights, masks, errors)
-
     finite = np.isfinite(X).all(axis=1)
     outside = (X < first._lo) | (X > first._hi)
     masks = np.where(finite, outside @ first._bits, 0).astype(np.int64)
@@ -494,175 +439,57 @@ def step_many(sims: Sequence[Simulation], X: np.ndarray) -> BatchResult:
             first._check(X[b : b + 1], where="")
         except InputError as e:
             errors[b] = e
-    ok = np.flatnonzero(~bad)
-    if ok.size == 0:
-        return BatchResult(rows, weights, masks, errors)
-    Xo = X[ok]
-    xe = Xo.copy() if first._extrapolate else np.clip(Xo, first._lo, first._hi)
-    k = ok.size
-    y_conv_s = np.empty((k, S, p))
-    Q = Xo[:, nc:]
-    if isinstance(first._conv, StateSpaceConvolution):
-        StateSpaceConvolution.push_many([sims[b]._conv for b in ok], Q, y_conv_s.reshape(k, -1))
+    ok = np.flatnonzero(~bad).tolist()
+    if not first._in_kernel_only():  # per-step model calls, a state-space convolution or O(n^2) variances
         for b in ok:
-            sims[b].n = sims[b]._conv.n
-    elif first._conv.length <= _SHORT_MEMORY and k > 1:
-        _push_many(first._conv, [sims[b] for b in ok], Q, y_conv_s.reshape(k, -1))
+            sims[b]._advance(X[b], rows[b], weights[b], np.empty(p) if opts.fc_variance else None)
+        return BatchResult(rows, weights, masks, errors)
+    packed = first._packed
+    if any(sims[b]._packed is not packed for b in ok):
+        raise ValueError("step_many: all runs must share one packed ROM (one ROM object and options)")
+    if len(ok) >= PARALLEL_BATCH and _CORES > 1:
+        chunks = [ok[i::_CORES] for i in range(_CORES)]
+        list(_pool().map(lambda c: _advance_rows(packed, sims, c, X, rows, weights), chunks))
     else:
-        for j, b in enumerate(ok):  # each run's own convolution state: O(L) per row
-            conv = sims[b]._conv
-            y_conv_s[j] = conv.push(Q[j])
-            sims[b].n = conv.n
-    ucs = None
-    if first._uc is not None:
-        ucs = [sims[b]._uc for b in ok]
-        for j, uc in enumerate(ucs):
-            uc.push(Q[j])
-    ylin_s = _settled_many(first._conv, Q).reshape(k, S, p)
-    W = np.empty((k, S))
-    if first._mach_idx is None:
-        mach = None
-        W[:] = 1.0
-    else:
-        mach = xe[:, first._mach_idx]
-        if S == 1:  # MachBlend.weights is [1.0] for a single step-response Mach
-            W[:] = 1.0
-        else:
-            for j in range(k):
-                W[j] = first._blend.weights(float(mach[j]))
-    out = rows[ok]
-    outputs, y_conv, y_lin, fc, y_corr, q0 = (out[:, f] for f in range(len(FIELDS)))
-    _q0_many(first, mach, q0)
-    region = _regions_many(first, mach, k)
-    single = (W[:, 0] == 1.0) | (W[:, -1] == 1.0) if S > 1 else np.ones(k, dtype=bool)
-    s_single = np.where(W[:, 0] == 1.0, 0, S - 1) if S > 1 else np.zeros(k, dtype=np.int64)
-    idx = np.flatnonzero(single)
-    for s in np.unique(s_single[idx]):
-        for r in np.unique(region[idx]):
-            sel = idx[(s_single[idx] == s) & (region[idx] == r)]
-            if sel.size == 0:
-                continue
-            y_conv[sel] = y_conv_s[sel, s]
-            y_lin[sel] = ylin_s[sel, s]
-            fc[sel], y_corr[sel] = _correct_many(first, int(s), int(r), xe[sel], y_conv_s[sel, s],
-                                                 None if ucs is None else [ucs[j] for j in sel])
-    multi = np.flatnonzero(~single)
-    for s in range(S):
-        rows_s = multi[W[multi, s] != 0.0]
-        for r in np.unique(region[rows_s]):
-            sel = rows_s[region[rows_s] == r]
-            ws = W[sel, s][:, None]
-            f_s, tmp = _correct_many(first, s, int(r), xe[sel], y_conv_s[sel, s],
-                                     None if ucs is None else [ucs[j] for j in sel])
-            y_corr[sel] = y_corr[sel] + ws * tmp
-            fc[sel] = fc[sel] + ws * f_s
-            y_conv[sel] = y_conv[sel] + ws * y_conv_s[sel, s]
-            y_lin[sel] = y_lin[sel] + ws * ylin_s[sel, s]
-    np.add(q0, y_corr, out=outputs)
-    rows[ok] = np.stack([outputs, y_conv, y_lin, fc, y_corr, q0], axis=1)
-    weights[ok] = W
+        _advance_rows(packed, sims, ok, X, rows, weights)
     return BatchResult(rows, weights, masks, errors)
 
 
-_SHORT_MEMORY = 16  # memory lengths up to this: the convolution push is batched across runs
+#: batches from this many rows on are shared among the cores
+PARALLEL_BATCH = 16
+_CORES = max(1, min(4, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)))
+_POOL: list = []
 
 
-def _push_many(conv0, sims: Sequence[Simulation], Q: np.ndarray, y: np.ndarray) -> None:
-    """``SignedConvolution.push`` of row ``j`` of ``Q`` into ``sims[j]``'s state, for all rows at once.
-
-    For short memories a push is a few tiny numpy calls per mode, so its cost
-    is call overhead: here the rows' lag windows are gathered into one
-    ``(k, L, C)`` array, updated with the very operations of ``push`` (for each
-    mode in turn, ``window + g * |u_i|`` with g+ for u > 0, g- for u < 0) and
-    scattered back (same bits as pushing each alone). ``y`` ``(k, C)``
-    receives ``y[n]`` of each row.
-    """
-    L, m = conv0.length, conv0.n_modes
-    convs = [s._conv for s in sims]
-    win = np.stack([c._acc[c._w : c._w + L] for c in convs]).reshape(len(convs), L, -1)
-    gp = conv0._g_plus.reshape(m, L, -1)
-    gm = conv0._g_minus.reshape(m, L, -1)
-    for i in range(m):
-        u = Q[:, i]
-        pos = np.flatnonzero(u > 0.0)
-        if pos.size:
-            win[pos] += u[pos, None, None] * gp[i]
-        neg = np.flatnonzero(u < 0.0)
-        if neg.size:
-            win[neg] += (-u[neg])[:, None, None] * gm[i]
-    y[:] = win[:, 0]
-    shape = (L, *conv0.channels)
-    for j, (c, sim) in enumerate(zip(convs, sims)):
-        w = c._w
-        acc = c._acc
-        acc[w : w + L] = win[j].reshape(shape)
-        c.n += 1
-        sim.n = c.n
-        if w + 1 == L:
-            acc[:L] = acc[L:]
-            acc[L:] = 0.0
-            c._w = 0
-        else:
-            c._w = w + 1
+def _pool() -> ThreadPoolExecutor:
+    if not _POOL:
+        _POOL.append(ThreadPoolExecutor(max_workers=_CORES, thread_name_prefix="aerorom-kernel"))
+    return _POOL[0]
 
 
-def _settled_many(conv, Q: np.ndarray) -> np.ndarray:
-    """``SignedConvolution.settled`` for every row of ``Q`` ``(k, m)`` at once: ``(k, channels...)`` flattened.
-
-    The same IEEE operations in the same order as the scalar form (for each
-    mode in turn, ``acc + |u_i| * H_i[inf]`` with H+ for u > 0, H- for u < 0,
-    nothing for u == 0), so each row gets the bits ``settled`` gives it alone.
-    """
-    H = getattr(conv, "_settled_arrays", None)
-    if H is None:
-        H = (np.array(conv._settled_plus_list, dtype=np.float64).reshape(conv.n_modes, -1),
-             np.array(conv._settled_minus_list, dtype=np.float64).reshape(conv.n_modes, -1))
-        conv._settled_arrays = H
-    Hp, Hm = H
-    acc = np.zeros((Q.shape[0], Hp.shape[1]))
-    for i in range(conv.n_modes):
-        u = Q[:, i]
-        pos = np.flatnonzero(u > 0.0)
-        if pos.size == Q.shape[0]:
-            acc += u[:, None] * Hp[i]
-        elif pos.size:
-            acc[pos] += u[pos, None] * Hp[i]
-        neg = np.flatnonzero(u < 0.0)
-        if neg.size == Q.shape[0]:
-            acc += (-u)[:, None] * Hm[i]
-        elif neg.size:
-            acc[neg] += (-u[neg])[:, None] * Hm[i]
-    return acc
+def _advance_rows(packed, sims, idx, X, rows, weights) -> None:
+    F, I = packed.F, packed.I
+    for b in idx:
+        k = sims[b]._kernel
+        advance(F, I, k.st, k.ist, X[b], rows[b], weights[b])
+        sims[b].n = k.n
 
 
-def _q0_many(sim: Simulation, mach, out: np.ndarray) -> None:
-    grid, vals = sim.rom.q0_machs, sim.rom.q0_values
-    if mach is None or grid.size == 1:
-        out[:] = vals[0]
-        return
-    j = np.clip(np.searchsorted(grid, mach, side="right") - 1, 0, grid.size - 2)
-    t = (mach - grid[j]) / (grid[j + 1] - grid[j])
-    if not sim._extrapolate:
-        t = np.minimum(np.maximum(t, 0.0), 1.0)
-    out[:] = sim._q0_slopes[j] * t[:, None]
-    out += vals[j]
+_PACKED: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()
+_PACKED_LOCK = threading.Lock()
 
 
-def _regions_many(sim: Simulation, mach, k: int) -> np.ndarray:
-    edges = sim._edges
-    if mach is None or len(edges) <= 2:
-        return np.zeros(k, dtype=np.int64)
-    r = np.searchsorted(np.asarray(edges), mach, side="right") - 1
-    return np.clip(r, 0, len(edges) - 2)
-
-
-def _correct_many(sim: Simulation, s: int, r: int, xe: np.ndarray, ycs: np.ndarray, ucs=None):
-    """``f_c`` and ``y_corr`` (eq. C.4) for rows ``xe`` on step Mach ``s``, region ``r`` (``ucs``: the rows' scheme states)."""
-    if sim._corr is None:
-        return np.ones_like(ycs), ycs.copy()
-    surf = sim._corr.surfaces[s][r]
-    fc = surf.predict(xe) if ucs is None else _uc_fc_many(ucs, s, r, surf, xe)
-    y_corr = ycs + sim._delta
-    y_corr *= fc
-    y_corr -= sim._delta
-    return fc, y_corr
+def _packed(rom: ReducedOrderModel, options: SimulationOptions, key, corr, external_fc: bool, resolved) -> Packed:
+    """The kernel's packing of ``rom`` for ``options``, made once and shared by every run of them."""
+    cache_key = (options, external_fc)
+    with _PACKED_LOCK:
+        per_rom = _PACKED.setdefault(rom, {})
+        got = per_rom.get(cache_key)
+        if got is None:
+            exact = options.convolution != "state-space"
+            got = per_rom[cache_key] = pack(
+                rom, conv_plus=rom.step_plus.transpose(1, 2, 0, 3) if exact else None,
+                conv_minus=rom.step_minus.transpose(1, 2, 0, 3) if exact else None, corr=corr,
+                external_fc=external_fc, resolved=resolved, extrapolate=options.out_of_box == "extrapolate",
+                nearest=BLEND_METHODS[str(options.blend)] == "nearest")
+        return got
