@@ -31,7 +31,7 @@ from ..rom.model import ReducedOrderModel
 from .blend import BLEND_METHODS
 from .kernel import IS_N, KernelState, Packed, advance, advance_run, begin, box_mask, finish, pack
 from .statespace import rom_realization
-from .unsteady_correction import SCHEMES, resolve_scheme
+from .unsteady_correction import resolve_scheme
 
 __all__ = [
     "SimulationOptions",
@@ -46,6 +46,7 @@ __all__ = [
     "step_many",
     "OUT_OF_BOX_POLICIES",
     "CONVOLUTIONS",
+    "compile_kernel",
 ]
 
 #: variant name -> correction set key (``None``: linear ROM, ``f_c = 1``); seed tables 3.4, 4.5
@@ -453,6 +454,20 @@ def step_many(sims: Sequence[Simulation], X: np.ndarray) -> BatchResult:
     else:
         _advance_rows(packed, sims, ok, X, rows, weights)
     return BatchResult(rows, weights, masks, errors)
+
+
+def compile_kernel(rom: ReducedOrderModel) -> None:
+    """Compile the step kernel (or load it from numba's disk cache) by one step of a throwaway run of ``rom``.
+
+    The kernel's machine code depends on argument types only, so one ROM compiles it for every ROM and
+    option; ``aerorom serve`` calls this before it declares itself ready, so no first step waits for it.
+    """
+    variant = "corrected" if "fom" in rom.corrections else "linear"
+    sim = Simulation(rom, SimulationOptions(variant=variant))
+    mid = (rom.box_lo + rom.box_hi) / 2.0
+    nc = len(rom.conditions)
+    sim.step(mid[:nc], mid[nc:])
+    sim.run(mid[None, :nc], mid[None, nc:])
 
 
 #: batches from this many rows on are shared among the cores

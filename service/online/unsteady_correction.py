@@ -44,7 +44,7 @@ module is the numerics that run it (and derive lag functions at build time).
 
 from __future__ import annotations
 
-from typing import Mapping, Sequence
+from typing import Mapping
 
 import numpy as np
 
@@ -52,7 +52,7 @@ from ..rom.surfaces import KrigingSurfaces
 from ..rom.unsteady import SCHEMES
 from .kriging import ThreadWorkspaces
 
-__all__ = ["lag_functions", "UnsteadyState", "resolve_scheme", "fc_many"]
+__all__ = ["lag_functions", "UnsteadyState", "resolve_scheme"]
 
 def lag_functions(step_plus: np.ndarray, step_minus: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Lag functions ``h+``, ``h-`` ``(S, m, L)`` of the step responses ``(S, m, L, p)`` (+1 and -1 steps).
@@ -146,7 +146,8 @@ class UnsteadyState:
     ``push(q)`` advances one step; then ``point(s, xe)`` is the ``f_c`` lookup
     row at step Mach ``s`` and ``fc_into`` evaluates the scheme there. The
     arithmetic per row is elementwise and fixed, so streamed, batch
-    (:func:`fc_many`) and served runs get identical bits.
+    and served runs get identical bits (the served path is the compiled kernel, online/kernel.py, with the same
+    arithmetic; this class computes the build's training features and is the tests' oracle).
     """
 
     def __init__(self, resolved, *, n_conditions: int, dt: float, lo: np.ndarray, hi: np.ndarray, extrapolate: bool):
@@ -321,48 +322,3 @@ class UnsteadyState:
         self._w = 0
         np.copyto(self._prev, prev)  # r, the rates and q_eff are recomputed by the next push, before any lookup
         np.copyto(self.q_eff, qeff)
-
-
-def fc_many(states: Sequence[UnsteadyState], s: int, region: int, surf: KrigingSurfaces, xe: np.ndarray) -> np.ndarray:
-    """:meth:`UnsteadyState.fc_into` for row ``j`` of ``xe`` ``(k, d)`` with ``states[j]``, evaluated together."""
-    pts = np.stack([st.point(s, xe[j]).copy() for j, st in enumerate(states)])
-    fc = surf.predict(pts)
-    first = states[0]
-    seed = None  # K(q) of every row, once
-    if first._steady_mask is not None:
-        seed = surf.predict(xe)
-        np.copyto(fc, seed, where=first._steady_mask[None, :])
-    if first.residual is None:
-        return fc
-    res = first.residual.surfaces[s][region]
-    k, d_z = len(states), first._z.size
-    Z, Z0 = np.empty((k, d_z)), np.empty((k, d_z))
-    for j, st in enumerate(states):
-        st._coords(s, pts[j], Z[j], Z0[j])
-    a = res.predict(Z)
-    np.subtract(a, res.predict(Z0), out=a)
-    rs = first.residual
-    anc = rs.anchor(s, region)
-    mask = first._aug_mask
-    if anc is not None:
-        psi = rs.taper(s, region, pts[:, rs.mach_index])
-        np.multiply(a, psi[:, None], out=a)
-        if mask is not None:
-            np.multiply(a, mask[None, :], out=a)
-        np.add(fc, a, out=fc)
-        keep = first._keep
-        a = anc.predict(Z[:, keep])
-        np.subtract(a, anc.predict(Z0[:, keep]), out=a)
-    if mask is not None:
-        np.multiply(a, mask[None, :], out=a)
-    np.add(fc, a, out=fc)
-    keep = rs.keep_seed(s, region) if first._keep_seed else None  # only where anchored: psi is set
-    if keep is not None:
-        near = psi < 1.0
-        if near.any():
-            seed = surf.predict(xe) if seed is None else seed
-            tmp = fc - seed
-            np.multiply(tmp, psi[:, None], out=tmp)
-            np.add(seed, tmp, out=tmp)
-            np.copyto(fc, tmp, where=near[:, None] & keep[None, :])
-    return fc

@@ -85,6 +85,10 @@ def cmd_serve(args: argparse.Namespace) -> int:
     logging.basicConfig(level=getattr(logging, cfg.log_level.upper()), stream=sys.stderr,
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     service = Service(cfg)
+    from ..online.evaluator import compile_kernel
+
+    for entry in service.registry.entries()[:1]:  # the kernel's code fits every ROM: compile it before "ready"
+        compile_kernel(entry.rom)
     # handlers first: a signal arriving right after the ready line must still shut down cleanly
     old = {sig: signal.signal(sig, service.request_stop) for sig in (signal.SIGINT, signal.SIGTERM)}
     try:

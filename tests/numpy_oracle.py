@@ -1,0 +1,335 @@
+"""The numpy form of the online evaluator, as it was before the compiled kernel (aerorom commit f81f782).
+
+Kept for tests only, as an oracle: the kernel (service/online/kernel.py) must agree with it within
+``ORACLE_TOLERANCE`` (exp and the summation of constant kriging inputs differ in the last bits; Q0 now uses
+numpy.interp's arithmetic). Not used by the product.
+"""
+
+from __future__ import annotations
+
+import bisect
+import math
+from typing import Mapping, Sequence
+
+import numpy as np
+
+from aerorom_service.online.blend import MachBlend
+from aerorom_service.online.convolution import SignedConvolution
+from aerorom_service.online.evaluator import (FIELDS, VARIANTS, InputError, OutOfBoxError, RunResult, SimulationOptions,
+                                              StepResult)
+from aerorom_service.online.kriging import ThreadWorkspaces
+from aerorom_service.online.statespace import rom_realization
+from aerorom_service.online.unsteady_correction import UnsteadyState, resolve_scheme
+from aerorom_service.rom.model import ReducedOrderModel
+
+#: kernel vs this oracle, per field over a run: |a - b| <= ORACLE_TOLERANCE * (max |b| + max |delta| + 1)
+ORACLE_TOLERANCE = 1e-10
+
+
+class NumpySimulation:
+    """The numpy evaluator the compiled kernel replaced (aerorom f81f782), kept as the tests' oracle."""
+
+    def __init__(self, rom: ReducedOrderModel, options: SimulationOptions | None = None, *, fc_source=None, **kwargs):
+        """``fc_source(s, x, out)``, for variant A, writes ``f_c`` (p,) for step Mach ``s`` at inputs ``x``."""
+        if options is None:
+            options = SimulationOptions(**kwargs)
+        elif kwargs:
+            raise TypeError("pass either options or keyword options, not both")
+        self.rom = rom
+        self.options = options
+        key = VARIANTS[options.variant]
+        self._fc_source = fc_source
+        if key == "direct":
+            if fc_source is None:
+                raise ValueError("variant 'A' computes f_c at every step: pass fc_source=...")
+            key = None
+        elif fc_source is not None:
+            raise ValueError(f"fc_source is only used by variant 'A', not {options.variant!r}")
+        if key is not None and key not in rom.corrections:
+            have = sorted(rom.corrections) or ["none"]
+            raise ValueError(
+                f"variant {options.variant!r} needs the ROM's '{key}' correction set; this ROM has: {', '.join(have)}"
+            )
+        self._corr = rom.corrections[key] if key is not None else None
+        self._nc = len(rom.conditions)
+        self._m = len(rom.modes)
+        self._p = len(rom.outputs)
+        self._mach_idx = rom.conditions.index(rom.blend_condition) if rom.blend_condition else None
+        S = rom.step_machs.size
+        if options.convolution == "state-space":  # channels (S, p), as below; computed once per ROM and tolerance
+            self._conv = rom_realization(rom, options.realization_tol, options.realization_max_order).convolution()
+        else:
+            # (m, L, S, p): one contiguous block per mode, so each step is m axpy's
+            self._conv = SignedConvolution(
+                np.ascontiguousarray(rom.step_plus.transpose(1, 2, 0, 3)),
+                np.ascontiguousarray(rom.step_minus.transpose(1, 2, 0, 3)),
+            )
+        self._blend = MachBlend(rom.step_machs, options.blend) if self._mach_idx is not None else None
+        self._one_weight = np.ones(1)
+        self._lo, self._hi = rom.box_lo, rom.box_hi
+        self._delta = rom.delta
+        self._x_eval = np.zeros(self._nc + self._m)
+        self._x_row = np.zeros(self._nc + self._m)  # step()'s input row: scratch, nothing keeps it
+        self._fc_s = np.zeros(self._p)
+        self._work = ThreadWorkspaces(() if self._corr is None else
+                                      (surf for per_region in self._corr.surfaces for surf in per_region))
+        self._ylin_s = np.zeros((S, self._p))
+        self._tmp = np.zeros(self._p)
+        self._var_s = np.zeros(self._p)
+        self._ylin_acc = np.zeros(self._p)
+        self._extrapolate = options.out_of_box == "extrapolate"
+        self._bits = (1 << np.arange(self._nc + self._m, dtype=np.int64))
+        self._lo_list, self._hi_list = rom.box_lo.tolist(), rom.box_hi.tolist()
+        self._q0_grid = rom.q0_machs.tolist()
+        self._q0_slopes = np.diff(rom.q0_values, axis=0) if rom.q0_machs.size > 1 else None
+        self._edges = self._corr.region_edges.tolist() if self._corr is not None else [-np.inf, np.inf]
+        resolved = resolve_scheme(rom, options.fc_scheme, key, fc_source is not None)
+        self._uc = None if resolved is None else UnsteadyState(
+            resolved, n_conditions=self._nc, dt=rom.dt, lo=rom.box_lo, hi=rom.box_hi, extrapolate=self._extrapolate)
+        self.n = 0
+
+    # -- state --------------------------------------------------------------
+    def reset(self) -> None:
+        """Back to rest: undeformed, no history."""
+        self._conv.reset()
+        if self._uc is not None:
+            self._uc.reset()
+        self.n = 0
+
+    def state(self) -> dict[str, np.ndarray]:
+        """A snapshot of the run's state; ``load_state`` resumes it bit for bit."""
+        st = self._conv.state()
+        if self._uc is not None:
+            st.update(self._uc.state())  # keys unsteady_*
+        return st
+
+    def load_state(self, state: Mapping[str, np.ndarray]) -> None:
+        if self._uc is not None:
+            self._uc.load_state(state)
+        self._conv.load_state(dict(state))
+        self.n = self._conv.n
+
+    # -- stepping -----------------------------------------------------------
+    def step(self, conditions: Mapping[str, float] | Sequence[float] | np.ndarray | None, q) -> StepResult:
+        """Advance one time step with flight ``conditions`` and modal inputs ``q``."""
+        x = self._x_row
+        x[: self._nc] = self._conditions_row(conditions)
+        x[self._nc :] = self._modes_row(q)
+        mask = self._check_one(x)
+        rows = np.empty((len(FIELDS), self._p))
+        weights = np.empty(self._conv.channels[0])
+        var = np.empty(self._p) if self.options.fc_variance else None
+        self._advance(x, rows, weights, var, mask)
+        return StepResult(n=self.n, outputs=rows[0], y_conv=rows[1], y_lin=rows[2], fc=rows[3], y_corr=rows[4],
+                          q0=rows[5], weights=weights, out_of_box=mask, fc_variance=var)  # rows in FIELDS order
+
+    def run(self, conditions, q) -> RunResult:
+        """Advance ``N`` steps: ``conditions`` ``(N, n_conditions)`` or a mapping of ``(N,)`` arrays, ``q`` ``(N, m)``.
+
+        All rows are checked before the state moves, so a bad row leaves the run untouched.
+        """
+        try:
+            qa = np.asarray(q, dtype=np.float64)
+        except (TypeError, ValueError):
+            raise InputError(f"q must be numbers of shape (N, {self._m})") from None
+        if qa.ndim == 1 and self._m == 1:
+            qa = qa[:, None]
+        if qa.ndim != 2 or qa.shape[1] != self._m:
+            raise InputError(f"q must have shape (N, {self._m}) for modes {list(self.rom.modes)}, got {qa.shape}")
+        N = qa.shape[0]
+        X = np.empty((N, self._nc + self._m))
+        X[:, : self._nc] = self._conditions_table(conditions, N)
+        X[:, self._nc :] = qa
+        masks = self._check(X, where="row {i}: ")
+        S, p = self._conv.channels
+        rows = np.empty((N, len(FIELDS), p))
+        weights = np.empty((N, S))
+        var = np.empty((N, p)) if self.options.fc_variance else None
+        for i in range(N):
+            self._advance(X[i], rows[i], weights[i], None if var is None else var[i], int(masks[i]))
+        names = {"outputs": self.rom.outputs, "modes": self.rom.modes, "conditions": self.rom.conditions}
+        fields = {f: np.ascontiguousarray(rows[:, k]) for k, f in enumerate(FIELDS)}
+        return RunResult(weights=weights, out_of_box=masks, fc_variance=var, names=names, **fields)
+
+    # -- internals ----------------------------------------------------------
+    def _advance(self, x: np.ndarray, rows: np.ndarray, weights: np.ndarray, var, mask: int) -> None:
+        """One step from the checked input row ``x`` (conditions, modes; out-of-box ``mask``) into ``rows``."""
+        if mask == 0 or self._extrapolate:
+            xe = x  # inside the box, clamping changes nothing
+        else:
+            xe = np.clip(x, self._lo, self._hi, out=self._x_eval)
+        q = x[self._nc :]
+        y_conv_s = self._conv.push(q)  # (S, p)
+        self.n = self._conv.n
+        if self._uc is not None:
+            self._uc.push(q)
+        if self._mach_idx is None:
+            mach = None
+            w = self._one_weight
+        else:
+            mach = float(xe[self._mach_idx])
+            w = self._blend.weights(mach)
+        weights[:] = w
+        outputs, y_conv, y_lin, fc, y_corr, q0 = rows[0], rows[1], rows[2], rows[3], rows[4], rows[5]
+        self._q0(mach, q0)
+        ylin_s = self._conv.settled(q, out=self._ylin_s)
+        region = self._region(mach)
+        if w.size == 1 or w[0] == 1.0 or w[-1] == 1.0:
+            # one step-response Mach carries the whole weight: evaluate straight into the rows
+            s = 0 if w.size == 1 or w[0] == 1.0 else w.size - 1
+            np.copyto(y_conv, y_conv_s[s])
+            np.copyto(y_lin, ylin_s[s])
+            self._correct(s, region, xe, y_conv, fc, y_corr, var)
+        else:
+            self._ylin_acc.fill(0.0)
+            for buf in (y_corr, fc, y_conv, y_lin):
+                buf.fill(0.0)
+            fc_s, tmp = self._fc_s, self._tmp
+            for s in np.flatnonzero(w):
+                ws = float(w[s])
+                vs = self._var_s if var is not None else None
+                self._correct(s, region, xe, y_conv_s[s], fc_s, tmp, vs)
+                y_corr += ws * tmp
+                fc += ws * fc_s
+                y_conv += ws * y_conv_s[s]
+                y_lin += ws * ylin_s[s]
+                if var is not None:
+                    self._ylin_acc += ws * vs
+            if var is not None:
+                np.copyto(var, self._ylin_acc)
+        np.add(q0, y_corr, out=outputs)
+
+    def _correct(self, s: int, region: int, xe: np.ndarray, ycs: np.ndarray, fc: np.ndarray, y_corr: np.ndarray,
+                 var) -> None:
+        """``f_c`` off the surface of step Mach ``s`` and ``y_corr = f_c (y_conv + delta) - delta`` (eq. C.4)."""
+        if self._corr is None:
+            if self._fc_source is None:
+                fc.fill(1.0)
+                np.copyto(y_corr, ycs)
+            else:
+                self._fc_source(s, xe if self._uc is None else self._uc.point(s, xe), fc)
+                np.add(ycs, self._delta, out=y_corr)
+                np.multiply(y_corr, fc, out=y_corr)
+                np.subtract(y_corr, self._delta, out=y_corr)
+            if var is not None:
+                var.fill(0.0)
+            return
+        surf = self._corr.surfaces[s][region]
+        if self._uc is None:
+            surf.predict_into(xe, fc, self._work[id(surf)])
+        else:
+            self._uc.fc_into(s, region, surf, self._work[id(surf)], xe, fc)
+        np.add(ycs, self._delta, out=y_corr)
+        np.multiply(y_corr, fc, out=y_corr)
+        np.subtract(y_corr, self._delta, out=y_corr)
+        if var is not None:
+            if self._uc is None:
+                np.copyto(var, surf.variance(xe[None, :])[0])
+            else:  # at the point each output's scheme looks f_c up (the seed surface's variance, eq. 2.21)
+                np.copyto(var, surf.variance(self._uc.point(s, xe)[None, :])[0])
+                if self._uc._steady_mask is not None:
+                    np.copyto(var, surf.variance(xe[None, :])[0], where=self._uc._steady_mask)
+
+    def _region(self, mach: float | None) -> int:
+        edges = self._edges
+        if mach is None or len(edges) <= 2:
+            return 0
+        r = bisect.bisect_right(edges, mach) - 1
+        return min(max(r, 0), len(edges) - 2)
+
+    def _q0(self, mach: float | None, out: np.ndarray) -> None:
+        grid, vals = self._q0_grid, self.rom.q0_values
+        if mach is None or len(grid) == 1:
+            np.copyto(out, vals[0])
+            return
+        j = min(max(bisect.bisect_right(grid, mach) - 1, 0), len(grid) - 2)
+        t = (mach - grid[j]) / (grid[j + 1] - grid[j])
+        if not self._extrapolate:
+            t = min(max(t, 0.0), 1.0)
+        np.multiply(self._q0_slopes[j], t, out=out)
+        out += vals[j]
+
+    def _check_one(self, x: np.ndarray) -> int:
+        """:meth:`_check` for one row, in plain floats (the common case of a served step)."""
+        mask = 0
+        for k, (v, lo, hi) in enumerate(zip(x.tolist(), self._lo_list, self._hi_list)):
+            if not (lo <= v <= hi):
+                if not math.isfinite(v) or self.options.out_of_box == "error":
+                    return int(self._check(x[None, :], where="")[0])  # raises, naming the input
+                mask |= 1 << k
+        return mask
+
+    def _check(self, X: np.ndarray, where: str) -> np.ndarray:
+        """Out-of-box masks ``(N,)`` of the input rows ``X``; raises :class:`InputError` on a bad row."""
+        finite = np.isfinite(X)
+        if not finite.all():
+            i = int(np.flatnonzero(~finite.all(axis=1))[0])
+            bad = [n for n, ok in zip(self.rom.inputs, finite[i]) if not ok]
+            kind = "condition(s)" if all(n in self.rom.conditions for n in bad) else "input(s)"
+            raise InputError(f"{where.format(i=i)}{kind} {', '.join(bad)} must be finite numbers")
+        outside = (X < self._lo) | (X > self._hi)
+        masks = outside @ self._bits if X.shape[1] else np.zeros(X.shape[0], dtype=np.int64)
+        if self.options.out_of_box == "error" and masks.any():
+            i = int(np.flatnonzero(masks)[0])
+            names = [n for n, o in zip(self.rom.inputs, outside[i]) if o]
+            detail = ", ".join(
+                f"{n}={X[i, k]:g} not in [{self._lo[k]:g}, {self._hi[k]:g}]"
+                for k, n in enumerate(self.rom.inputs) if outside[i, k]
+            )
+            raise OutOfBoxError(f"{where.format(i=i)}input outside the ROM's sampled box: {detail}", names)
+        return masks
+
+    def _conditions_row(self, conditions) -> np.ndarray:
+        names = self.rom.conditions
+        if type(conditions) is dict and len(conditions) == len(names):  # the common case, without the checks
+            try:
+                return [float(conditions[n]) for n in names]
+            except (KeyError, TypeError, ValueError):
+                pass  # the checks below name what is wrong
+        if conditions is None:
+            conditions = {}
+        if isinstance(conditions, Mapping):
+            unknown = set(conditions) - set(names)
+            if unknown:
+                raise InputError(f"unknown condition(s) {sorted(unknown)}; this ROM takes {list(names)}")
+            missing = [n for n in names if n not in conditions]
+            if missing:
+                raise InputError(f"missing condition(s) {missing}; this ROM takes {list(names)}")
+            try:
+                return np.array([float(conditions[n]) for n in names])
+            except (TypeError, ValueError):
+                raise InputError(f"conditions must be numbers, got {dict(conditions)!r}") from None
+        try:
+            c = np.asarray(conditions, dtype=np.float64).reshape(-1)
+        except (TypeError, ValueError):
+            raise InputError(f"conditions must be numbers, got {conditions!r}") from None
+        if c.size != len(names):
+            raise InputError(f"expected {len(names)} condition(s) {list(names)}, got {c.size}")
+        return c
+
+    def _modes_row(self, q) -> np.ndarray:
+        try:
+            qv = np.asarray(q, dtype=np.float64).reshape(-1)
+        except (TypeError, ValueError):
+            raise InputError(f"q must be {self._m} numbers for modes {list(self.rom.modes)}, got {q!r}") from None
+        if qv.size != self._m:
+            raise InputError(f"q must have {self._m} values for modes {list(self.rom.modes)}, got {qv.size}")
+        return qv
+
+    def _conditions_table(self, conditions, N: int) -> np.ndarray:
+        names = self.rom.conditions
+        if conditions is None:
+            conditions = {}
+        if isinstance(conditions, Mapping):
+            missing = [n for n in names if n not in conditions]
+            unknown = set(conditions) - set(names)
+            if missing or unknown:
+                raise InputError(f"conditions must be exactly {list(names)}; got {sorted(conditions)}")
+            cols = [np.broadcast_to(np.asarray(conditions[n], dtype=np.float64), (N,)) for n in names]
+            return np.stack(cols, axis=1) if cols else np.zeros((N, 0))
+        ca = np.asarray(conditions, dtype=np.float64)
+        if ca.ndim == 1 and len(names) == 1:
+            ca = ca[:, None]
+        if ca.shape != (N, len(names)):
+            raise InputError(f"conditions must have shape ({N}, {len(names)}) for {list(names)}, got {ca.shape}")
+        return ca
