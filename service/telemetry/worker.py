@@ -225,13 +225,16 @@ class Backlog:
 # its encoding, compression and writing can never hold the step thread's GIL. See docs/telemetry.md.
 
 import json as _json
+import math as _math
 import mmap as _mmap
-import pickle as _pickle
 import struct as _struct
 import subprocess as _subprocess
 import sys as _sys
 import tempfile as _tempfile
 from pathlib import Path as _Path
+from pathlib import PurePath as _PurePath
+
+import msgpack as _msgpack
 
 #: ring header: head (bytes written, producer), tail (bytes taken, consumer), flushed token, status version, status length
 _HDR = _struct.Struct("<QQQQQ")
@@ -240,7 +243,9 @@ _STATUS_SIZE = 64 * 1024
 DEFAULT_RING_BYTES = 32 * 1024 * 1024
 #: record: total length (8-aligned, 0: skip to the ring's start), op
 _REC = _struct.Struct("<II")
-_OP_STEP, _OP_PICKLE = 1, 2
+#: a step (raw bytes and numbers), or a message (open, event, flush, stop: a u32 length, then msgpack; never pickle)
+_OP_STEP, _OP_MSG = 1, 2
+_MSG_LEN = _struct.Struct("<I")
 #: step record: sid, request, reply lengths, has result, array count, t, seq, mono_ns, n, out_of_box
 _STEP = _struct.Struct("<HIIBBdqqqq")
 _ARR = _struct.Struct("<cBI")  # dtype char, ndim, item count; then ndim u32 dims, then the data (8-aligned)
@@ -250,6 +255,106 @@ _RESULT_FIELDS = ("outputs", "y_conv", "y_lin", "fc", "y_corr", "q0", "weights",
 
 def _align8(n: int) -> int:
     return (n + 7) & ~7
+
+
+# -- what crosses the process boundary: plain data only ---------------------------------------------------------
+#
+# Nothing the child reads from the ring or its stdin can run code: messages are msgpack (maps, lists, strings,
+# numbers, bytes) plus numpy arrays of a few plain dtypes (an ext type holding bytes, dtype and shape), ROMs go as
+# ``.arom`` files (read by the ROM loader, hostile input expected). The child decodes defensively: every length is
+# checked against its record, only known record kinds and dtypes are taken; a malformed record is counted and
+# skipped (``status["ring"]["malformed"]``), a ring whose framing is broken makes the child stop (fail closed).
+
+#: dtypes of the arrays that cross the boundary (the step record's dtype chars, and the messages' dtype strings)
+_DTYPES = {np.dtype(t).str: np.dtype(t) for t in (np.float64, np.float32, np.int64, np.int32, np.int16, np.int8,
+                                                  np.uint64, np.uint32, np.uint16, np.uint8, np.bool_)}
+_DTYPE_CHARS = {t.char.encode(): t for t in _DTYPES.values()}
+_DTYPE_CHARS.update({np.dtype(np.longlong).char.encode(): np.dtype(np.longlong),
+                     np.dtype(np.ulonglong).char.encode(): np.dtype(np.ulonglong)})
+_DTYPE_CHARS = {c: t for c, t in _DTYPE_CHARS.items() if t.str in _DTYPES}
+_EXT_NDARRAY = 1
+_MAX_NDIM = 32
+#: the largest message (open, event) and the largest spec on the child's stdin
+_MAX_MSG_BYTES = 16 * 1024 * 1024
+_MSG_KINDS = {"open": 4, "event": 5, "flush": 2, "stop": 1}  # kind -> number of items
+
+
+class _Malformed(ValueError):
+    """A record the child refuses (counted and skipped)."""
+
+
+def _plain_array(a: np.ndarray):
+    """An array as msgpack: an ext type (bytes, dtype, shape) for the plain dtypes, else a (nested) list."""
+    if a.dtype.kind in "biuf" and a.dtype.newbyteorder("<").str in _DTYPES:
+        a = np.ascontiguousarray(a, dtype=a.dtype.newbyteorder("<"))
+        return _msgpack.ExtType(_EXT_NDARRAY, _msgpack.packb([a.tobytes(), a.dtype.str, list(a.shape)],
+                                                            use_bin_type=True))
+    return a.tolist()
+
+
+def _default(obj):
+    """msgpack's hook for what it does not pack itself: numpy values, paths, sets, mappings; else ``str``."""
+    if isinstance(obj, np.ndarray):
+        return _plain_array(obj)
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if isinstance(obj, _PurePath):
+        return str(obj)
+    if isinstance(obj, (set, frozenset)):
+        return list(obj)
+    if isinstance(obj, Mapping):
+        return dict(obj)
+    return str(obj)
+
+
+def _pack(obj) -> bytes:
+    return _msgpack.packb(obj, use_bin_type=True, default=_default)
+
+
+def _ext_hook(code: int, data: bytes):
+    if code != _EXT_NDARRAY:
+        raise _Malformed(f"unknown msgpack ext type {code}")
+    try:
+        raw, dt, shape = _msgpack.unpackb(data, raw=False, use_list=True)
+    except (ValueError, TypeError, _msgpack.UnpackException) as e:
+        raise _Malformed(f"bad array ({type(e).__name__})") from None
+    t = _DTYPES.get(dt) if type(dt) is str else None
+    if t is None or type(raw) is not bytes or type(shape) is not list or len(shape) > _MAX_NDIM or \
+            not all(type(d) is int and 0 <= d < 2 ** 32 for d in shape):
+        raise _Malformed("bad array (dtype, data or shape)")
+    if _math.prod(shape) * t.itemsize != len(raw):
+        raise _Malformed(f"bad array: {len(raw)} bytes for shape {shape} of {dt}")
+    return np.frombuffer(raw, dtype=t).reshape(shape).copy()
+
+
+def _unpack(data: bytes):
+    """The value in ``data`` (plain data and arrays only); :class:`_Malformed` for anything else."""
+    if len(data) > _MAX_MSG_BYTES:
+        raise _Malformed(f"a message of {len(data)} bytes (limit {_MAX_MSG_BYTES})")
+    try:
+        return _msgpack.unpackb(data, raw=False, strict_map_key=False, use_list=True, ext_hook=_ext_hook)
+    except _Malformed:
+        raise
+    except Exception as e:  # msgpack raises several types (ExtraData, FormatError, StackError, ValueError, ...)
+        raise _Malformed(f"not one msgpack value ({type(e).__name__})") from None
+
+
+def _check_message(obj) -> list:
+    """``obj`` if it is a known message with items of the right types, else :class:`_Malformed`."""
+    if type(obj) is not list or not obj or type(obj[0]) is not str or _MSG_KINDS.get(obj[0]) != len(obj):
+        raise _Malformed("not a known message (open, event, flush, stop)")
+    op = obj[0]
+    if op == "open":
+        ok = type(obj[1]) is str and type(obj[2]) is dict and type(obj[3]) is int
+    elif op == "event":
+        ok = type(obj[1]) is str and type(obj[2]) is str and type(obj[3]) is dict and type(obj[4]) is int
+    elif op == "flush":
+        ok = type(obj[1]) is int and 0 <= obj[1] < 2 ** 64
+    else:
+        ok = True
+    if not ok:
+        raise _Malformed(f"a malformed {op!r} message")
+    return obj
 
 
 class _Result:
@@ -354,14 +459,14 @@ class RecorderProcess:
         self._status_cache: tuple[int, dict] = (-1, {})
         self.blocked = 0
         self._closed = False
-        self._roms_sent: set[str] = set()
+        self._roms_sent: dict[str, int] = {}  # ROM key -> the number of its file (rom-<k>.arom)
         spec = {"ring": str(self._file), "dir": str(self._dir), "ring_bytes": self.ring_bytes, "status_size": status_size,
                 "mcap": dict(mcap) if mcap is not None else None, "rerun": self._targets}
         env = dict(os.environ)
         env.setdefault("RERUN_ANALYTICS", "0")
         self._proc = _subprocess.Popen([_sys.executable, "-m", "aerorom_service.telemetry.worker", "--child"],
                                        stdin=_subprocess.PIPE, env=env, close_fds=True)
-        self._proc.stdin.write(_pickle.dumps(spec))
+        self._proc.stdin.write(_pack(spec))
         self._proc.stdin.close()
         deadline = time.monotonic() + start_timeout
         while True:
@@ -407,7 +512,8 @@ class RecorderProcess:
     @property
     def failure(self) -> str | None:
         """Why the MCAP log is not being written (as :attr:`McapRecorder.failure`), None while it is."""
-        return self._status().get("mcap", {}).get("failure")
+        st = self._status()
+        return st.get("mcap", {}).get("failure") or st.get("ring", {}).get("error")
 
     # -- producer side ----------------------------------------------------------------------------------------
     def _reserve(self, size: int) -> int:
@@ -440,15 +546,20 @@ class RecorderProcess:
     def _publish(self) -> None:
         _struct.pack_into("<Q", self._mm, 0, self._head)
 
-    def _put_pickled(self, obj) -> None:
-        data = _pickle.dumps(obj, protocol=5)
-        size = _align8(_REC.size + len(data))
+    def _put_message(self, obj: list) -> None:
+        data = _pack(obj)
+        if len(data) > _MAX_MSG_BYTES:
+            raise ValueError(f"a telemetry {obj[0]!r} message of {len(data)} bytes (limit {_MAX_MSG_BYTES})")
+        size = _align8(_REC.size + _MSG_LEN.size + len(data))
         with self._lock:
             if self._closed:
                 raise RuntimeError("the recorder process is closed")
             at = self._reserve(size)
-            _REC.pack_into(self._mm, at, size, _OP_PICKLE)
-            self._mm[at + _REC.size:at + _REC.size + len(data)] = data
+            _REC.pack_into(self._mm, at, size, _OP_MSG)
+            p = at + _REC.size
+            _MSG_LEN.pack_into(self._mm, p, len(data))
+            p += _MSG_LEN.size
+            self._mm[p:p + len(data)] = data
             self._publish()
 
     def step(self, sid: str, request: bytes, reply: bytes, t: float, seq: int, result) -> None:
@@ -457,7 +568,13 @@ class RecorderProcess:
         if result is not None:
             for f in _RESULT_FIELDS:
                 a = getattr(result, f, None)
-                arrays.append(None if a is None else np.ascontiguousarray(a))
+                if a is not None:
+                    a = np.ascontiguousarray(a)
+                    if not a.dtype.isnative:
+                        a = a.astype(a.dtype.newbyteorder("="))
+                    if a.dtype.char.encode() not in _DTYPE_CHARS:
+                        raise ValueError(f"step result {f}: dtype {a.dtype} does not cross to the recorder process")
+                arrays.append(a)
         size = _REC.size + _STEP.size + len(sb) + len(request) + len(reply)
         size = _align8(size)
         for a in arrays:
@@ -498,23 +615,27 @@ class RecorderProcess:
         h = str(info.get("content_hash") or "")
         if rom is not None:
             key = h or f"id{id(rom)}"
-            path = self._dir / f"rom-{key}.pickle"
-            if key not in self._roms_sent:  # once per ROM: the child loads it from this file
+            k = self._roms_sent.get(key)
+            if k is None:  # once per ROM: the child loads its .arom file (with the ROM loader's checks)
+                from ..rom.file import rom_bytes
+
+                k = len(self._roms_sent)
+                path = self._dir / f"rom-{k}.arom"
                 tmp = path.with_suffix(".tmp")
-                tmp.write_bytes(_pickle.dumps(rom, protocol=5))
+                tmp.write_bytes(rom_bytes(rom))
                 os.replace(tmp, path)
-                self._roms_sent.add(key)
-            info["_rom_file"] = str(path)
-        self._put_pickled(("open", sid, info, _mono_ns()))
+                self._roms_sent[key] = k
+            info["_rom_file"] = f"rom-{k}.arom"  # a name in the ring's folder, nothing else
+        self._put_message(["open", str(sid), info, _mono_ns()])
 
     def event(self, sid: str, kind: str, detail: Mapping) -> None:
-        self._put_pickled(("event", sid, kind, dict(detail), _mono_ns()))
+        self._put_message(["event", str(sid), str(kind), dict(detail), _mono_ns()])
 
     def flush(self, timeout: float = 30.0) -> bool:
         """Everything handed over so far written by the recorders (their ``flush``); True when done in time."""
         self._flush_token += 1
         token = self._flush_token
-        self._put_pickled(("flush", token))
+        self._put_message(["flush", token])
         deadline = time.monotonic() + timeout
         while _HDR.unpack_from(self._mm, 0)[2] < token:
             if time.monotonic() > deadline or self._proc.poll() is not None:
@@ -527,7 +648,7 @@ class RecorderProcess:
         if self._closed:
             return
         try:
-            self._put_pickled(("stop",))
+            self._put_message(["stop"])
         except RuntimeError:
             pass
         self._closed = True
@@ -564,9 +685,13 @@ class _Child:
         self.mcap = self.rerun = None
         self.roms: dict[str, Any] = {}
         self.status: dict = {}
+        self.malformed = 0
+        self.ring_error: str | None = None
 
     def write_status(self) -> None:
         st = {"ready": True}
+        if self.malformed or self.ring_error:
+            st["ring"] = {"malformed": self.malformed, "error": self.ring_error}
         if self.mcap is not None:
             s = self.mcap.stats()
             st["mcap"] = {"stats": s, "files": s["files"], "failure": self.mcap.failure}
@@ -613,12 +738,21 @@ class _Child:
         self.recs = [r for r in (self.mcap, self.rerun) if r is not None]
         self.write_status()
 
-    def _rom(self, path: str):
-        rom = self.roms.get(path)
-        if rom is None:
+    def _rom(self, name) -> tuple:
+        """The ROM of the file ``name`` (``rom-<k>.arom`` in the ring's folder) and its bytes, loaded once."""
+        got = self.roms.get(name)
+        if got is None:
+            import re
+
+            from ..rom.file import MAX_FILE_BYTES, rom_from_bytes
+
+            if type(name) is not str or not re.fullmatch(r"rom-[0-9]{1,9}\.arom", name):
+                raise _Malformed(f"an open names the ROM file {str(name)[:80]!r}")
+            path = os.path.join(self.spec["dir"], name)
             with open(path, "rb") as f:
-                rom = self.roms[path] = _pickle.load(f)
-        return rom
+                data = f.read(MAX_FILE_BYTES + 1)
+            got = self.roms[name] = (rom_from_bytes(data, source=name), data)  # RomError: refused, not run
+        return got
 
     @staticmethod
     def _guard(fn, *args) -> None:
@@ -634,12 +768,23 @@ class _Child:
             except Exception:
                 log.exception("recorder %s: %s failed", type(r).__name__, name)
 
-    def _step(self, at: int) -> None:
+    def _step(self, at: int, size: int | None = None) -> None:
+        """Hand the step record at ``at`` to the recorders; :class:`_Malformed` (nothing handed) for a bad one."""
         mm = self.mm
+        if size is None:
+            size = _REC.unpack_from(mm, at)[0]
+        end = at + size
         p = at + _REC.size
+        if p + _STEP.size > end:
+            raise _Malformed("a step record shorter than its header")
         nsid, nreq, nrep, has, narr, t, seq, ts, n, oob = _STEP.unpack_from(mm, p)
         p += _STEP.size
-        sid = bytes(mm[p:p + nsid]).decode()
+        if p + nsid + nreq + nrep > end or narr > len(_RESULT_FIELDS) or has > 1:
+            raise _Malformed("a step record whose lengths exceed it")
+        try:
+            sid = bytes(mm[p:p + nsid]).decode()
+        except UnicodeDecodeError:
+            raise _Malformed("a step record whose session id is not UTF-8") from None
         p += nsid
         req = bytes(mm[p:p + nreq])
         p += nreq
@@ -651,15 +796,21 @@ class _Child:
             result = _Result()
             result.n, result.out_of_box = n, oob
             for f in _RESULT_FIELDS[:narr]:
+                if p + _ARR.size > end:
+                    raise _Malformed("a step record whose arrays exceed it")
                 ch, ndim, count = _ARR.unpack_from(mm, p)
                 if ch == b"-":
                     setattr(result, f, None)
                     p += _align8(_ARR.size)
                     continue
+                dt = _DTYPE_CHARS.get(ch)
+                if dt is None or ndim > _MAX_NDIM or p + _ARR.size + 4 * ndim > end:
+                    raise _Malformed(f"a step record with an array of dtype {ch!r}, {ndim} dimensions")
                 shape = _struct.unpack_from(f"<{ndim}I", mm, p + _ARR.size)
                 p += _align8(_ARR.size + 4 * ndim)
-                dt = np.dtype(ch.decode())
                 nb = count * dt.itemsize
+                if _math.prod(shape) != count or p + nb > end:
+                    raise _Malformed(f"a step record with an array of shape {shape} and {count} items")
                 setattr(result, f, np.frombuffer(bytes(mm[p:p + nb]), dtype=dt).reshape(shape))
                 p += _align8(nb)
             for f in _RESULT_FIELDS[narr:]:
@@ -669,13 +820,28 @@ class _Child:
         if self.rerun is not None:
             self._guard(self.rerun.step, sid, req, rep, t, seq, result)
 
-    def _other(self, obj: tuple) -> bool:
+    def _message(self, at: int, size: int) -> list:
+        """The message record at ``at``, decoded (plain data only) and checked; :class:`_Malformed` else."""
+        p = at + _REC.size
+        if p + _MSG_LEN.size > at + size:
+            raise _Malformed("a message record shorter than its header")
+        (n,) = _MSG_LEN.unpack_from(self.mm, p)
+        p += _MSG_LEN.size
+        if p + n > at + size:
+            raise _Malformed(f"a message of {n} bytes in a record of {size}")
+        return _check_message(_unpack(bytes(self.mm[p:p + n])))
+
+    def _other(self, obj: list) -> bool:
         op = obj[0]
         if op == "open":
             _, sid, info, ts = obj
-            path = info.pop("_rom_file", None)
-            if path:
-                info["rom"] = self._rom(path)
+            name = info.pop("_rom_file", None)
+            if name is not None:
+                rom, data = self._rom(name)
+                info["rom"] = rom
+                h = str(info.get("content_hash") or "")
+                if self.mcap is not None and h and h == rom.content_hash:  # the log embeds the service's bytes
+                    self.mcap._rom_bytes.setdefault(h, data)
             if self.mcap is not None:
                 self._guard(self.mcap._put, ("open", sid, dict(info), ts))
             if self.rerun is not None:
@@ -692,6 +858,16 @@ class _Child:
         elif op == "stop":
             return True
         return False
+
+    def _refused(self, why: str) -> None:
+        self.malformed += 1
+        if self.malformed & (self.malformed - 1) == 0:
+            log.error("recorder process: record refused and skipped (%d so far): %s", self.malformed,
+                      why.splitlines()[0] if why else "?")
+
+    def _fail_closed(self, why: str) -> None:
+        self.ring_error = f"the recorder process stopped: its ring is corrupt ({why})"
+        log.error("recorder process: %s", self.ring_error)
 
     def run(self) -> None:
         """Take records until "stop", or until the parent is gone and the ring is empty; then close the recorders."""
@@ -717,6 +893,9 @@ class _Child:
                 time.sleep(0.001 if idle < 100 else 0.005)  # what waits here is not due: nobody waits for it
                 continue
             idle = 0
+            if head < tail or head - tail > cap:
+                self._fail_closed(f"the ring's head {head} is not within {cap} bytes after its tail {tail}")
+                break
             while tail < head:
                 pos = tail % cap
                 if cap - pos < _REC.size:
@@ -726,15 +905,23 @@ class _Child:
                 if size == 0:
                     tail += cap - pos
                     continue
+                if size < _REC.size or size & 7 or size > cap // 2 or pos + size > cap or tail + size > head:
+                    # where the next record starts is not known: nothing after this can be trusted
+                    self._fail_closed(f"a record of {size} bytes at {pos} (ring of {cap}, {head - tail} to take)")
+                    stop = True
+                    break
                 at = self.ring_at + pos
                 try:
                     if op == _OP_STEP:
-                        self._step(at)
+                        self._step(at, size)
+                    elif op == _OP_MSG:
+                        stop = self._other(self._message(at, size))
                     else:
-                        obj = _pickle.loads(bytes(mm[at + _REC.size:at + size]))
-                        stop = self._other(obj)
-                except Exception:
-                    log.exception("recorder process: a record could not be handled")
+                        raise _Malformed(f"a record of unknown kind {op}")
+                except _Malformed as e:
+                    self._refused(str(e))
+                except Exception as e:  # e.g. a ROM file the loader refuses (RomError): the record is skipped
+                    self._refused(f"{type(e).__name__}: {e}")
                 tail += size
                 _struct.pack_into("<Q", mm, 8, tail)
                 if stop:
@@ -753,6 +940,25 @@ class _Child:
             import shutil
 
             shutil.rmtree(self.spec["dir"], ignore_errors=True)
+        if self.ring_error:
+            raise SystemExit(3)
+
+
+def _check_spec(spec) -> dict:
+    """The child's start message (ring, folder, sizes, recorders' arguments) if its types are right."""
+    if type(spec) is not dict:
+        raise _Malformed("not a map")
+    types = {"ring": (str,), "dir": (str,), "ring_bytes": (int,), "status_size": (int,), "mcap": (dict, type(None)),
+             "rerun": (list,)}
+    for k, ts in types.items():
+        if type(spec.get(k)) not in ts:
+            raise _Malformed(f"{k!r} is {type(spec.get(k)).__name__}")
+    if not (0 < spec["ring_bytes"] < 2 ** 48 and 0 < spec["status_size"] < 2 ** 32) or spec["ring_bytes"] & 7:
+        raise _Malformed("bad sizes")
+    if not all(type(t) is str for t in spec["rerun"]) or \
+            (spec["mcap"] is not None and not all(type(k) is str for k in spec["mcap"])):
+        raise _Malformed("bad recorder arguments")
+    return spec
 
 
 def _child_main() -> int:
@@ -767,7 +973,11 @@ def _child_main() -> int:
         os.nice(10)
     except OSError:
         pass
-    spec = _pickle.loads(_sys.stdin.buffer.read())
+    try:
+        spec = _check_spec(_unpack(_sys.stdin.buffer.read(_MAX_MSG_BYTES + 1)))
+    except _Malformed as e:
+        print(f"aerorom recorder process: refused its start message: {e}", file=_sys.stderr)
+        return 2
     c = _Child(spec)
     c.start()
     c.run()
