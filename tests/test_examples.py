@@ -73,4 +73,5 @@ def test_demo_service_part_records_verifies_and_says_how_to_open(served_rom_file
     assert f"aerorom replay {log} --verify" in out and f"rerun {rec / 'demo.rrd'}" in out
     assert "rerun analytics disable" in out and "Foxglove" in out
     assert (rec / "demo.rrd").stat().st_size > 0 and (rec / "demo-coupled.png").read_bytes()[:8] == PNG
-    assert "log bit-identical offline" in out.splitlines()[-1]
+    assert any("log bit-identical offline" in line for line in out.splitlines())
+    assert "paced at 1000 Hz (MCAP + Rerun on)" in out and "per 10,000" in out

@@ -148,12 +148,25 @@ def run_inprocess(quick: bool, fig_dir: Path) -> tuple[list[str], dict]:
         lines += [f"| {label} | median us | p90 | p99 | max |", "|---:|---:|---:|---:|---:|"]
         lines += [f"| {v} | {r['median']:.1f} | {r['p90']:.1f} | {r['p99']:.1f} | {r['max']:.0f} |" for v, r in rows]
         lines.append("")
+    dflt = inprocess.default_rom_study(n_steps=1000 if quick else 5000, batch_steps=40 if quick else 200)
+    data["default_rom"] = dflt
+    targets = {"augmented (default)": 40.0, "steady": 8.0}
+    lines += [f"### The default ROM ({dflt['rom']}), one compiled kernel per step", "",
+              "`Simulation.step` per correction-factor scheme (targets: augmented <= 40 us, steady <= 8 us):", "",
+              "| scheme | median us | p90 | p99 | max | target |", "|---|---:|---:|---:|---:|---|"]
+    for label, r in dflt["schemes"].items():
+        tgt = targets.get(label)
+        verdict = "" if tgt is None else (f"<= {tgt:g}: {'met' if r['median'] <= tgt else 'not met'}")
+        lines.append(f"| {label} | {r['median']:.1f} | {r['p90']:.1f} | {r['p99']:.1f} | {r['max']:.0f} | {verdict} |")
+    lines += ["", f"A whole run in one call (`Simulation.run`): {dflt['run_us_per_step']:.1f} us a step. "
+              f"`step_many` over {dflt['sessions']} sessions (rows shared among the cores): "
+              f"{dflt['step_many_steps_per_s']:,.0f} session-steps/s in process.", ""]
     target = inprocess.target_case(n_steps=1000 if quick else 5000)
     data["target"] = target
-    met = target["median"] <= 50.0
+    met = target["median"] <= 15.0
     lines += ["### Target: 3 modes, 3 outputs, 1,000 kriging points, 2,500-step memory, one step Mach", "",
               f"median {target['median']:.1f} us, p90 {target['p90']:.1f}, p99 {target['p99']:.1f} "
-              f"(target: at most 50 us median): **{'met' if met else 'not met'}**.", ""]
+              f"(target: at most 15 us median): **{'met' if met else 'not met'}**.", ""]
     s_lines, s_data = _statespace_section(quick, fig_dir)
     lines += s_lines
     data["statespace"] = s_data

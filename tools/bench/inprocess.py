@@ -337,3 +337,38 @@ def _time_pair(label: str, n: int, fom_run, rom_run, repeats: int = 5, rom_repea
 
     t_fom, t_rom = best(fom_run), best(rom_run, rom_repeats or repeats)
     return {"model": label, "steps": n, "fom_s": t_fom, "rom_s": t_rom, "ratio": t_fom / t_rom}
+
+
+def default_rom_study(n_steps: int = 5000, sessions: int = 100, batch_steps: int = 200) -> dict:
+    """The default ROM in process: per-step cost of each fc_scheme (``Simulation.step``, dict conditions, a
+    fresh result), a whole run in one call (``Simulation.run``) and ``step_many`` over ``sessions`` runs."""
+    from aerorom_service.defaults import ensure_default_rom
+    from aerorom_service.online.evaluator import step_many
+    from aerorom_service.rom.file import load_rom
+
+    rom = load_rom(ensure_default_rom(quiet=True))
+    mid = 0.5 * (rom.box_lo[0] + rom.box_hi[0])
+    out: dict = {"rom": rom.name, "schemes": {}}
+    for label, opts in (("augmented (default)", SimulationOptions()), ("lagged", SimulationOptions(fc_scheme="lagged")),
+                        ("steady", SimulationOptions(fc_scheme="steady")), ("linear", SimulationOptions(variant="linear"))):
+        out["schemes"][label] = percentiles(step_costs(rom, n_steps, mach=mid, options=opts))
+    rng = np.random.default_rng(3)
+    m = len(rom.modes)
+    q = rng.uniform(0.8 * rom.box_lo[1:], 0.8 * rom.box_hi[1:], size=(n_steps, m))
+    sim = Simulation(rom)
+    sim.run(np.full((10, 1), mid), q[:10])
+    sim.reset()
+    t0 = time.perf_counter()
+    sim.run(np.full((n_steps, 1), mid), q)
+    out["run_us_per_step"] = (time.perf_counter() - t0) / n_steps * 1e6
+    sims = [Simulation(rom) for _ in range(sessions)]
+    X = np.empty((sessions, 1 + m))
+    X[:, 0] = mid
+    step_many(sims, np.column_stack([np.full(sessions, mid), q[:sessions]]))  # warm the pool
+    t0 = time.perf_counter()
+    for k in range(batch_steps):
+        X[:, 1:] = q[(np.arange(sessions) + k) % n_steps]
+        step_many(sims, X)
+    out["step_many_steps_per_s"] = sessions * batch_steps / (time.perf_counter() - t0)
+    out["sessions"] = sessions
+    return out
