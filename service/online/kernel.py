@@ -407,6 +407,7 @@ _ROUND = 6755399441055744.0  # 1.5 * 2**52: (v + _ROUND) - _ROUND rounds v to an
 def exp_into(a, n, bits):  # pragma: no cover - compiled
     """``a[:n] = exp(a[:n])`` in place; ``bits`` int64 scratch ``(2 n,)``. Within 1 ulp of the C library's exp."""
     scale = bits.view(np.float64)
+    k_lo, k_hi = bits[:n], bits[n : 2 * n]
     for i in range(n):
         x = a[i]
         x = x if x > -746.0 else -746.0  # exp underflows to 0 below, overflows above
@@ -420,10 +421,11 @@ def exp_into(a, n, bits):  # pragma: no cover - compiled
         a[i] = 1.0 - ((lo - (r * c) / (2.0 - c)) - hi)
         k = np.int64(kf)
         k1 = k >> 1  # 2**k as two normal factors, so results down to the subnormals round once
-        bits[2 * i] = (k1 + 1023) << 52
-        bits[2 * i + 1] = (k - k1 + 1023) << 52
+        k_lo[i] = (k1 + 1023) << 52
+        k_hi[i] = (k - k1 + 1023) << 52
+    s_lo, s_hi = scale[:n], scale[n : 2 * n]
     for i in range(n):
-        a[i] = a[i] * scale[2 * i] * scale[2 * i + 1]
+        a[i] = a[i] * s_lo[i] * s_hi[i]
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
@@ -512,9 +514,9 @@ def _krig(F, I, view, x, out, st):  # pragma: no cover - compiled
         xs[c] = (x[c] - F[xoff + c]) / F[xsc + c]
     for j in range(p):
         if arg0 >= 0:
-            base = arg0 + j * n
+            a0 = F[arg0 + j * n : arg0 + (j + 1) * n]
             for i in range(n):
-                arg[i] = F[base + i]
+                arg[i] = a0[i]
         else:
             for i in range(n):
                 arg[i] = 0.0
@@ -522,21 +524,21 @@ def _krig(F, I, view, x, out, st):  # pragma: no cover - compiled
             c = I[livep + li]
             wt = F[nth + j * d + c]
             xc = xs[c]
-            row = xnt + c * n
+            row = F[xnt + c * n : xnt + (c + 1) * n]  # views, not offsets: the loops vectorise
             if square:
                 for i in range(n):
-                    dx = xc - F[row + i]
+                    dx = xc - row[i]
                     arg[i] += wt * (dx * dx)
             else:
                 for i in range(n):
-                    dx = abs(xc - F[row + i])
+                    dx = abs(xc - row[i])
                     if power != 1.0:
                         dx = dx ** power
                     arg[i] += wt * dx
         exp_into(arg, n, bits)
-        g = gam + j * n
+        g = F[gam + j * n : gam + (j + 1) * n]
         for i in range(n):
-            arg[i] = arg[i] * F[g + i]
+            arg[i] = arg[i] * g[i]
         acc = _pairwise(arg, 0, n, stack, vals)
         if k == 1:
             v = F[beta + j] + acc
@@ -587,23 +589,25 @@ def begin(F, I, st, ist, x):  # pragma: no cover - compiled
         acc = st[I[T_ACC] : I[T_ACC] + 2 * L * C]
         w = ist[IS_W]
         LC = L * C
+        win = acc[w * C : w * C + LC]  # views, not offsets: the loops vectorise
         for i in range(m):
             ui = x[nc + i]
             if ui > 0.0:
-                g = I[O_GP] + i * LC
+                g = F[I[O_GP] + i * LC : I[O_GP] + (i + 1) * LC]
                 for j in range(LC):
-                    acc[w * C + j] += F[g + j] * ui
+                    win[j] += g[j] * ui
             elif ui < 0.0:
                 nu = -ui
-                g = I[O_GM] + i * LC
+                g = F[I[O_GM] + i * LC : I[O_GM] + (i + 1) * LC]
                 for j in range(LC):
-                    acc[w * C + j] += F[g + j] * nu
+                    win[j] += g[j] * nu
         for j in range(C):
-            ycs[j] = acc[w * C + j]
+            ycs[j] = win[j]
         if w + 1 == L:
+            front, back = acc[:LC], acc[LC:]
             for j in range(LC):
-                acc[j] = acc[LC + j]
-                acc[LC + j] = 0.0
+                front[j] = back[j]
+                back[j] = 0.0
             ist[IS_W] = 0
         else:
             ist[IS_W] = w + 1
@@ -679,25 +683,26 @@ def _push_unsteady(F, I, st, ist, x):  # pragma: no cover - compiled
             continue
         dp = (qi if qi > 0.0 else 0.0) - (qp if qp > 0.0 else 0.0)
         dm = (-qi if qi < 0.0 else 0.0) - (-qp if qp < 0.0 else 0.0)
-        win = i * 2 * LS + w * S
+        win = acc[i * 2 * LS + w * S : i * 2 * LS + w * S + LS]
         if dp != 0.0:
-            c = I[O_CP] + i * LS
+            c = F[I[O_CP] + i * LS : I[O_CP] + (i + 1) * LS]
             for j in range(LS):
-                acc[win + j] = acc[win + j] + F[c + j] * dp
+                win[j] = win[j] + c[j] * dp
         if dm != 0.0:
-            c = I[O_CM] + i * LS
+            c = F[I[O_CM] + i * LS : I[O_CM] + (i + 1) * LS]
             for j in range(LS):
-                acc[win + j] = acc[win + j] - F[c + j] * dm
+                win[j] = win[j] - c[j] * dm
     for i in range(m):
         for s in range(S):
             r[s * m + i] = acc[i * 2 * LS + w * S + s]
         prev[i] = x[nc + i]
     if w + 1 == L:
         for i in range(m):
-            b = i * 2 * LS
+            front = acc[i * 2 * LS : i * 2 * LS + LS]
+            back = acc[i * 2 * LS + LS : (i + 1) * 2 * LS]
             for j in range(LS):
-                acc[b + j] = acc[b + LS + j]
-                acc[b + LS + j] = 0.0
+                front[j] = back[j]
+                back[j] = 0.0
         ist[IS_UW] = 0
     else:
         ist[IS_UW] = w + 1
