@@ -237,7 +237,8 @@ from pathlib import PurePath as _PurePath
 import msgpack as _msgpack
 
 #: ring header: head (bytes written, producer), tail (bytes taken, consumer), flushed token, status version, status length
-_HDR = _struct.Struct("<QQQQQ")
+_HDR = _struct.Struct("@QQQQQ")  # native format: each field one 8-byte memcpy (the "<" formats go byte by byte)
+_U64 = _struct.Struct("@Q")  # head, tail, flush token, version: written by one side, read by the other, never torn
 _STATUS_AT = 64
 _STATUS_SIZE = 64 * 1024
 DEFAULT_RING_BYTES = 32 * 1024 * 1024
@@ -526,13 +527,13 @@ class RecorderProcess:
         skip = cap - pos if pos + size > cap else 0
         need = skip + size
         mm = self._mm
-        tail = _struct.unpack_from("<Q", mm, 8)[0]
+        tail = _U64.unpack_from(mm, 8)[0]
         if cap - (head - tail) < need:
             self.blocked += 1
             if self.blocked & (self.blocked - 1) == 0:
                 log.warning("recorder process: behind (ring of %d bytes full); the step path waited %d time(s) so "
                             "that no step is lost", cap, self.blocked)
-            while cap - (head - _struct.unpack_from("<Q", mm, 8)[0]) < need:
+            while cap - (head - _U64.unpack_from(mm, 8)[0]) < need:
                 if self._proc.poll() is not None:
                     raise RuntimeError(f"the recorder process ended (exit code {self._proc.returncode})")
                 time.sleep(0.0005)
@@ -544,7 +545,7 @@ class RecorderProcess:
         return self._ring_at + pos
 
     def _publish(self) -> None:
-        _struct.pack_into("<Q", self._mm, 0, self._head)
+        _U64.pack_into(self._mm, 0, self._head)
 
     def _put_message(self, obj: list) -> None:
         data = _pack(obj)
@@ -708,11 +709,11 @@ class _Child:
             raise ValueError(f"the recorder status ({len(blob)} bytes) does not fit its {self.status_size}")
         mm = self.mm
         self.ver += 1  # odd: being written
-        _struct.pack_into("<Q", mm, 24, self.ver)
+        _U64.pack_into(mm, 24, self.ver)
         mm[_STATUS_AT:_STATUS_AT + len(blob)] = blob
-        _struct.pack_into("<Q", mm, 32, len(blob))
+        _U64.pack_into(mm, 32, len(blob))
         self.ver += 1
-        _struct.pack_into("<Q", mm, 24, self.ver)
+        _U64.pack_into(mm, 24, self.ver)
 
     def start(self) -> None:
         spec = self.spec
@@ -854,7 +855,7 @@ class _Child:
                 self._guard(self.rerun.event, sid, kind, detail)
         elif op == "flush":
             self._each("flush")
-            _struct.pack_into("<Q", self.mm, 16, obj[1])
+            _U64.pack_into(self.mm, 16, obj[1])
         elif op == "stop":
             return True
         return False
@@ -878,14 +879,14 @@ class _Child:
         idle = 0
         stop = False
         while not stop:
-            head = _struct.unpack_from("<Q", mm, 0)[0]
+            head = _U64.unpack_from(mm, 0)[0]
             if head == tail:
                 now = time.monotonic()
                 if now - last_status >= 0.05:
                     self.write_status()
                     last_status = now
                 if os.getppid() != parent:  # the service is gone, and everything it handed over is taken
-                    if _struct.unpack_from("<Q", mm, 0)[0] == tail:
+                    if _U64.unpack_from(mm, 0)[0] == tail:
                         log.warning("recorder process: the service is gone; closing the logs")
                         break
                     continue
@@ -923,7 +924,7 @@ class _Child:
                 except Exception as e:  # e.g. a ROM file the loader refuses (RomError): the record is skipped
                     self._refused(f"{type(e).__name__}: {e}")
                 tail += size
-                _struct.pack_into("<Q", mm, 8, tail)
+                _U64.pack_into(mm, 8, tail)
                 if stop:
                     break
             now = time.monotonic()
