@@ -11,6 +11,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..rom.formulas import blend_weights_into
+
 __all__ = ["MachBlend", "BLEND_METHODS"]
 
 BLEND_METHODS = {"1": "linear", "2": "nearest", "linear": "linear", "nearest": "nearest"}
@@ -34,22 +36,5 @@ class MachBlend:
 
     def weights(self, mach: float) -> np.ndarray:
         """Blend weights ``(S,)`` (summing to one) at ``mach``; a view valid until the next call."""
-        w = self._w
-        w.fill(0.0)
-        machs = self.machs
-        S = machs.size
-        if S == 1 or mach <= machs[0]:
-            w[0] = 1.0
-            return w
-        if mach >= machs[-1]:
-            w[-1] = 1.0
-            return w
-        j = int(np.searchsorted(machs, mach, side="right"))  # machs[j-1] <= mach < machs[j]
-        lo, hi = machs[j - 1], machs[j]
-        if self.method == "nearest":
-            w[j - 1 if (mach - lo) <= (hi - mach) else j] = 1.0
-            return w
-        span = hi - lo
-        w[j - 1] = (hi - mach) / span
-        w[j] = (mach - lo) / span
-        return w
+        blend_weights_into(self.machs, float(mach), self.method == "nearest", self._w)
+        return self._w

@@ -35,7 +35,7 @@ from pathlib import Path
 import numpy as np
 from numba import njit
 
-from ..rom.formulas import interp_row, region_index
+from ..rom.formulas import blend_weights_into, corrected_into, interp_row, region_index
 
 __all__ = ["IS_N", "Packed", "KernelState", "pack", "advance", "advance_run", "box_mask", "begin", "finish", "exp_into", "N_FIELDS"]
 
@@ -638,25 +638,7 @@ def begin(F, I, st, ist, x):  # pragma: no cover - compiled
         wts[0] = 1.0
     else:
         mach = xe[mi]
-        ms = I[O_MACHS]
-        if S == 1 or mach <= F[ms]:
-            wts[0] = 1.0
-        elif mach >= F[ms + S - 1]:
-            wts[S - 1] = 1.0
-        else:
-            j = 0  # machs[j-1] <= mach < machs[j]
-            while F[ms + j] <= mach:
-                j += 1
-            mlo, mhi = F[ms + j - 1], F[ms + j]
-            if I[NEAREST] == 1:
-                if (mach - mlo) <= (mhi - mach):
-                    wts[j - 1] = 1.0
-                else:
-                    wts[j] = 1.0
-            else:
-                span = mhi - mlo
-                wts[j - 1] = (mhi - mach) / span
-                wts[j] = (mach - mlo) / span
+        blend_weights_into(F[I[O_MACHS] : I[O_MACHS] + S], mach, I[NEAREST] == 1, wts)
         ist[IS_REGION] = region_index(F[I[O_EDGES] : I[O_EDGES] + I[NR] + 1], mach)
     if mi < 0:
         ist[IS_REGION] = 0
@@ -840,8 +822,7 @@ def _correct(F, I, st, s, region, xe, ycs, fc, ycorr):  # pragma: no cover - com
         return
     else:
         _fc_scheme(F, I, st, s, region, xe, fc)
-    for j in range(p):
-        ycorr[j] = fc[j] * (ycs[j] + F[dl + j]) - F[dl + j]
+    corrected_into(fc, ycs, F[dl : dl + p], ycorr)
 
 
 @njit(cache=True, nogil=True, error_model="numpy")

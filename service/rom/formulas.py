@@ -10,7 +10,8 @@ from __future__ import annotations
 import numpy as np
 from numba import njit, vectorize
 
-__all__ = ["correction_factor", "corrected", "interval", "interp_row", "interp_rows", "region_index"]
+__all__ = ["correction_factor", "corrected", "corrected_into", "interval", "interp_row", "interp_rows", "region_index",
+           "blend_weights_into"]
 
 
 @vectorize(["float64(float64, float64, float64)"], cache=True)
@@ -97,3 +98,41 @@ def interp_rows(xp, fp, x, extrapolate):  # pragma: no cover - compiled
     for i in range(x.size):
         interp_row(xp, fp, x[i], extrapolate, out[i])
     return out
+
+
+@njit(cache=True, nogil=True)
+def corrected_into(fc, y_conv, delta, out):  # pragma: no cover - compiled
+    """:func:`corrected` (eq. C.4) elementwise over ``(p,)`` arrays into ``out``, for compiled callers."""
+    for j in range(out.size):
+        out[j] = fc[j] * (y_conv[j] + delta[j]) - delta[j]
+
+
+@njit(cache=True, nogil=True)
+def blend_weights_into(machs, mach, nearest, out):  # pragma: no cover - compiled
+    """Blend weights over the step-response Machs ``machs`` (sorted, ``(S,)``) at ``mach`` into ``out`` (sec. 5.4).
+
+    Method 1 (``nearest`` false): ``(L2/L, L1/L)`` on the two neighbours, ``L1 = M - Ms1``,
+    ``L2 = Ms2 - M``; Method 2: 1 on the nearest (ties to the lower). Outside the range: the nearest end.
+    """
+    S = machs.size
+    for s in range(S):
+        out[s] = 0.0
+    if S == 1 or mach <= machs[0]:
+        out[0] = 1.0
+        return
+    if mach >= machs[S - 1]:
+        out[S - 1] = 1.0
+        return
+    j = 0  # machs[j-1] <= mach < machs[j]
+    while machs[j] <= mach:
+        j += 1
+    lo, hi = machs[j - 1], machs[j]
+    if nearest:
+        if (mach - lo) <= (hi - mach):
+            out[j - 1] = 1.0
+        else:
+            out[j] = 1.0
+        return
+    span = hi - lo
+    out[j - 1] = (hi - mach) / span
+    out[j] = (mach - lo) / span
