@@ -34,7 +34,7 @@ from ..rom.formulas import correction_factor
 from ..rom.model import CorrectionSet, ReducedOrderModel, q0_at
 from .config import BuildConfig
 from ..fit.kriging import ROBUST_HYPER_OPT, fit_surfaces
-from .sampling import sample_points
+from .sampling import near_zero_points, sample_points
 
 __all__ = ["run_campaign", "build_rom", "build_from_config", "build_from_campaign", "settled_length", "choose_delta", "q0_at"]
 
@@ -81,7 +81,7 @@ def _campaign_specs(cfg: BuildConfig, info) -> dict[str, Any]:
         cond = ((info.conditions[0], ms),) if has_mach else ()
         n = n_steps or model.settle_steps(dict(cond))
         for i in range(len(info.modes)):
-            for sign in cfg["step_response"]["signs"]:
+            for sign in _run_signs(cfg):
                 step_specs.append(RunSpec("step", conditions=cond, mode=i, sign=1.0 if sign == "+" else -1.0, n_steps=n))
     if has_mach:
         grid = cfg["q0"]["machs"]
@@ -106,8 +106,56 @@ def _campaign_specs(cfg: BuildConfig, info) -> dict[str, Any]:
         lo, hi, n_conditions=len(info.conditions), n_lhs=cfg["sampling"]["n_lhs"],
         n_zero=cfg["sampling"]["n_zero"], criterion=cfg["sampling"]["criterion"], seed=cfg["sampling"]["seed"],
     )
+    if cfg["sampling"]["n_near_zero"]:  # seed sec. 3.2, fig. 3.4: more points where f_c turns at zero amplitude
+        x = np.concatenate([x, near_zero_points(lo, hi, n_conditions=len(info.conditions),
+                                                n=cfg["sampling"]["n_near_zero"], fraction=cfg["sampling"]["near_zero"],
+                                                seed=cfg["sampling"]["seed"])])
     return {"machs": np.array(machs), "step": step_specs, "q0_machs": q0_machs, "q0": q0_specs, "x": x,
             "samples": _sample_specs(cfg, info, x), "lo": lo, "hi": hi}
+
+
+def _run_signs(cfg: BuildConfig) -> list[str]:
+    """The step signs that are run: all of ``signs``, or '+' alone when ``symmetry = 'mirror'`` gives H-."""
+    signs = list(cfg["step_response"]["signs"])
+    return ["+"] if cfg["step_response"]["symmetry"] == "mirror" and signs == ["+", "-"] else signs
+
+
+def mirror_signs(outputs: tuple[str, ...], even: list[str]) -> np.ndarray:
+    """``S`` of the mirror (seed sec. 4.2): +1 for the outputs in ``even`` (drag), -1 for the others."""
+    unknown = [o for o in even if o not in outputs]
+    if unknown:
+        raise ValueError(f"[step_response] mirror_even names unknown output(s) {unknown}; outputs are {list(outputs)}")
+    return np.array([1.0 if o in even else -1.0 for o in outputs])
+
+
+def _with_mirrored_steps(cfg: BuildConfig, plan: dict[str, Any], steps: list[np.ndarray], q0: np.ndarray,
+                         outputs: tuple[str, ...], has_mach: bool) -> list[np.ndarray]:
+    """The step runs in the order of every (Ms, mode, sign): the '-' ones mirrored from '+' when symmetry is on,
+    ``Q0(Ms) + S (Q+ - Q0(Ms))`` (the mirror of the offset, so a Q0 with round-off in its odd outputs stays)."""
+    if _run_signs(cfg) == list(cfg["step_response"]["signs"]):
+        return list(steps)
+    S = mirror_signs(outputs, cfg["step_response"]["mirror_even"])
+    q0_ms = q0_at(plan["q0_machs"], q0, plan["machs"]) if has_mach else q0[[0] * plan["machs"].size]
+    m = len(steps) // plan["machs"].size
+    out = []
+    for k, h in enumerate(steps):
+        base = q0_ms[k // m]
+        out += [h, base + S * (h - base)]
+    return out
+
+
+def _mirrored_samples(cfg: BuildConfig, plan: dict[str, Any], x: np.ndarray, y: np.ndarray, q0: np.ndarray,
+                      outputs: tuple[str, ...], nc: int) -> tuple[np.ndarray, np.ndarray]:
+    """Every sampling point ``(M, d)`` also at ``(M, -d)``, outputs ``Q0(M) + S (Q(M, d) - Q0(M))`` (no run);
+    zero-amplitude points are their own mirror and are not repeated."""
+    if cfg["step_response"]["symmetry"] != "mirror":
+        return x, y
+    S = mirror_signs(outputs, cfg["step_response"]["mirror_even"])
+    live = np.any(x[:, nc:] != 0.0, axis=1)
+    xm = x[live].copy()
+    xm[:, nc:] *= -1.0
+    base = q0_at(plan["q0_machs"], q0, x[live, 0]) if nc else q0[[0] * int(live.sum())]
+    return np.concatenate([x, xm]), np.concatenate([y, base + S * (y[live] - base)])
 
 
 def _sample_specs(cfg: BuildConfig, info, x: np.ndarray) -> list[RunSpec]:
@@ -158,6 +206,7 @@ def _adaptive_points(cfg: BuildConfig, info, plan: dict[str, Any], steps: list[n
     has_mach = bool(info.conditions)
     S, m = plan["machs"].size, len(info.modes)
     signs = cfg["step_response"]["signs"]
+    steps = _with_mirrored_steps(cfg, plan, steps, q0, info.outputs, has_mach)
     final = np.array([h[-1] for h in steps]).reshape(S, m, len(signs), -1)
     q0_ms = q0_at(plan["q0_machs"], q0, plan["machs"]) if has_mach else q0[[0] * S]
     settled_p = final[:, :, 0] - q0_ms[:, None, :]
@@ -212,9 +261,10 @@ def run_campaign(cfg: BuildConfig, *, progress: bool | None = None, sources: tup
         plan["x"] = adaptive.x
         plan["samples"] = _sample_specs(cfg, info, adaptive.x)
     res = run_all(cfg.fom, specs + plan["samples"], label="full-order runs", **kw)
-    steps = res[: len(plan["step"])]
     q0 = np.array(res[len(plan["step"]) : len(specs)])
+    steps = _with_mirrored_steps(cfg, plan, res[: len(plan["step"])], q0, info.outputs, bool(info.conditions))
     y_fom = np.array(res[len(specs) :])
+    x_fom, y_fom = _mirrored_samples(cfg, plan, plan["x"], y_fom, q0, info.outputs, len(info.conditions))
     S, m, p = plan["machs"].size, len(info.modes), len(info.outputs)
     signs = cfg["step_response"]["signs"]
     N = max(h.shape[0] for h in steps)
@@ -227,14 +277,16 @@ def run_campaign(cfg: BuildConfig, *, progress: bool | None = None, sources: tup
                 stacks[sg][s, i, : h.shape[0]] = h
                 stacks[sg][s, i, h.shape[0] :] = h[-1]
                 k += 1
-    samples = {"fom": (plan["x"], y_fom)}
+    samples = {"fom": (x_fom, y_fom)}
     baselines = {}
     if "simplified" in sources and cfg.simplified is not None:  # cached already when it was the oracle
         # B's f_c comes from the simplified model's own deviation: its samples plus its own Q0 and unit responses
         base_machs, base_q0, base_units = _baseline_specs(cfg, info, plan)
         n, G = len(plan["samples"]), len(base_q0)
         res_s = run_all(cfg.simplified, plan["samples"] + base_q0 + base_units, label="simplified-model runs", **kw)
-        samples["simplified"] = (plan["x"], np.array(res_s[:n]))
+        q0_s = np.array(res_s[n : n + G])  # the simplified model mirrors about its own Q0 (on its grid)
+        samples["simplified"] = _mirrored_samples(cfg, {**plan, "q0_machs": base_machs}, plan["x"],
+                                                  np.array(res_s[:n]), q0_s, info.outputs, len(info.conditions))
         baselines["simplified"] = _own_baseline(cfg, info, plan, base_machs, res_s[n : n + G], res_s[n + G :])
     return Campaign(
         name=cfg["rom"]["name"],
@@ -253,7 +305,10 @@ def run_campaign(cfg: BuildConfig, *, progress: bool | None = None, sources: tup
         baselines=baselines,
         provenance={"fom": model.provenance(), "fom_description": info.name,
                     "simplified": create_model(cfg.simplified).provenance() if cfg.simplified else None,
-                    **({"adaptive": adaptive.summary()} if adaptive is not None else {})},
+                    **({"adaptive": adaptive.summary()} if adaptive is not None else {}),
+                    **({"symmetry": {"kind": "mirror", "mirror_even": list(cfg["step_response"]["mirror_even"]),
+                                     "runs_saved": int(len(steps) - len(plan["step"]) + len(x_fom) - len(plan["x"]))}}
+                       if cfg["step_response"]["symmetry"] == "mirror" else {})},
     ).validate()
 
 
@@ -362,6 +417,46 @@ def build_rom(
     return _with_hash(rom)
 
 
+SPLIT_SIGN_REFUSAL = (
+    "[sampling] split_sign = true: separate positive/negative f_c surfaces (seed sec. 3.2, fig. 3.4) cannot be "
+    "served yet. The compiled step kernel (online/kernel.py) picks a surface by step Mach and Mach region only "
+    "(surface index s * R + region, the region from the step's Mach); a sign split needs a second lookup key, "
+    "the sign of the single mode's input at the step (u[n] >= 0: the positive surface, else the negative one), "
+    "in the packed ROM (a sign-region count and table beside the Mach regions), in the ROM file (the surfaces "
+    "per step Mach, Mach region and sign) and in the kernel's region choice. offline.builder.sign_split_surfaces "
+    "fits the two halves for study; set split_sign = false to build.")
+
+
+def sign_split_surfaces(x: np.ndarray, fc: np.ndarray, *, nc: int, **fit_kw):
+    """The two f_c surfaces of a single-mode ROM (seed sec. 3.2, fig. 3.4): one on the points with
+    ``d >= 0``, one on ``d <= 0`` (the zero-amplitude points belong to both). ``x`` (n, nc + 1), ``fc`` (n, p).
+    Returns ``(positive, negative)`` :class:`..rom.surfaces.KrigingSurfaces`."""
+    x = np.asarray(x, dtype=np.float64)
+    if x.shape[1] != nc + 1:
+        raise ValueError(f"split_sign is for single-mode ROMs: the points have {x.shape[1] - nc} modes")
+    d = x[:, nc]
+    out = []
+    for sel in (d >= 0.0, d <= 0.0):
+        if sel.sum() < 2:
+            raise ValueError(f"split_sign: {int(sel.sum())} sampling point(s) on one side of zero; need at least 2")
+        out.append(fit_surfaces(x[sel], np.ascontiguousarray(np.asarray(fc)[sel].T), **fit_kw))
+    return tuple(out)
+
+
+def predict_sign_split(surfaces, x: np.ndarray, *, nc: int) -> np.ndarray:
+    """``f_c`` (B, p) off :func:`sign_split_surfaces`: the positive surface where ``d >= 0``, else the negative."""
+    x = np.asarray(x, dtype=np.float64)
+    pos, neg = surfaces
+    return np.where((x[:, nc] >= 0.0)[:, None], pos.predict(x), neg.predict(x))
+
+
+def _refuse_split_sign(cfg: BuildConfig) -> None:
+    if cfg["sampling"]["split_sign"]:
+        from .config import ConfigError
+
+        raise ConfigError(SPLIT_SIGN_REFUSAL)
+
+
 def machine_provenance() -> dict[str, Any]:
     """What a build's last bits depend on: the CPU and the BLAS library and kernel it picked.
 
@@ -421,6 +516,7 @@ def _with_hash(rom: ReducedOrderModel) -> ReducedOrderModel:
 
 def build_from_config(cfg: BuildConfig, *, progress: bool | None = None) -> tuple[ReducedOrderModel, Campaign]:
     """Run (or fetch from the cache) the campaign of ``cfg`` and build its ROM."""
+    _refuse_split_sign(cfg)  # before any full-order run
     campaign = run_campaign(cfg, progress=progress, sources=("fom", "simplified"))
     cfg_hash = hashlib.sha256(json.dumps(cfg.as_dict(), sort_keys=True, default=str).encode()).hexdigest()
     rom = build_rom(
@@ -446,6 +542,7 @@ def build_from_campaign(cfg: BuildConfig, campaign: Campaign, source: str, *,
     The same ``[rom]``, ``[kriging]`` and ``[unsteady]`` settings as :func:`build_from_config`;
     the config's ``[fom]`` is recorded as provenance only.
     """
+    _refuse_split_sign(cfg)
     rom = build_rom(
         campaign, delta=cfg["rom"]["delta"], kriging=cfg["kriging"].as_dict(),
         settle_tol=cfg["step_response"]["settle_tol"], seed=cfg["sampling"]["seed"], name=cfg["rom"]["name"],

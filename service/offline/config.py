@@ -47,6 +47,16 @@ def _declare_sections() -> dict[str, Options]:
     step.declare("n_steps", 0, types=int, desc="Length of each step run; 0 asks the model how long it takes to settle.")
     step.declare("settle_tol", 1e-10, types=float, check=_positive, check_desc="must be > 0",
                  desc="Relative tolerance at which a step response counts as settled (sets the memory length L).")
+    step.declare("symmetry", "none", values=("none", "mirror"),
+                 desc="Symmetry to halve the full-order runs (seed sec. 4.2): 'mirror' for a body whose mirror image "
+                 "in the chord line is itself at zero mean incidence (e.g. a symmetric airfoil or flat plate): only "
+                 "'+' steps are run and H- is the mirror of H+, and every sampling point d is also used at -d "
+                 "with mirrored outputs (no run). Outputs in mirror_even keep their value under the mirror, the "
+                 "others change sign. Wrong for a body without that symmetry (e.g. the half-diamond's flat upper "
+                 "surface): its '-' responses then are not the mirror of its '+' ones.")
+    step.declare("mirror_even", ["cd"], types=list,
+                 desc="With symmetry = 'mirror': outputs unchanged by the mirror (drag); every other output "
+                 "(lift, moment, generalized forces of the mirrored modes) changes sign.")
 
     q0 = Options("[q0]")
     q0.declare("machs", [], types=list, desc="Mach grid of Q0(M); empty: 'num' points across the box.")
@@ -59,6 +69,17 @@ def _declare_sections() -> dict[str, Options]:
                      desc="Latin-hypercube criterion (smt LHS).")
     sampling.declare("n_zero", 5, types=int, check=lambda v: v >= 0, check_desc="must be >= 0",
                      desc="Zero-amplitude points along the Mach range (f_c = 1 there).")
+    sampling.declare("n_near_zero", 0, types=int, check=lambda v: v >= 0, check_desc="must be >= 0",
+                     desc="Extra points near zero modal amplitude (seed sec. 3.2, fig. 3.4), spread along Mach, "
+                     "alternately on the positive and negative side, every mode at a fraction near_zero (or less) "
+                     "of its box.")
+    sampling.declare("near_zero", 0.05, types=float, check=lambda v: 0 < v <= 0.5, check_desc="must be in (0, 0.5]",
+                     desc="Largest modal amplitude of the near-zero points, as a fraction of each mode's box end.")
+    sampling.declare("split_sign", False, types=bool,
+                     desc="Separate f_c surfaces for positive and negative amplitude in a single-mode ROM (seed "
+                     "sec. 3.2, fig. 3.4; the zero and near-zero points go to both). Not yet servable: the "
+                     "evaluator looks surfaces up by step Mach and Mach region only, so a build with split_sign "
+                     "= true is refused (offline.builder.sign_split_surfaces fits the two halves for study).")
     sampling.declare("seed", 1, types=int, desc="Random seed of the sampling (and kriging starts).")
     sampling.declare("method", "steady", values=("steady", "ramp"),
                      desc="y_nonlin from the model's steady solve, or by ramp-and-hold (fig. 2.8).")

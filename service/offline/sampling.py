@@ -19,7 +19,7 @@ import numpy as np
 
 from ..campaign.runner import sinusoid_inputs
 
-__all__ = ["sample_points", "latin_hypercube", "SinusoidCase", "sinusoid_cases", "make_case", "one_sided"]
+__all__ = ["sample_points", "near_zero_points", "latin_hypercube", "SinusoidCase", "sinusoid_cases", "make_case", "one_sided"]
 
 
 def latin_hypercube(lo: np.ndarray, hi: np.ndarray, n: int, *, criterion: str = "maximin", seed: int = 1) -> np.ndarray:
@@ -63,6 +63,29 @@ def sample_points(
         x = np.concatenate([x, z])
     if n_conditions == 0 and n_zero > 0:
         x = np.unique(x, axis=0)  # without conditions every zero point is the same point
+    return x
+
+
+def near_zero_points(lo: np.ndarray, hi: np.ndarray, *, n_conditions: int, n: int, fraction: float = 0.05,
+                     seed: int = 1) -> np.ndarray:
+    """``n`` points near zero modal amplitude (seed sec. 3.2, fig. 3.4): conditions evenly along their range,
+    every mode alternately on the positive (even rows) and negative (odd rows) side, at a magnitude between
+    ``fraction / 5`` and ``fraction`` of that side's box end (a Latin hypercube). A mode whose box has no
+    side of that sign stays at its nearest value to zero."""
+    lo = np.asarray(lo, dtype=np.float64)
+    hi = np.asarray(hi, dtype=np.float64)
+    x = np.zeros((n, lo.size))
+    if n == 0:
+        return x
+    nc = n_conditions
+    m = lo.size - nc
+    if nc:
+        x[:, 0] = np.linspace(lo[0], hi[0], n) if n > 1 else 0.5 * (lo[0] + hi[0])
+        x[:, 1:nc] = 0.5 * (lo[1:nc] + hi[1:nc])
+    t = latin_hypercube(np.full(m, fraction / 5), np.full(m, fraction), n, criterion="maximin", seed=seed)
+    side = np.where(np.arange(n) % 2 == 0, 1.0, -1.0)[:, None]
+    end = np.where(side > 0, np.maximum(hi[nc:], 0.0), np.minimum(lo[nc:], 0.0))  # (n, m)
+    x[:, nc:] = np.clip(t * end, lo[nc:], hi[nc:])
     return x
 
 
