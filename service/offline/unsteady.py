@@ -26,8 +26,8 @@ from typing import Any
 
 import numpy as np
 
-from ..online.convolution import SignedConvolution
-from ..online.unsteady_correction import UnsteadyState, lag_functions
+from ..online.kernel import run_features as kernel_features
+from ..online.unsteady_correction import lag_functions
 from ..rom.unsteady import EXTRA_INPUTS, SCHEMES, ResidualSet, UnsteadyCorrection
 from ..options import Options
 from ..progress import Progress
@@ -112,23 +112,11 @@ def farthest_points(z: np.ndarray, n: int) -> np.ndarray:
 
 def run_features(rom: ReducedOrderModel, resolved, conditions: np.ndarray, q: np.ndarray):
     """Online features along one run: ``y_conv`` ``(N, S, p)``, ``q_eff``, ``r``, the rate of ``q_eff`` ``(N, S, m)``
-    and ``v`` ``(N, m)``.
-
-    Computed step by step with :class:`SignedConvolution` and :class:`UnsteadyState` (clamp policy).
+    and ``v`` ``(N, m)``, computed by the served step kernel itself (clamp policy).
     """
-    S, m, L, p = rom.step_plus.shape
-    conv = SignedConvolution(np.ascontiguousarray(rom.step_plus.transpose(1, 2, 0, 3)),
-                             np.ascontiguousarray(rom.step_minus.transpose(1, 2, 0, 3)))
-    st = UnsteadyState((resolved[0], resolved[1], resolved[2], None, ()), n_conditions=len(rom.conditions),
-                       dt=rom.dt, lo=rom.box_lo, hi=rom.box_hi, extrapolate=False)
-    N = q.shape[0]
-    yc, qe, r, qr, v = (np.empty((N, S, p)), np.empty((N, S, m)), np.empty((N, S, m)), np.empty((N, S, m)),
-                        np.empty((N, m)))
-    for n in range(N):
-        yc[n] = conv.push(q[n])
-        st.push(q[n])
-        qe[n], r[n], qr[n], v[n] = st.q_eff, st.r, st.lag_rate, st.rate
-    return yc, qe, r, qr, v
+    X = np.concatenate([np.broadcast_to(np.asarray(conditions, dtype=np.float64).reshape(q.shape[0], -1),
+                                        (q.shape[0], len(rom.conditions))), q], axis=1)
+    return kernel_features(rom, (resolved[0], resolved[1], resolved[2]), X)
 
 
 def _training(rom, key, cases, histories, hp, hm, extra, anchor_of, bar=None):

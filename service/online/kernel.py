@@ -37,7 +37,7 @@ from numba import njit
 
 from ..rom.formulas import blend_weights_into, corrected_into, interp_row, region_index
 
-__all__ = ["IS_N", "Packed", "KernelState", "pack", "advance", "advance_run", "box_mask", "begin", "finish", "exp_into", "N_FIELDS"]
+__all__ = ["IS_N", "Packed", "KernelState", "pack", "advance", "advance_run", "box_mask", "begin", "finish", "exp_into", "run_features", "N_FIELDS"]
 
 N_FIELDS = 6  # rows: outputs, y_conv, y_lin, fc, y_corr, q0
 
@@ -888,3 +888,35 @@ def advance_run(F, I, st, ist, X, rows, weights):  # pragma: no cover - compiled
     for i in range(X.shape[0]):
         begin(F, I, st, ist, X[i])
         finish(F, I, st, ist, rows[i], weights[i])
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _features_run(F, I, st, ist, X, yc, qe, r, qr, v):  # pragma: no cover - compiled
+    m, p, S = I[NM], I[NP], I[NS]
+    for n in range(X.shape[0]):
+        begin(F, I, st, ist, X[n])
+        yc[n, :] = st[I[T_YCS] : I[T_YCS] + S * p]
+        qe[n, :] = st[I[T_QEFF] : I[T_QEFF] + S * m]
+        r[n, :] = st[I[T_R] : I[T_R] + S * m]
+        qr[n, :] = st[I[T_LRATE] : I[T_LRATE] + S * m]
+        v[n, :] = st[I[T_RATE] : I[T_RATE] + m]
+
+
+def run_features(rom, scheme_lags, X: np.ndarray):
+    """The kernel's online features along one run of checked rows ``X`` (N, d), clamp policy: ``y_conv``
+    ``(N, S, p)``, ``q_eff``, ``r``, the rate of ``q_eff`` ``(N, S, m)`` and ``v`` ``(N, m)``.
+
+    ``scheme_lags``: ``(scheme, lag_plus, lag_minus)``. The build trains the unsteady-aware correction on
+    exactly what a served run computes.
+    """
+    scheme, hp, hm = scheme_lags
+    packed = pack(rom, conv_plus=rom.step_plus.transpose(1, 2, 0, 3), conv_minus=rom.step_minus.transpose(1, 2, 0, 3),
+                  corr=None, external_fc=False, resolved=("lagged", hp, hm, None, ()), extrapolate=False,
+                  nearest=False)
+    state = KernelState(packed)
+    S, m, _, p = rom.step_plus.shape
+    N = X.shape[0]
+    yc, qe, r, qr, v = (np.empty((N, S * p)), np.empty((N, S * m)), np.empty((N, S * m)), np.empty((N, S * m)),
+                        np.empty((N, m)))
+    _features_run(packed.F, packed.I, state.st, state.ist, np.ascontiguousarray(X, dtype=np.float64), yc, qe, r, qr, v)
+    return (yc.reshape(N, S, p), qe.reshape(N, S, m), r.reshape(N, S, m), qr.reshape(N, S, m), v)

@@ -3,10 +3,9 @@
 ``KrigingSurfaces`` holds the fitted state of ``p`` smt ``KRG`` models that share
 one set of training inputs, as plain arrays (the ROM file's ``to_arrays`` /
 ``from_arrays``), and evaluates the kriging predictor (eq. 2.13) and its mean
-squared error (eq. 2.21) without smt. The predictor methods stay on the class
-because the online evaluator calls them on the ROM's own instances
-(docs/architecture.md, "rom/"); the per-thread workspace pool the evaluator
-uses is ``online.kriging.ThreadWorkspaces``.
+squared error (eq. 2.21) without smt, in numpy: the build (fits, training
+features, variances) and the tests' oracle use these; a served step evaluates
+the same formula in the compiled kernel (``online/kernel.py``).
 
 Determinism: a query point gets the same bits whether it is evaluated alone
 (``predict_into``) or as any row of any batch (``predict``). Every step is an
