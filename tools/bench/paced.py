@@ -239,7 +239,8 @@ def start_times(rom: str, tmp: Path, warm_runs: int = 3) -> dict:
                                          "--log-level", "warning", "--roms", rom], "ready"))):
         cache = tmp / f"pycache-{name}"
         shutil.rmtree(cache, ignore_errors=True)
-        env = {**_env(), "PYTHONPYCACHEPREFIX": str(cache)}
+        # cold: no bytecode and no compiled kernel (numba's cache too); warm: both from the cold run
+        env = {**_env(), "PYTHONPYCACHEPREFIX": str(cache), "NUMBA_CACHE_DIR": str(cache / "numba")}
         cmd, until = mk()
         cold = _timed(cmd, env, until)
         warm = [_timed(mk()[0], env, until) for _ in range(warm_runs)]
@@ -353,9 +354,11 @@ def report(data: dict) -> list[str]:
     if "start" in data:
         st = data["start"]
         lines += ["### Start times", "",
-                  "Cold: a fresh interpreter with an empty bytecode cache (`PYTHONPYCACHEPREFIX` in a new folder, "
-                  "so every module is compiled again; the OS page cache is not dropped); warm: the same command "
-                  f"again, median of {len(st['simulate']['warm_runs'])}.", "",
+                  "Cold: a fresh interpreter with an empty bytecode cache and an empty numba cache "
+                  "(`PYTHONPYCACHEPREFIX`, `NUMBA_CACHE_DIR` in a new folder: every module and the step kernel are "
+                  "compiled again, as on a first run after installing; the OS page cache is not dropped); warm: the "
+                  f"same command again, median of {len(st['simulate']['warm_runs'])}. Target (issue 17): "
+                  "`aerorom simulate` of 2,500 steps <= 2 s warm.", "",
                   "| command | cold s | warm s |", "|---|---:|---:|",
                   f"| `aerorom simulate` ({st['simulate_steps']:,} steps, to a CSV) | {st['simulate']['cold_s']:.2f} | "
                   f"{st['simulate']['warm_s']:.2f} |",
