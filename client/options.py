@@ -163,22 +163,22 @@ SESSION_OPTIONS: tuple[SessionOption, ...] = (
     SessionOption(
         "convolution", str, "exact",
         "exact (the FIR sum of the step responses) or state-space (their ERA realization, O(order) per step)",
-        choices=("exact", "state-space")),
+        choices=("exact", "state-space"), fmu_parameter=True),
     SessionOption(
         "realization_tol", float, 1e-6,
         "with convolution state-space: the largest relative step-response error of the realization; an open "
         "it cannot meet is refused (bad_option)",
-        bounds=(0, 1, True), applies_when=_STATE_SPACE),
+        bounds=(0, 1, True), applies_when=_STATE_SPACE, fmu_parameter=True),
     SessionOption(
         "realization_max_order", int, 64,
         "with convolution state-space: at most this many states per mode and sign",
-        bounds=(1, None, False), applies_when=_STATE_SPACE),
+        bounds=(1, None, False), applies_when=_STATE_SPACE, fmu_parameter=True),
     SessionOption(
         "fc_scheme", str, None,
         "where f_c is looked up (docs/studies/unsteady-correction.md): steady (the seed's), lagged or augmented "
         "(only on ROMs that list it in the catalog's fc_schemes, else bad_option); None: the ROM's own (the "
         "catalog's fc_scheme)",
-        choices=("steady", "lagged", "augmented"), nullable=True),
+        choices=("steady", "lagged", "augmented"), nullable=True, fmu_parameter=True),
 )
 
 #: name -> option

@@ -120,7 +120,8 @@ def test_the_model_description_validates_and_names_the_rom(fmu, hypersonic_small
     by = {c: [v.name for v in md.modelVariables if v.causality == c] for c in ("input", "output", "parameter")}
     assert by["input"] == list(rom.conditions) + list(rom.modes)
     assert by["output"] == list(rom.outputs) + [f"fc.{n}" for n in rom.outputs] + ["seq", "out_of_box_mask"]
-    assert by["parameter"] == ["endpoint", "prefix", "rom_id", "variant", "blend", "out_of_box", "timeout"]
+    assert by["parameter"] == ["endpoint", "prefix", "rom_id", "variant", "blend", "out_of_box", "convolution",
+                               "realization_tol", "realization_max_order", "fc_scheme", "timeout"]
     # time, declared (FMI 2.0 would imply it): in seconds; ranges and units: tests/test_fmu_ranges.py
     assert [(v.name, v.unit) for v in md.modelVariables if v.causality == "independent"] == [("time", "s")]
     assert all(v.min is not None and v.max is not None for v in md.modelVariables if v.causality == "input")

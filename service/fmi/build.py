@@ -150,8 +150,12 @@ def make_spec(entry: Mapping[str, Any], *, rom_id: str, endpoint: str, prefix: s
     canonical = {"C": "corrected", "D": "linear"}.get(variant, variant)
     if rom["variants"] and canonical not in rom["variants"]:
         raise FmuBuildError(f"ROM {rom_id!r} offers variants {rom['variants']}, not {variant!r}")
-    parameters = {"endpoint": str(endpoint), "prefix": prefix, "rom_id": rom_id, "variant": variant,
-                  "blend": blend, "out_of_box": out_of_box, "timeout": float(timeout)}
+    given = {"variant": variant, "blend": blend, "out_of_box": out_of_box}
+    # every other option the FMU has a parameter for starts at its declared default ("" for "none": FMI strings)
+    parameters = {"endpoint": str(endpoint), "prefix": prefix, "rom_id": rom_id,
+                  **{n: given[n] if n in given else ("" if _OPTIONS[n].default is None else _OPTIONS[n].default)
+                     for n in OPTION_PARAMETERS},
+                  "timeout": float(timeout)}
     spec = {
         "format": "aerorom-fmu",
         "format_version": 1,

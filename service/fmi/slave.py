@@ -349,7 +349,8 @@ class AeroRom(Fmi2Slave):
             self._fail("bad_option", f"parameter timeout must be a positive number of seconds, got {p['timeout']!r}")
         try:
             self._service = _client.connect(p["endpoint"], prefix=p["prefix"], timeout=p["timeout"])
-            session = self._service.open(p["rom_id"], **{n: p[n] for n in OPTION_PARAMETERS}, timeout=p["timeout"],
+            options = {n: None if (_OPTIONS.OPTIONS[n].nullable and p[n] == "") else p[n] for n in OPTION_PARAMETERS}
+            session = self._service.open(p["rom_id"], **options, timeout=p["timeout"],
                                          retry_interval=min(1.0, p["timeout"]))
         except (_client.AeroromError, ValueError, TypeError) as e:
             self._fail(getattr(e, "code", "bad_option"), f"cannot open ROM {p['rom_id']!r} at {p['endpoint']} "
