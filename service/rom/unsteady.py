@@ -13,13 +13,14 @@ from dataclasses import dataclass, field, replace
 from typing import Any, Mapping, Sequence
 
 import numpy as np
+from aerorom_client.options import OPTIONS as _SESSION_OPTIONS
 
 from .surfaces import KrigingSurfaces
 
 __all__ = ["SCHEMES", "EXTRA_INPUTS", "MANIFEST_KEY", "ResidualSet", "UnsteadyCorrection"]
 
 #: correction-factor schemes, seed form first
-SCHEMES = ("steady", "lagged", "augmented")
+SCHEMES = _SESSION_OPTIONS["fc_scheme"].choices  # declared once, with the session option
 #: per-mode unsteady coordinates the "augmented" scheme can krige over
 EXTRA_INPUTS = ("lag", "rate", "lagrate")
 MANIFEST_KEY = "unsteady_correction"
