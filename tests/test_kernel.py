@@ -81,6 +81,20 @@ def test_kernel_agrees_with_the_numpy_evaluator_on_a_trained_augmented_rom_and_s
         close_to_oracle(rom, Simulation(rom, **opts).run(None, x), NumpySimulation(rom, **opts).run(None, x))
 
 
+def test_the_convolution_has_the_numpy_bits_exactly():
+    """No exp in y_conv and y_lin: the kernel's fused passes over the modes round as the numpy passes do."""
+    from tools.bench.inprocess import synthetic_rom
+
+    rom = synthetic_rom(m=3, p=3, L=300, n_points=50, S=1)
+    rng = np.random.default_rng(0)
+    q = rng.uniform(-40, 40, (800, 3))
+    q[rng.random((800, 3)) < 0.3] = 0.0  # zero modes: skipped, as numpy skips them
+    c = np.full((800, 1), 7.3)
+    a = Simulation(rom, variant="linear").run(c, q)
+    b = NumpySimulation(rom, variant="linear").run(c, q)
+    assert a.y_conv.tobytes() == b.y_conv.tobytes() and a.y_lin.tobytes() == b.y_lin.tobytes()
+
+
 # -- batches --------------------------------------------------------------------------------------
 def test_a_batch_shared_among_cores_gives_every_run_its_own_bits(lagging_multi_mach):  # noqa: F811
     rom = lagging_multi_mach["keep_seed"]

@@ -50,8 +50,8 @@ N_FIELDS = 6  # rows: outputs, y_conv, y_lin, fc, y_corr, q0
  # state offsets (float state st / int state ist)
  T_ACC, T_UACC, T_PREV, T_R, T_RATE, T_QEFF, T_QOLD, T_LRATE,
  T_XE, T_YCS, T_YLS, T_W, T_PT, T_Z, T_Z0, T_ZA, T_ZA0, T_FCS, T_TMP, T_A, T_B, T_SEED, T_TMP2, T_ARG, T_XS,
- T_FCEXT, T_FK, T_BITS, T_STACK, T_SIZE,
- HEADER) = range(83)
+ T_FCEXT, T_FK, T_BITS, T_STACK, T_DIST, T_SIZE,
+ HEADER) = range(84)
 # int state
 IS_W, IS_N, IS_UW, IS_REGION, IS_SIZE = range(5)
 # view table: per view VIEW_FIELDS ints
@@ -279,7 +279,7 @@ def pack(rom, *, conv_plus: np.ndarray | None, conv_minus: np.ndarray | None, co
         (T_PREV, m), (T_R, S * m), (T_RATE, m), (T_QEFF, S * m), (T_QOLD, S * m), (T_LRATE, S * m),
         (T_XE, nc + m), (T_YCS, C), (T_YLS, C), (T_W, S), (T_PT, nc + m), (T_Z, d_z), (T_Z0, d_z),
         (T_ZA, d_z), (T_ZA0, d_z), (T_FCS, p), (T_TMP, p), (T_A, p), (T_B, p), (T_SEED, p), (T_TMP2, p),
-        (T_ARG, max_n), (T_XS, max_d), (T_FCEXT, C), (T_FK, max_d + 1), (T_BITS, 2 * max_n), (T_STACK, 4 * 64),
+        (T_ARG, max_n), (T_XS, max_d), (T_FCEXT, C), (T_FK, max_d + 1), (T_BITS, 2 * max_n), (T_STACK, 4 * 64), (T_DIST, max_d * max_n),
     ]
     off = 0
     for key, size in sizes:
@@ -512,6 +512,22 @@ def _krig(F, I, view, x, out, st):  # pragma: no cover - compiled
     vals = st[I[T_STACK] + 3 * 64 : I[T_STACK] + 4 * 64]
     for c in range(d):
         xs[c] = (x[c] - F[xoff + c]) / F[xsc + c]
+    dist = st[I[T_DIST] : I[T_DIST] + nlive * n]  # |x_c - x_ic|^power per live column, shared by the outputs
+    for li in range(nlive):
+        c = I[livep + li]
+        xc = xs[c]
+        row = F[xnt + c * n : xnt + (c + 1) * n]  # views, not offsets: the loops vectorise
+        dc = dist[li * n : (li + 1) * n]
+        if square:
+            for i in range(n):
+                dx = xc - row[i]
+                dc[i] = dx * dx
+        else:
+            for i in range(n):
+                dx = abs(xc - row[i])
+                if power != 1.0:
+                    dx = dx ** power
+                dc[i] = dx
     for j in range(p):
         if arg0 >= 0:
             a0 = F[arg0 + j * n : arg0 + (j + 1) * n]
@@ -521,20 +537,10 @@ def _krig(F, I, view, x, out, st):  # pragma: no cover - compiled
             for i in range(n):
                 arg[i] = 0.0
         for li in range(nlive):
-            c = I[livep + li]
-            wt = F[nth + j * d + c]
-            xc = xs[c]
-            row = F[xnt + c * n : xnt + (c + 1) * n]  # views, not offsets: the loops vectorise
-            if square:
-                for i in range(n):
-                    dx = xc - row[i]
-                    arg[i] += wt * (dx * dx)
-            else:
-                for i in range(n):
-                    dx = abs(xc - row[i])
-                    if power != 1.0:
-                        dx = dx ** power
-                    arg[i] += wt * dx
+            wt = F[nth + j * d + I[livep + li]]
+            dc = dist[li * n : (li + 1) * n]
+            for i in range(n):
+                arg[i] += wt * dc[i]
         exp_into(arg, n, bits)
         g = F[gam + j * n : gam + (j + 1) * n]
         for i in range(n):
@@ -568,6 +574,20 @@ def box_mask(F, I, x):  # pragma: no cover - compiled
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
+def _next_active(F, I, x, nc, m, LC, i):  # pragma: no cover - compiled
+    """From mode ``i`` on, the next mode with a nonzero input: its impulse coefficients for that input's sign,
+    ``|u|`` and the mode after it; ``|u| = 0.0`` when none is left."""
+    while i < m:
+        ui = x[nc + i]
+        if ui > 0.0:
+            return F[I[O_GP] + i * LC : I[O_GP] + (i + 1) * LC], ui, i + 1
+        if ui < 0.0:
+            return F[I[O_GM] + i * LC : I[O_GM] + (i + 1) * LC], -ui, i + 1
+        i += 1
+    return F[0:0], 0.0, m
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
 def begin(F, I, st, ist, x):  # pragma: no cover - compiled
     """First half of a step from the checked row ``x``: states pushed, ``xe``, ``y_conv[s]``, ``y_lin[s]``, weights, region."""
     nc, m, p, S, L = I[NC], I[NM], I[NP], I[NS], I[NL]
@@ -590,17 +610,25 @@ def begin(F, I, st, ist, x):  # pragma: no cover - compiled
         w = ist[IS_W]
         LC = L * C
         win = acc[w * C : w * C + LC]  # views, not offsets: the loops vectorise
-        for i in range(m):
-            ui = x[nc + i]
-            if ui > 0.0:
-                g = F[I[O_GP] + i * LC : I[O_GP] + (i + 1) * LC]
+        # the active modes in order, added in passes of up to three: ((win + g0 u0) + g1 u1) + g2 u2 per element,
+        # the rounding sequence of one pass per mode, with a third of the memory traffic
+        i = 0
+        while i < m:
+            ga, ua, i = _next_active(F, I, x, nc, m, LC, i)
+            if ua == 0.0:
+                break
+            gb, ub, i = _next_active(F, I, x, nc, m, LC, i)
+            if ub == 0.0:
                 for j in range(LC):
-                    win[j] += g[j] * ui
-            elif ui < 0.0:
-                nu = -ui
-                g = F[I[O_GM] + i * LC : I[O_GM] + (i + 1) * LC]
+                    win[j] = win[j] + ga[j] * ua
+                break
+            gc, uc, i = _next_active(F, I, x, nc, m, LC, i)
+            if uc == 0.0:
                 for j in range(LC):
-                    win[j] += g[j] * nu
+                    win[j] = (win[j] + ga[j] * ua) + gb[j] * ub
+                break
+            for j in range(LC):
+                win[j] = ((win[j] + ga[j] * ua) + gb[j] * ub) + gc[j] * uc
         for j in range(C):
             ycs[j] = win[j]
         if w + 1 == L:
