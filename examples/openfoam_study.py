@@ -433,7 +433,18 @@ def report(path: Path, *, mesh, ramp, deform, cfg, rom, campaign, build_seconds,
               "- the campaign ran on the local process pool; the Dask executor (`--executor`) is tested on a "
               "loopback cluster with the piston model only.",
               ""]
-    path.write_text("\n".join(lines))
+    path.write_text("\n".join(lines) + _kept_section(path))
+
+
+SPLIT_BEGIN, SPLIT_END = "<!-- error-split: python -m aerorom_service.assess.error_split --doc -->", "<!-- /error-split -->"
+
+
+def _kept_section(path: Path) -> str:
+    """The error-split section (written by ``aerorom_service.assess.error_split --doc``) kept across a rerun."""
+    old = path.read_text() if path.exists() else ""
+    if SPLIT_BEGIN not in old or SPLIT_END not in old:
+        return ""
+    return "\n" + old[old.index(SPLIT_BEGIN): old.index(SPLIT_END) + len(SPLIT_END)] + "\n"
 
 
 def main(argv=None) -> int:
