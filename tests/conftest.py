@@ -16,6 +16,16 @@ os.environ.setdefault("AEROROM_PROGRESS", "0")
 os.environ.setdefault("RERUN_ANALYTICS", "0")
 
 
+@pytest.fixture(scope="session", autouse=True)
+def compiled_kernel():
+    """The step kernel compiled (or loaded from numba's cache) once per test process, before any test starts a
+    service: on a fresh clone the first services would otherwise each compile it while their start is timed."""
+    from aerorom_service.online.evaluator import compile_kernel
+    from tools.bench.inprocess import synthetic_rom
+
+    compile_kernel(synthetic_rom(m=1, p=1, L=4, n_points=3, S=1))
+
+
 @pytest.fixture(scope="session")
 def run_cache(tmp_path_factory) -> Path:
     """A full-order run cache shared by the whole session (never the user's)."""

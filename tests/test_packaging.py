@@ -37,6 +37,8 @@ from pathlib import Path
 import pytest
 
 
+from tools.service_process import COLD_START_TIMEOUT
+
 from .service_helpers import ROOT, ServiceProcess
 
 pytestmark = pytest.mark.slow
@@ -232,6 +234,7 @@ def test_installed_wheels_serve_record_and_replay_away_from_the_checkout(wheels,
     rom = work / "hypersonic_small.arom"
     shutil.copyfile(served_rom_file, rom)
     proc = ServiceProcess([rom], extra=["--record", str(work / "logs")], command=[str(aerorom), "serve"], cwd=work,
+                          start_timeout=COLD_START_TIMEOUT,  # a fresh install compiles the step kernel first
                           env=clean_env())  # the installed entry point, away from the checkout
     try:
         got = drive(py, work, proc.endpoint)

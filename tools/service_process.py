@@ -15,11 +15,13 @@ import threading
 import time
 from pathlib import Path
 
-__all__ = ["free_port", "endpoint", "LineReader", "ServiceProcess", "START_TIMEOUT"]
+__all__ = ["free_port", "endpoint", "LineReader", "ServiceProcess", "START_TIMEOUT", "COLD_START_TIMEOUT"]
 
 ROOT = Path(__file__).resolve().parents[1]
 PY = sys.executable
 START_TIMEOUT = 60.0
+#: a service whose step kernel is not in numba's cache yet compiles it before it says ready (~15 s, more when loaded)
+COLD_START_TIMEOUT = 300.0
 
 
 def endpoint(port: int) -> str:
@@ -74,7 +76,8 @@ class ServiceProcess:
 
     def __init__(self, roms, port: int | None = None, *, extra: list[str] | None = None, prefix: str = "aerorom",
                  connect: list[str] | None = None, mode: str = "peer", instance_id: str | None = None,
-                 command: list[str] | None = None, cwd: Path = ROOT, env: dict | None = None):
+                 command: list[str] | None = None, cwd: Path = ROOT, env: dict | None = None,
+                 start_timeout: float = START_TIMEOUT):
         """``command``: what runs ``aerorom serve`` (default: this interpreter's module, from the checkout)."""
         self.port = port or free_port()
         self.endpoint = endpoint(self.port)
@@ -94,7 +97,7 @@ class ServiceProcess:
                                      env={**(os.environ if env is None else env), "PYTHONUNBUFFERED": "1"})
         self.out = LineReader(self.proc.stdout)
         self.err = LineReader(self.proc.stderr)
-        line = self.out.wait_for("ready", START_TIMEOUT)
+        line = self.out.wait_for("ready", start_timeout)
         self.instance = line.split("instance ", 1)[1].split(",", 1)[0]
 
     def signal(self, sig) -> None:
