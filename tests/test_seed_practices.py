@@ -152,3 +152,20 @@ def test_symmetry_halves_the_runs_and_builds_the_same_rom_on_a_flat_plate(tmp_pa
 def test_mirror_even_must_name_outputs():
     with pytest.raises(ValueError, match="mirror_even"):
         builder.mirror_signs(("cl", "cd"), ["drag"])
+
+
+def test_v2_campaign_beats_the_stored_one_on_the_stored_validation_runs():
+    """Issue 19 item 3 (docs/studies/openfoam.md): the campaign with unit steps at Mach 6 added and +-10-unit steps
+    at Mach 8 (cd from the unit steps) rebuilds without OpenFOAM, and its ROM C beats the stored campaign's on the
+    20 stored OpenFOAM runs (measured 0.95 / 2.58 / 0.88% against 2.60 / 2.84 / 2.41% mean L1 in cl / cd / cm)."""
+    from aerorom_service.assess.validation import errors, read_validation_runs, simulate_cases
+    from aerorom_service.campaign.campaign import read_campaign
+    from aerorom_service.offline.builder import build_from_campaign
+
+    v2 = ROOT / "examples" / "campaigns" / "openfoam_halfdiamond_v2"
+    cfg = load_config(ROOT / "examples" / "openfoam_halfdiamond.toml", ["build.workers=1"])
+    rom = build_from_campaign(cfg, read_campaign(v2), str(v2), progress=False)
+    assert rom.step_machs.tolist() == [6.0, 8.0]
+    cases, truth = read_validation_runs(ROOT / "examples" / "campaigns" / "openfoam_halfdiamond" / "validation.npz")
+    l1 = errors(simulate_cases(rom, cases, variant="C"), list(truth))[0].mean(0)
+    assert l1[0] < 1.5 and l1[2] < 2.0 and l1[1] < 2.84, l1

@@ -581,8 +581,8 @@ def heldout_errors(variants: dict) -> dict:
     return out
 
 
-def _row(vals, k=(0, 1, 2)) -> str:
-    return " | ".join(f"{vals[i]:.2f}" for i in k)
+def _row(vals, k=(0, 1, 2), sep: str = " / ") -> str:
+    return sep.join(f"{vals[i]:.2f}" for i in k)
 
 
 def doc_section() -> str:
@@ -637,14 +637,16 @@ def doc_section() -> str:
               f"- At the step-response Mach ({a16['mach']:.2f}) the linear part is small (cl {a16['l1_linear'][0]:.2f}, "
               f"cm {a16['l1_linear'][2]:.2f}%) and the **nonlinear remainder** dominates (cl {a16['l1_rest'][0]:.2f}, "
               f"cm {a16['l1_rest'][2]:.2f}%).",
-              f"- **Drag** is different: at small amplitude ROM C is worse than y_conv alone (case {16}: "
-              f"{a16['l1_linear'][1]:.2f} against {a16['l1_conv'][1]:.2f}%; case 6: {a6['l1_linear'][1]:.2f} against "
-              f"{a6['l1_conv'][1]:.2f}%): the cd surface is wrong near zero amplitude, where it only has the "
-              "zero-amplitude points (f_c = 1) and the Latin-hypercube points far away. Its leave-one-out error is "
+              f"- **Drag** is different: near the step Mach (case 16) ROM C's small-amplitude part is worse than "
+              f"y_conv alone ({a16['l1_linear'][1]:.2f} against {a16['l1_conv'][1]:.2f}%), and so it is at Mach 5.81 "
+              "too once a second step Mach has taken the Mach slope out (the best campaign's split below): the cd "
+              "surface is wrong near zero amplitude, where it only has the zero-amplitude points (f_c = 1) and the "
+              "Latin-hypercube points far away. Its leave-one-out error is "
               f"{100 * c['rms_pct'][1] / c['correction_rms_pct'][1]:.0f}% of the correction itself (cl "
               f"{100 * c['rms_pct'][0] / c['correction_rms_pct'][0]:.0f}%, cm "
               f"{100 * c['rms_pct'][2] / c['correction_rms_pct'][2]:.0f}%), and the unit steps' cd responses of "
-              "modes 1 and 3 are barely above their own noise (signal to noise 2-4 for q1+-, q3-).", ""]
+              "modes 1 and 3 are barely above their own noise (signal to noise 2-4 for q1+-, q3-); mode 1's settled cd "
+              "response is a tenth of the control run's drift, so it rests entirely on the control-run subtraction.", ""]
     L += ["### Better step responses, measured on the 20 stored validation runs", "",
           "Each row rebuilds ROM C and D from the stored campaign with other step responses (same 37 CFD "
           "sampling points, same settings; the simplified samples left out) and runs them on the 20 stored "
@@ -684,8 +686,16 @@ def doc_section() -> str:
               "| step responses | ROM | cl | cd | cm |", "|---|---|---|---|---|"]
         for name, r in held.items():
             for v in ("C", "D"):
-                L.append(f"| {name} | {v} | {_row(r[v].mean(0))} |")
+                L.append(f"| {name} | {v} | {_row(r[v].mean(0), sep=' | ')} |")
         L.append("")
+        best_h = "Ms {6, 8}, Ms 8 from +-10, cd from +-1"
+        if best_h in held:
+            st_h, b_h = held["stored (unit steps at Ms 8)"]["C"], held[best_h]["C"]
+            L += [f"On the held-out runs the best campaign's ROM C goes from {_row(st_h.mean(0))}% to "
+                  f"**{_row(b_h.mean(0))}%**: lift and moment hold up, drag does not improve much and is dominated "
+                  f"by one case (per case cd: " + ", ".join(f"{x:.2f}" for x in b_h[:, 1]) + "%). Three runs are "
+                  "too few for a standard deviation; the linear ROM D of that campaign is as good as C on lift "
+                  f"and moment there ({_row(held[best_h]['D'].mean(0))}%).", ""]
     best = "Ms {6, 8}, Ms 8 from +-10, cd from +-1"
     if best in variants:
         from ..offline.builder import build_from_campaign
@@ -718,7 +728,21 @@ def doc_section() -> str:
               "from +-10) keeps both gains.",
               f"- Both together: **{_row(b)}%** (cl, cd, cm; targets 1.5 / 2 / 2): lift and moment meet the target "
               "on these runs, drag does not. These variants were compared on the same 20 runs, so the best of "
-              "them is chosen on its test set; the held-out runs below are the check.", ""]
+              "them is chosen on its test set; the held-out runs above are the check.", ""]
+    nz = "stored + near-zero points"
+    if nz in v2:
+        n_nz = int(len(np.load(V2 / "samples_near_zero.npz")["x"]))
+        both = v2.get("Ms {6, 8}, Ms 8 from +-10, cd from +-1, + near-zero points")
+        L += [f"- {n_nz} steady CFD points near zero amplitude (`[sampling] n_near_zero = {n_nz}`, `near_zero = "
+              f"{float(np.load(V2 / 'samples_near_zero.npz')['fraction']):g}`; the builder's own sample runs) make ROM C "
+              f"**worse** on the stored runs: {_row(st)} -> {_row(v2[nz]['C']['l1'].mean(0))}%"
+              + (f", and {_row(v2[best]['C']['l1'].mean(0))} -> {_row(both['C']['l1'].mean(0))}% on the best "
+                 "campaign" if both is not None else "")
+              + ". Why was not measured: the near-zero corrections themselves are Mach-slope effects, up to the "
+              "size of y_lin away from Mach 8 (not noise), and one theta per output and input is refitted for the "
+              "whole box, so points in one corner move the surface everywhere. The campaign written to "
+              "examples/campaigns/openfoam_halfdiamond_v2/ does not use them, and the cd surface near zero stays "
+              "open.", ""]
     if (V2 / "steps_mach8_amplitude30.npz").exists() and not _have_steps(8.0, 30.0):
         L += ["Steps of +-30 units were tried too: the direct +30 step of mode 2 diverged (rhoCentralFoam stopped "
               "on a floating-point exception in a square root, 9.6 mm of deflection in one ROM step), so the "
