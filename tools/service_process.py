@@ -97,7 +97,12 @@ class ServiceProcess:
                                      env={**(os.environ if env is None else env), "PYTHONUNBUFFERED": "1"})
         self.out = LineReader(self.proc.stdout)
         self.err = LineReader(self.proc.stderr)
-        line = self.out.wait_for("ready", start_timeout)
+        try:
+            line = self.out.wait_for("ready", start_timeout)
+        except BaseException:  # never leave a service (and its recorder process) behind a failed start
+            self.proc.kill()
+            self.proc.wait(timeout=10)
+            raise
         self.instance = line.split("instance ", 1)[1].split(",", 1)[0]
 
     def signal(self, sig) -> None:
