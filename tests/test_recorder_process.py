@@ -219,9 +219,7 @@ def test_the_child_refuses_crafted_records_without_running_them_and_fails_closed
 
 
 def _flushed_token(rp) -> int:
-    from aerorom_service.telemetry.worker import _HDR
-
-    return _HDR.unpack_from(rp._mm, 0)[2]
+    return rp._words[2]
 
 
 def test_the_child_refuses_a_start_message_that_is_not_plain_data(tmp_path):
@@ -231,3 +229,36 @@ def test_the_child_refuses_a_start_message_that_is_not_plain_data(tmp_path):
                        check=False)
     assert p.returncode == 2 and not marker.exists()
     assert "refused its start message" in p.stderr.decode() and p.stderr.decode().count("\n") == 1
+
+
+def _read_header_word(path: str, n: int, q) -> None:
+    import mmap as _m
+
+    from aerorom_service.telemetry.worker import _header_words
+
+    with open(path, "r+b") as f:
+        words = _header_words(_m.mmap(f.fileno(), 64))
+        q.put(sum(1 for _ in range(n) if words[0] == 0))
+
+
+def test_the_ring_header_is_never_read_half_written(tmp_path):
+    """The head the child reads while the service writes it is never 0 (struct.pack_into zero-fills first: make
+    bench saw "the ring's head 0 is not within ..." and the service refused steps)."""
+    import mmap as _m
+    import multiprocessing as mp
+
+    from aerorom_service.telemetry.worker import _header_words
+
+    path = tmp_path / "ring"
+    path.write_bytes(bytes(64))
+    with open(path, "r+b") as f:
+        words = _header_words(_m.mmap(f.fileno(), 64))
+        words[0] = 1
+        q = mp.get_context("spawn").Queue()
+        reader = mp.get_context("spawn").Process(target=_read_header_word, args=(str(path), 1_000_000, q))
+        reader.start()
+        k = 1
+        while reader.is_alive():
+            k += 1
+            words[0] = k
+        assert q.get(timeout=60) == 0 and k > 1

@@ -237,8 +237,14 @@ from pathlib import PurePath as _PurePath
 import msgpack as _msgpack
 
 #: ring header: head (bytes written, producer), tail (bytes taken, consumer), flushed token, status version, status length
-_HDR = _struct.Struct("@QQQQQ")  # native format: each field one 8-byte memcpy (the "<" formats go byte by byte)
-_U64 = _struct.Struct("@Q")  # head, tail, flush token, version: written by one side, read by the other, never torn
+_HDR_WORDS = 5
+
+
+def _header_words(mm) -> memoryview:
+    """The ring header as native u64 words over the shared map: ``words[k] = v`` is one 8-byte store and
+    ``words[k]`` one 8-byte load. Not ``struct.pack_into``: it zero-fills its target before writing, so the
+    other process could read a head of 0 (seen in make bench: "the ring's head 0 is not within ...")."""
+    return memoryview(mm)[: 8 * _HDR_WORDS].cast("Q")
 _STATUS_AT = 64
 _STATUS_SIZE = 64 * 1024
 DEFAULT_RING_BYTES = 32 * 1024 * 1024
@@ -453,6 +459,7 @@ class RecorderProcess:
         fd = os.open(self._file, os.O_RDWR)
         try:
             self._mm = _mmap.mmap(fd, self._ring_at + self.ring_bytes)
+            self._words = _header_words(self._mm)
         finally:
             os.close(fd)
         self._head = 0
@@ -497,14 +504,15 @@ class RecorderProcess:
     def _status(self) -> dict:
         mm = self._mm
         for _ in range(100):
-            _h, _t, _f, ver, n = _HDR.unpack_from(mm, 0)
+            words = self._words
+            ver, n = words[3], words[4]
             if ver == self._status_cache[0]:
                 return self._status_cache[1]
             if ver & 1:
                 time.sleep(0.0001)
                 continue
             blob = bytes(mm[_STATUS_AT:_STATUS_AT + n])
-            if _HDR.unpack_from(mm, 0)[3] == ver:
+            if words[3] == ver:
                 st = _json.loads(blob) if n else {}
                 self._status_cache = (ver, st)
                 return st
@@ -527,13 +535,14 @@ class RecorderProcess:
         skip = cap - pos if pos + size > cap else 0
         need = skip + size
         mm = self._mm
-        tail = _U64.unpack_from(mm, 8)[0]
+        words = self._words
+        tail = words[1]
         if cap - (head - tail) < need:
             self.blocked += 1
             if self.blocked & (self.blocked - 1) == 0:
                 log.warning("recorder process: behind (ring of %d bytes full); the step path waited %d time(s) so "
                             "that no step is lost", cap, self.blocked)
-            while cap - (head - _U64.unpack_from(mm, 8)[0]) < need:
+            while cap - (head - words[1]) < need:
                 if self._proc.poll() is not None:
                     raise RuntimeError(f"the recorder process ended (exit code {self._proc.returncode})")
                 time.sleep(0.0005)
@@ -545,7 +554,7 @@ class RecorderProcess:
         return self._ring_at + pos
 
     def _publish(self) -> None:
-        _U64.pack_into(self._mm, 0, self._head)
+        self._words[0] = self._head
 
     def _put_message(self, obj: list) -> None:
         data = _pack(obj)
@@ -638,7 +647,7 @@ class RecorderProcess:
         token = self._flush_token
         self._put_message(["flush", token])
         deadline = time.monotonic() + timeout
-        while _HDR.unpack_from(self._mm, 0)[2] < token:
+        while self._words[2] < token:
             if time.monotonic() > deadline or self._proc.poll() is not None:
                 return False
             time.sleep(0.001)
@@ -679,6 +688,7 @@ class _Child:
         fd = os.open(spec["ring"], os.O_RDWR)
         try:
             self.mm = _mmap.mmap(fd, self.ring_at + spec["ring_bytes"])
+            self.words = _header_words(self.mm)
         finally:
             os.close(fd)
         self.cap = spec["ring_bytes"]
@@ -709,11 +719,11 @@ class _Child:
             raise ValueError(f"the recorder status ({len(blob)} bytes) does not fit its {self.status_size}")
         mm = self.mm
         self.ver += 1  # odd: being written
-        _U64.pack_into(mm, 24, self.ver)
+        self.words[3] = self.ver
         mm[_STATUS_AT:_STATUS_AT + len(blob)] = blob
-        _U64.pack_into(mm, 32, len(blob))
+        self.words[4] = len(blob)
         self.ver += 1
-        _U64.pack_into(mm, 24, self.ver)
+        self.words[3] = self.ver
 
     def start(self) -> None:
         spec = self.spec
@@ -855,7 +865,7 @@ class _Child:
                 self._guard(self.rerun.event, sid, kind, detail)
         elif op == "flush":
             self._each("flush")
-            _U64.pack_into(self.mm, 16, obj[1])
+            self.words[2] = obj[1]
         elif op == "stop":
             return True
         return False
@@ -872,21 +882,21 @@ class _Child:
 
     def run(self) -> None:
         """Take records until "stop", or until the parent is gone and the ring is empty; then close the recorders."""
-        mm, cap = self.mm, self.cap
+        mm, cap, words = self.mm, self.cap, self.words
         parent = os.getppid()
         tail = 0
         last_status = time.monotonic()
         idle = 0
         stop = False
         while not stop:
-            head = _U64.unpack_from(mm, 0)[0]
+            head = words[0]
             if head == tail:
                 now = time.monotonic()
                 if now - last_status >= 0.05:
                     self.write_status()
                     last_status = now
                 if os.getppid() != parent:  # the service is gone, and everything it handed over is taken
-                    if _U64.unpack_from(mm, 0)[0] == tail:
+                    if words[0] == tail:
                         log.warning("recorder process: the service is gone; closing the logs")
                         break
                     continue
@@ -924,7 +934,7 @@ class _Child:
                 except Exception as e:  # e.g. a ROM file the loader refuses (RomError): the record is skipped
                     self._refused(f"{type(e).__name__}: {e}")
                 tail += size
-                _U64.pack_into(mm, 8, tail)
+                words[1] = tail
                 if stop:
                     break
             now = time.monotonic()
