@@ -30,6 +30,7 @@ from aerorom_client import protocol as P
 from aerorom_client.config import zenoh_config
 from aerorom_service.online.evaluator import Simulation, SimulationOptions
 
+from .helpers import same_bits
 from .service_helpers import RawClient, ServiceProcess, wait_until
 
 pytestmark = pytest.mark.slow
@@ -44,11 +45,6 @@ def rss_mib(pid: int) -> float:
             if line.startswith("VmRSS:"):
                 return int(line.split()[1]) / 1024
     raise RuntimeError("no VmRSS")
-
-
-def same_bits(a, b) -> bool:
-    a, b = np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64)
-    return a.shape == b.shape and np.array_equal(a.view(np.uint64), b.view(np.uint64))
 
 
 def drain(sub, seconds: float) -> list:
