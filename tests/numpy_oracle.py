@@ -17,8 +17,8 @@ import numpy as np
 
 from aerorom_service.online.blend import MachBlend
 from aerorom_service.online.convolution import SignedConvolution
-from aerorom_service.online.evaluator import (FIELDS, VARIANTS, InputError, OutOfBoxError, RunResult, SimulationOptions,
-                                              StepResult)
+from aerorom_service.online.evaluator import (FIELDS, VARIANTS, InputError, RunResult, Simulation,
+                                              SimulationOptions, StepResult)
 from aerorom_service.online.statespace import rom_realization
 from aerorom_service.online.unsteady_correction import resolve_scheme
 from aerorom_service.rom.model import ReducedOrderModel
@@ -261,80 +261,11 @@ class NumpySimulation:
                 mask |= 1 << k
         return mask
 
-    def _check(self, X: np.ndarray, where: str) -> np.ndarray:
-        """Out-of-box masks ``(N,)`` of the input rows ``X``; raises :class:`InputError` on a bad row."""
-        finite = np.isfinite(X)
-        if not finite.all():
-            i = int(np.flatnonzero(~finite.all(axis=1))[0])
-            bad = [n for n, ok in zip(self.rom.inputs, finite[i]) if not ok]
-            kind = "condition(s)" if all(n in self.rom.conditions for n in bad) else "input(s)"
-            raise InputError(f"{where.format(i=i)}{kind} {', '.join(bad)} must be finite numbers")
-        outside = (X < self._lo) | (X > self._hi)
-        masks = outside @ self._bits if X.shape[1] else np.zeros(X.shape[0], dtype=np.int64)
-        if self.options.out_of_box == "error" and masks.any():
-            i = int(np.flatnonzero(masks)[0])
-            names = [n for n, o in zip(self.rom.inputs, outside[i]) if o]
-            detail = ", ".join(
-                f"{n}={X[i, k]:g} not in [{self._lo[k]:g}, {self._hi[k]:g}]"
-                for k, n in enumerate(self.rom.inputs) if outside[i, k]
-            )
-            raise OutOfBoxError(f"{where.format(i=i)}input outside the ROM's sampled box: {detail}", names)
-        return masks
-
-    def _conditions_row(self, conditions) -> np.ndarray:
-        names = self.rom.conditions
-        if type(conditions) is dict and len(conditions) == len(names):  # the common case, without the checks
-            try:
-                return [float(conditions[n]) for n in names]
-            except (KeyError, TypeError, ValueError):
-                pass  # the checks below name what is wrong
-        if conditions is None:
-            conditions = {}
-        if isinstance(conditions, Mapping):
-            unknown = set(conditions) - set(names)
-            if unknown:
-                raise InputError(f"unknown condition(s) {sorted(unknown)}; this ROM takes {list(names)}")
-            missing = [n for n in names if n not in conditions]
-            if missing:
-                raise InputError(f"missing condition(s) {missing}; this ROM takes {list(names)}")
-            try:
-                return np.array([float(conditions[n]) for n in names])
-            except (TypeError, ValueError):
-                raise InputError(f"conditions must be numbers, got {dict(conditions)!r}") from None
-        try:
-            c = np.asarray(conditions, dtype=np.float64).reshape(-1)
-        except (TypeError, ValueError):
-            raise InputError(f"conditions must be numbers, got {conditions!r}") from None
-        if c.size != len(names):
-            raise InputError(f"expected {len(names)} condition(s) {list(names)}, got {c.size}")
-        return c
-
-    def _modes_row(self, q) -> np.ndarray:
-        try:
-            qv = np.asarray(q, dtype=np.float64).reshape(-1)
-        except (TypeError, ValueError):
-            raise InputError(f"q must be {self._m} numbers for modes {list(self.rom.modes)}, got {q!r}") from None
-        if qv.size != self._m:
-            raise InputError(f"q must have {self._m} values for modes {list(self.rom.modes)}, got {qv.size}")
-        return qv
-
-    def _conditions_table(self, conditions, N: int) -> np.ndarray:
-        names = self.rom.conditions
-        if conditions is None:
-            conditions = {}
-        if isinstance(conditions, Mapping):
-            missing = [n for n in names if n not in conditions]
-            unknown = set(conditions) - set(names)
-            if missing or unknown:
-                raise InputError(f"conditions must be exactly {list(names)}; got {sorted(conditions)}")
-            cols = [np.broadcast_to(np.asarray(conditions[n], dtype=np.float64), (N,)) for n in names]
-            return np.stack(cols, axis=1) if cols else np.zeros((N, 0))
-        ca = np.asarray(conditions, dtype=np.float64)
-        if ca.ndim == 1 and len(names) == 1:
-            ca = ca[:, None]
-        if ca.shape != (N, len(names)):
-            raise InputError(f"conditions must have shape ({N}, {len(names)}) for {list(names)}, got {ca.shape}")
-        return ca
+    # input parsing and checks: the evaluator's own (they are not the arithmetic under test)
+    _check = Simulation._check
+    _conditions_row = Simulation._conditions_row
+    _modes_row = Simulation._modes_row
+    _conditions_table = Simulation._conditions_table
 
 
 # -- what the numpy evaluator needed: per-thread predictor workspaces and the schemes' state ----------
