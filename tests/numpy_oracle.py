@@ -8,17 +8,15 @@ numpy.interp's arithmetic). Not used by the product.
 from __future__ import annotations
 
 import bisect
-import math
 import threading
 from typing import Iterable
-from typing import Mapping, Sequence
 
 import numpy as np
 
 from aerorom_service.online.blend import MachBlend
 from aerorom_service.online.convolution import SignedConvolution
-from aerorom_service.online.evaluator import (FIELDS, VARIANTS, InputError, RunResult, Simulation,
-                                              SimulationOptions, StepResult)
+from aerorom_service.online.evaluator import (FIELDS, InputError, RunResult, Simulation, SimulationOptions,
+                                              correction_set)
 from aerorom_service.online.statespace import rom_realization
 from aerorom_service.online.unsteady_correction import resolve_scheme
 from aerorom_service.rom.model import ReducedOrderModel
@@ -39,20 +37,8 @@ class NumpySimulation:
             raise TypeError("pass either options or keyword options, not both")
         self.rom = rom
         self.options = options
-        key = VARIANTS[options.variant]
         self._fc_source = fc_source
-        if key == "direct":
-            if fc_source is None:
-                raise ValueError("variant 'A' computes f_c at every step: pass fc_source=...")
-            key = None
-        elif fc_source is not None:
-            raise ValueError(f"fc_source is only used by variant 'A', not {options.variant!r}")
-        if key is not None and key not in rom.corrections:
-            have = sorted(rom.corrections) or ["none"]
-            raise ValueError(
-                f"variant {options.variant!r} needs the ROM's '{key}' correction set; this ROM has: {', '.join(have)}"
-            )
-        self._corr = rom.corrections[key] if key is not None else None
+        key, self._corr = correction_set(rom, options, fc_source)
         self._nc = len(rom.conditions)
         self._m = len(rom.modes)
         self._p = len(rom.outputs)
@@ -90,41 +76,7 @@ class NumpySimulation:
             resolved, n_conditions=self._nc, dt=rom.dt, lo=rom.box_lo, hi=rom.box_hi, extrapolate=self._extrapolate)
         self.n = 0
 
-    # -- state --------------------------------------------------------------
-    def reset(self) -> None:
-        """Back to rest: undeformed, no history."""
-        self._conv.reset()
-        if self._uc is not None:
-            self._uc.reset()
-        self.n = 0
-
-    def state(self) -> dict[str, np.ndarray]:
-        """A snapshot of the run's state; ``load_state`` resumes it bit for bit."""
-        st = self._conv.state()
-        if self._uc is not None:
-            st.update(self._uc.state())  # keys unsteady_*
-        return st
-
-    def load_state(self, state: Mapping[str, np.ndarray]) -> None:
-        if self._uc is not None:
-            self._uc.load_state(state)
-        self._conv.load_state(dict(state))
-        self.n = self._conv.n
-
     # -- stepping -----------------------------------------------------------
-    def step(self, conditions: Mapping[str, float] | Sequence[float] | np.ndarray | None, q) -> StepResult:
-        """Advance one time step with flight ``conditions`` and modal inputs ``q``."""
-        x = self._x_row
-        x[: self._nc] = self._conditions_row(conditions)
-        x[self._nc :] = self._modes_row(q)
-        mask = self._check_one(x)
-        rows = np.empty((len(FIELDS), self._p))
-        weights = np.empty(self._conv.channels[0])
-        var = np.empty(self._p) if self.options.fc_variance else None
-        self._advance(x, rows, weights, var, mask)
-        return StepResult(n=self.n, outputs=rows[0], y_conv=rows[1], y_lin=rows[2], fc=rows[3], y_corr=rows[4],
-                          q0=rows[5], weights=weights, out_of_box=mask, fc_variance=var)  # rows in FIELDS order
-
     def run(self, conditions, q) -> RunResult:
         """Advance ``N`` steps: ``conditions`` ``(N, n_conditions)`` or a mapping of ``(N,)`` arrays, ``q`` ``(N, m)``.
 
@@ -251,20 +203,8 @@ class NumpySimulation:
         np.multiply(self._q0_slopes[j], t, out=out)
         out += vals[j]
 
-    def _check_one(self, x: np.ndarray) -> int:
-        """:meth:`_check` for one row, in plain floats (the common case of a served step)."""
-        mask = 0
-        for k, (v, lo, hi) in enumerate(zip(x.tolist(), self._lo_list, self._hi_list)):
-            if not (lo <= v <= hi):
-                if not math.isfinite(v) or self.options.out_of_box == "error":
-                    return int(self._check(x[None, :], where="")[0])  # raises, naming the input
-                mask |= 1 << k
-        return mask
-
     # input parsing and checks: the evaluator's own (they are not the arithmetic under test)
     _check = Simulation._check
-    _conditions_row = Simulation._conditions_row
-    _modes_row = Simulation._modes_row
     _conditions_table = Simulation._conditions_table
 
 
@@ -352,15 +292,6 @@ class UnsteadyState:
             if self.residual.anchors is not None:
                 self._keep = np.delete(np.arange(d_z), self.residual.mach_index)
                 self._za, self._za0 = np.zeros(d_z - 1), np.zeros(d_z - 1)
-
-    def reset(self) -> None:
-        self._acc.fill(0.0)
-        self._prev.fill(0.0)
-        self.r.fill(0.0)
-        self.rate.fill(0.0)
-        self.q_eff.fill(0.0)
-        self.lag_rate.fill(0.0)
-        self._w = 0
 
     def push(self, q: np.ndarray) -> None:
         """Advance one step with modal inputs ``q`` (m,): ``r``, ``rate`` and ``q_eff`` of this step."""
@@ -457,24 +388,3 @@ class UnsteadyState:
             np.multiply(tmp, psi, out=tmp)
             np.add(self._fc_seed, tmp, out=tmp)
             np.copyto(fc, tmp, where=keep)
-
-    def state(self) -> dict[str, np.ndarray]:
-        L = self._L
-        return {"unsteady_lags": np.ascontiguousarray(self._acc[:, self._w : self._w + L]),
-                "unsteady_prev": self._prev.copy(), "unsteady_qeff": self.q_eff.copy()}
-
-    def load_state(self, state: Mapping[str, np.ndarray]) -> None:
-        if not {"unsteady_lags", "unsteady_prev", "unsteady_qeff"} <= set(state):
-            raise ValueError("the state lacks the unsteady correction's arrays (unsteady_lags, _prev, _qeff): "
-                             "it was saved from a run with another correction-factor scheme")
-        lags = np.asarray(state["unsteady_lags"], dtype=np.float64)
-        prev = np.asarray(state["unsteady_prev"], dtype=np.float64)
-        qeff = np.asarray(state["unsteady_qeff"], dtype=np.float64)
-        if lags.shape != (self._m, self._L, self._S) or prev.shape != (self._m,) or qeff.shape != (self._S, self._m):
-            raise ValueError(f"unsteady state has shapes {lags.shape}, {prev.shape}, {qeff.shape}; expected "
-                             f"{(self._m, self._L, self._S)}, {(self._m,)}, {(self._S, self._m)}")
-        self._acc.fill(0.0)
-        self._acc[:, : self._L] = lags
-        self._w = 0
-        np.copyto(self._prev, prev)  # r, the rates and q_eff are recomputed by the next push, before any lookup
-        np.copyto(self.q_eff, qeff)

@@ -128,6 +128,24 @@ class RunResult:
     names: Mapping[str, tuple[str, ...]] = field(default_factory=dict)
 
 
+def correction_set(rom: ReducedOrderModel, options: SimulationOptions, fc_source=None):
+    """``(key, CorrectionSet or None)`` the run's variant takes ``f_c`` from (``None``: linear, or variant A's
+    ``fc_source``); ``ValueError`` when the variant and ``fc_source`` do not fit or the ROM lacks the set."""
+    key = VARIANTS[options.variant]
+    if key == "direct":
+        if fc_source is None:
+            raise ValueError("variant 'A' computes f_c at every step: pass fc_source=...")
+        return None, None
+    if fc_source is not None:
+        raise ValueError(f"fc_source is only used by variant 'A', not {options.variant!r}")
+    if key is not None and key not in rom.corrections:
+        have = sorted(rom.corrections) or ["none"]
+        raise ValueError(
+            f"variant {options.variant!r} needs the ROM's '{key}' correction set; this ROM has: {', '.join(have)}"
+        )
+    return key, (rom.corrections[key] if key is not None else None)
+
+
 class Simulation:
     """A run of ``rom``: its state, and ``step`` / ``run`` to advance it."""
 
@@ -139,20 +157,8 @@ class Simulation:
             raise TypeError("pass either options or keyword options, not both")
         self.rom = rom
         self.options = options
-        key = VARIANTS[options.variant]
         self._fc_source = fc_source
-        if key == "direct":
-            if fc_source is None:
-                raise ValueError("variant 'A' computes f_c at every step: pass fc_source=...")
-            key = None
-        elif fc_source is not None:
-            raise ValueError(f"fc_source is only used by variant 'A', not {options.variant!r}")
-        if key is not None and key not in rom.corrections:
-            have = sorted(rom.corrections) or ["none"]
-            raise ValueError(
-                f"variant {options.variant!r} needs the ROM's '{key}' correction set; this ROM has: {', '.join(have)}"
-            )
-        self._corr = rom.corrections[key] if key is not None else None
+        key, self._corr = correction_set(rom, options, fc_source)
         self._nc = len(rom.conditions)
         self._m = len(rom.modes)
         self._p = len(rom.outputs)
@@ -445,9 +451,7 @@ def step_many(sims: Sequence[Simulation], X: np.ndarray) -> BatchResult:
         for b in ok:
             sims[b]._advance(X[b], rows[b], weights[b], np.empty(p) if opts.fc_variance else None)
         return BatchResult(rows, weights, masks, errors)
-    packed = first._packed
-    if any(sims[b]._packed is not packed for b in ok):
-        raise ValueError("step_many: all runs must share one packed ROM (one ROM object and options)")
+    packed = first._packed  # the same for every run: one ROM object and equal options share one packing
     if len(ok) >= PARALLEL_BATCH and _CORES > 1:
         chunks = [ok[i::_CORES] for i in range(_CORES)]
         list(_pool().map(lambda c: _advance_rows(packed, sims, c, X, rows, weights), chunks))

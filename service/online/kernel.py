@@ -574,6 +574,15 @@ def box_mask(F, I, x):  # pragma: no cover - compiled
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
+def _fold(buf, n):  # pragma: no cover - compiled
+    """A lag window's buffer ``(2 n,)`` slid by its length: the second half to the front, zeros behind it."""
+    front, back = buf[:n], buf[n : 2 * n]
+    for j in range(n):
+        front[j] = back[j]
+        back[j] = 0.0
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
 def _next_active(F, I, x, nc, m, LC, i):  # pragma: no cover - compiled
     """From mode ``i`` on, the next mode with a nonzero input: its impulse coefficients for that input's sign,
     ``|u|`` and the mode after it; ``|u| = 0.0`` when none is left."""
@@ -632,10 +641,7 @@ def begin(F, I, st, ist, x):  # pragma: no cover - compiled
         for j in range(C):
             ycs[j] = win[j]
         if w + 1 == L:
-            front, back = acc[:LC], acc[LC:]
-            for j in range(LC):
-                front[j] = back[j]
-                back[j] = 0.0
+            _fold(acc, LC)
             ist[IS_W] = 0
         else:
             ist[IS_W] = w + 1
@@ -708,11 +714,7 @@ def _push_unsteady(F, I, st, ist, x):  # pragma: no cover - compiled
         prev[i] = x[nc + i]
     if w + 1 == L:
         for i in range(m):
-            front = acc[i * 2 * LS : i * 2 * LS + LS]
-            back = acc[i * 2 * LS + LS : (i + 1) * 2 * LS]
-            for j in range(LS):
-                front[j] = back[j]
-                back[j] = 0.0
+            _fold(acc[i * 2 * LS : (i + 1) * 2 * LS], LS)
         ist[IS_UW] = 0
     else:
         ist[IS_UW] = w + 1
